@@ -1,0 +1,123 @@
+"""Frozen configuration of a policy, with the paper and CPU presets."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+from .interpolation import KINDS
+from .solvers import SOLVERS
+
+MODELS = ("infuser", "sb", "masb", "ndp")
+
+
+@dataclasses.dataclass(frozen=True)
+class ActionSpec:
+    """`continuous` real dimensions, then `binary` dimensions emitted as 2 logits."""
+
+    continuous: int
+    binary: int = 0
+
+    def __post_init__(self) -> None:
+        if self.continuous < 0 or self.binary < 0 or self.continuous + self.binary == 0:
+            raise ValueError(
+                f"ActionSpec needs a positive number of dimensions, got "
+                f"continuous={self.continuous}, binary={self.binary}."
+            )
+
+    @property
+    def dim(self) -> int:
+        """Dimensions of an action as stored in a dataset (binary as 0/1)."""
+        return self.continuous + self.binary
+
+    @property
+    def out_dim(self) -> int:
+        """Dimensions of the raw policy output (binary as two logits each)."""
+        return self.continuous + 2 * self.binary
+
+
+@dataclasses.dataclass(frozen=True)
+class EncoderConfig:
+    """The shared image encoder F_s: a 10-layer ResNet (stem conv, 4 residual
+    blocks of 2 convs, dense head), average-pooled."""
+
+    width: int = 16
+    embed: int = 32
+    stem_stride: int = 2
+
+
+@dataclasses.dataclass(frozen=True)
+class NDPConfig:
+    alpha_phi: float = 1.0
+    alpha_u: float = 10.0
+    beta: float = 2.5
+    basis: int = 4
+    # Phase range covered by the RBF centres, in control steps.
+    horizon: float = 8.0
+
+
+@dataclasses.dataclass(frozen=True)
+class PolicyConfig:
+    model: str
+    image_shape: tuple[int, int, int]
+    sensor_dim: int
+    samples_per_step: int
+    action: ActionSpec
+    encoder: EncoderConfig = EncoderConfig()
+    fusion_width: int = 32
+    fusion_out: int = 32
+    decoder_width: int = 32
+    depth: int = 4
+    cde_bottleneck: int = 16
+    interpolation: str = "cubic"
+    solver: str = "rk4"
+    substeps: int = 1
+    ndp: NDPConfig = NDPConfig()
+
+    def __post_init__(self) -> None:
+        if self.model not in MODELS:
+            raise ValueError(f"Unknown model {self.model!r}; expected one of {MODELS}.")
+        if self.interpolation not in KINDS:
+            raise ValueError(
+                f"Unknown interpolation {self.interpolation!r}; expected one of {KINDS}."
+            )
+        if self.solver not in SOLVERS:
+            raise ValueError(
+                f"Unknown solver {self.solver!r}; expected one of {sorted(SOLVERS)}."
+            )
+        h, w, c = self.image_shape
+        if min(h, w, c) < 1 or self.sensor_dim < 1 or self.samples_per_step < 1:
+            raise ValueError(
+                f"image_shape, sensor_dim and samples_per_step must be positive, got "
+                f"{self.image_shape}, {self.sensor_dim}, {self.samples_per_step}."
+            )
+
+    def to_json(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> PolicyConfig:
+        d = dict(d)
+        d["image_shape"] = tuple(d["image_shape"])
+        d["action"] = ActionSpec(**d["action"])
+        d["encoder"] = EncoderConfig(**d["encoder"])
+        d["ndp"] = NDPConfig(**d["ndp"])
+        return cls(**d)
+
+
+def preset(name: str, **fields: Any) -> PolicyConfig:
+    """`cpu`: widths sized for 2-core training; `paper`: the published widths
+    (ResNet width 128, image embedding 64, fusion 32)."""
+    if name == "cpu":
+        return PolicyConfig(**fields)
+    if name == "paper":
+        base = dict(
+            encoder=EncoderConfig(width=128, embed=64, stem_stride=1),
+            fusion_width=32,
+            fusion_out=32,
+            decoder_width=64,
+            cde_bottleneck=32,
+        )
+        base.update(fields)
+        return PolicyConfig(**base)  # type: ignore[arg-type]
+    raise ValueError(f"Unknown preset {name!r}; expected 'cpu' or 'paper'.")

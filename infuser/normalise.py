@@ -1,0 +1,82 @@
+"""Input and action normalisation fitted on training data and stored in the model."""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from .config import ActionSpec
+from .streams import Windows
+
+_FLOOR = 1e-6
+
+
+def _safe_std(std: np.ndarray) -> np.ndarray:
+    # A constant channel carries no information; leave it unscaled.
+    return np.where(std < _FLOOR, 1.0, std).astype(np.float32)
+
+
+class Normaliser(eqx.Module):
+    """Zero-mean unit-variance scaling of images (per channel, on [0, 1] pixels),
+    high-rate samples and continuous action dimensions. Binary action dimensions are
+    left as 0/1 labels. Gradients never reach these arrays."""
+
+    image_mean: Float[Array, " C"]
+    image_std: Float[Array, " C"]
+    x_mean: Float[Array, " n"]
+    x_std: Float[Array, " n"]
+    u_mean: Float[Array, " mc"]
+    u_std: Float[Array, " mc"]
+
+    @staticmethod
+    def identity(channels: int, n: int, action: ActionSpec) -> Normaliser:
+        m = action.continuous
+        return Normaliser(
+            image_mean=jnp.zeros(channels),
+            image_std=jnp.ones(channels),
+            x_mean=jnp.zeros(n),
+            x_std=jnp.ones(n),
+            u_mean=jnp.zeros(m),
+            u_std=jnp.ones(m),
+        )
+
+    @staticmethod
+    def fit(windows: Windows, action: ActionSpec) -> Normaliser:
+        img = windows.image.astype(np.float32) / 255.0
+        c = img.shape[-1]
+        flat = img.reshape(-1, c)
+        x = windows.x.reshape(-1, windows.x.shape[-1])
+        u = windows.u.reshape(-1, windows.u.shape[-1])[:, : action.continuous]
+        return Normaliser(
+            image_mean=jnp.asarray(flat.mean(0), jnp.float32),
+            image_std=jnp.asarray(_safe_std(flat.std(0))),
+            x_mean=jnp.asarray(x.mean(0), jnp.float32),
+            x_std=jnp.asarray(_safe_std(x.std(0))),
+            u_mean=jnp.asarray(u.mean(0), jnp.float32),
+            u_std=jnp.asarray(_safe_std(u.std(0))),
+        )
+
+    def image(self, pixels: Array) -> Float[Array, "H W C"]:
+        mean, std = jax.lax.stop_gradient((self.image_mean, self.image_std))
+        return (pixels.astype(jnp.float32) / 255.0 - mean) / std
+
+    def x(self, x: Array) -> Array:
+        mean, std = jax.lax.stop_gradient((self.x_mean, self.x_std))
+        return (x - mean) / std
+
+    def u(self, u: Array) -> Array:
+        """Stored actions -> training targets (continuous dims standardised)."""
+        mean, std = jax.lax.stop_gradient((self.u_mean, self.u_std))
+        m = mean.shape[0]
+        return jnp.concatenate([(u[..., :m] - mean) / std, u[..., m:]], axis=-1)
+
+    def action(self, raw: Array, spec: ActionSpec) -> Array:
+        """Raw policy output -> an action in the env's units (binary as 0/1)."""
+        m = spec.continuous
+        cont = raw[..., :m] * self.u_std + self.u_mean
+        logits = raw[..., m:].reshape(*raw.shape[:-1], spec.binary, 2)
+        binary = jnp.argmax(logits, axis=-1).astype(cont.dtype)
+        return jnp.concatenate([cont, binary], axis=-1)

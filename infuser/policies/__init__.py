@@ -1,0 +1,43 @@
+"""The four HCT policies and the contract they share."""
+
+from __future__ import annotations
+
+from jaxtyping import PRNGKeyArray
+
+from ..config import PolicyConfig
+from ..normalise import Normaliser
+from .base import AbstractPolicy as AbstractPolicy
+from .base import OnlineState as OnlineState
+from .base import advance as advance
+from .base import embed as embed
+from .base import flow as flow
+from .base import online_start as online_start
+from .base import online_step as online_step
+from .infuser import InFuser as InFuser
+from .masb import MASB as MASB
+from .ndp import NDP as NDP
+from .sb import SB as SB
+
+POLICIES: dict[str, type[AbstractPolicy]] = {
+    "infuser": InFuser,
+    "sb": SB,
+    "masb": MASB,
+    "ndp": NDP,
+}
+
+
+def make_policy(
+    config: PolicyConfig, norm: Normaliser | None = None, *, key: PRNGKeyArray
+) -> AbstractPolicy:
+    """Build the policy named by `config.model`."""
+    try:
+        cls = POLICIES[config.model]
+    except KeyError:
+        raise ValueError(
+            f"Unknown model {config.model!r}; expected one of {sorted(POLICIES)}."
+        ) from None
+    if norm is None:
+        norm = Normaliser.identity(
+            config.image_shape[2], config.sensor_dim, config.action
+        )
+    return cls(config, norm, key=key)  # type: ignore[call-arg]

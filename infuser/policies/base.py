@@ -1,0 +1,197 @@
+"""The HCT contract every policy shares, and the one integrator they all run on.
+
+A policy is an image encoder plus three maps over a latent `state`:
+
+- `initial_state(z_s, x0)`: the state at tau = 0 from the image embedding and the
+  first high-rate sample (so u(0) depends on (s, x(0)) only),
+- `drift(z_s, state, X, dX)`: d state / ds, given the control path X = [xhat, tau]
+  and its derivative dX/ds at solver time s,
+- `readout(z_s, state, X)`: the raw output u(s).
+
+`advance` integrates one control interval piece by piece, one solver step per piece
+(or `substeps`), so no step straddles a kink of the per-interval path. `flow` is
+nothing but `advance` scanned over a window's intervals, and the online form calls
+the same `advance` one interval at a time, which is why both give the same actions.
+"""
+
+from __future__ import annotations
+
+import abc
+from collections.abc import Callable
+from typing import Any
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float, PyTree, Scalar
+
+from ..config import PolicyConfig
+from ..interpolation import PiecewisePath, interval_path, window_paths
+from ..nn import ImageEncoder
+from ..normalise import Normaliser
+from ..solvers import make_solver
+
+State = PyTree[Array]
+# integrand(raw_output, tau) -> running cost density; integrated against dtau.
+Integrand = Callable[[Array, Array], Scalar]
+
+
+class AbstractPolicy(eqx.Module):
+    config: eqx.AbstractVar[PolicyConfig]
+    encoder: eqx.AbstractVar[ImageEncoder]
+    norm: eqx.AbstractVar[Normaliser]
+
+    @abc.abstractmethod
+    def initial_state(self, z_s: Float[Array, " e"], x0: Float[Array, " n"]) -> State:
+        """The latent at tau = 0."""
+
+    @abc.abstractmethod
+    def drift(
+        self,
+        z_s: Float[Array, " e"],
+        state: State,
+        X: Float[Array, " n1"],
+        dX: Float[Array, " n1"],
+    ) -> State:
+        """d state / ds along the control path."""
+
+    @abc.abstractmethod
+    def readout(
+        self, z_s: Float[Array, " e"], state: State, X: Float[Array, " n1"]
+    ) -> Float[Array, " out"]:
+        """The raw output (normalised continuous actions, then logit pairs)."""
+
+    @abc.abstractmethod
+    def penalty(self) -> Scalar:
+        """Weight regulariser added to the training loss (l2 of the CDE field)."""
+
+
+def embed(policy: AbstractPolicy, image: Array) -> Float[Array, " e"]:
+    """z_s from raw pixels (uint8 or [0, 255] floats, H x W x C)."""
+    return policy.encoder(policy.norm.image(image))
+
+
+def _x0_state(policy: AbstractPolicy, z_s: Array, x0: Array) -> tuple[State, Array]:
+    state = policy.initial_state(z_s, x0)
+    X0 = jnp.concatenate([x0, jnp.zeros(1, x0.dtype)])
+    return state, policy.readout(z_s, state, X0)
+
+
+def advance(
+    policy: AbstractPolicy,
+    z_s: Float[Array, " e"],
+    state: State,
+    path: PiecewisePath,
+    *,
+    integrand: Integrand | None = None,
+) -> tuple[State, Scalar, Float[Array, " out"]]:
+    """Integrate over one interval's path; returns the new state, the integral of
+    `integrand` against dtau over the interval (0 without one), and the output at
+    the interval's end."""
+    solver = make_solver(policy.config.solver)
+    sub = policy.config.substeps
+
+    def vector_field(s, y, piece):
+        st, _ = y
+        X = path.piece_value(piece, s)
+        dX = path.piece_derivative(piece, s)
+        d_state = policy.drift(z_s, st, X, dX)
+        if integrand is None:
+            d_cost = jnp.zeros(())
+        else:
+            d_cost = integrand(policy.readout(z_s, st, X), X[-1]) * dX[-1]
+        return d_state, d_cost
+
+    term = diffrax.ODETerm(vector_field)
+
+    def one_step(y, inputs):
+        piece, s0, s1 = inputs
+        solver_state = solver.init(term, s0, s1, y, piece)
+        y1, *_ = solver.step(term, s0, s1, y, piece, solver_state, True)
+        return y1, None
+
+    knots = path.knots
+    pieces = jnp.arange(knots.shape[0] - 1)
+    frac = jnp.arange(sub + 1) / sub
+    grid = knots[:-1, None] + frac[None, :] * jnp.diff(knots)[:, None]
+    s0 = grid[:, :-1].reshape(-1)
+    s1 = grid[:, 1:].reshape(-1)
+    piece_ids = jnp.repeat(pieces, sub)
+    y0 = (state, jnp.zeros(()))
+    (state, cost), _ = jax.lax.scan(one_step, y0, (piece_ids, s0, s1))
+    X_end = path.piece_value(pieces[-1], knots[-1])
+    return state, cost, policy.readout(z_s, state, X_end)
+
+
+def flow(
+    policy: AbstractPolicy,
+    image: Array,
+    tau: Float[Array, " K"],
+    x: Float[Array, "K n"],
+    *,
+    integrand: Integrand | None = None,
+) -> tuple[Float[Array, "T out"], Scalar]:
+    """Outputs at the T action times of a window, and the integral of `integrand`
+    over [0, T-1]. Raw high-rate samples in, raw outputs out."""
+    cfg = policy.config
+    if x.ndim != 2 or x.shape != (tau.shape[0], cfg.sensor_dim):
+        raise ValueError(
+            f"flow expects tau (K,) and x (K, {cfg.sensor_dim}), "
+            f"got {tau.shape} and {x.shape}."
+        )
+    N = cfg.samples_per_step
+    if (tau.shape[0] - 1) % N:
+        raise ValueError(
+            f"A window needs (T-1) * N + 1 samples for N={N}, got {tau.shape[0]}."
+        )
+    z_s = embed(policy, image)
+    xn = policy.norm.x(x)
+    state, u0 = _x0_state(policy, z_s, xn[0])
+    if tau.shape[0] == 1:
+        return u0[None], jnp.zeros(())
+    paths = window_paths(cfg.interpolation, tau, xn, N)  # type: ignore[arg-type]
+
+    def interval(carry, path):
+        st, total = carry
+        st, cost, u = advance(policy, z_s, st, path, integrand=integrand)
+        return (st, total + cost), u
+
+    (_, total), us = jax.lax.scan(interval, (state, jnp.zeros(())), paths)
+    return jnp.concatenate([u0[None], us], axis=0), total
+
+
+class OnlineState(eqx.Module):
+    """What the online form carries between control steps."""
+
+    z_s: Float[Array, " e"]
+    state: Any
+    last_tau: Scalar
+    last_x: Float[Array, " n"]
+
+
+def online_start(
+    policy: AbstractPolicy, image: Array, x0: Float[Array, " n"]
+) -> tuple[OnlineState, Float[Array, " out"]]:
+    """Begin an interval on a new image: the state at tau = 0 and u(0)."""
+    z_s = embed(policy, image)
+    xn = policy.norm.x(x0)
+    state, u0 = _x0_state(policy, z_s, xn)
+    return OnlineState(z_s, state, jnp.zeros(()), xn), u0
+
+
+def online_step(
+    policy: AbstractPolicy,
+    carry: OnlineState,
+    tau: Float[Array, " M"],
+    x: Float[Array, "M n"],
+) -> tuple[OnlineState, Float[Array, " out"]]:
+    """Advance over one control interval given the samples that arrived in it
+    (`tau` relative to the last image, strictly after the previous action's time;
+    the last one at the new action's time). Returns the new carry and the output."""
+    xn = policy.norm.x(x)
+    taus = jnp.concatenate([carry.last_tau[None], tau])
+    xs = jnp.concatenate([carry.last_x[None], xn])
+    path = interval_path(policy.config.interpolation, taus, xs)  # type: ignore[arg-type]
+    state, _, u = advance(policy, carry.z_s, carry.state, path)
+    return OnlineState(carry.z_s, state, tau[-1], xn[-1]), u

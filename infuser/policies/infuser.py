@@ -1,0 +1,66 @@
+"""InFuser: z_o(0) = F_o(z_s, x(0)), dz_o = f_o(z_s, z_o) d[xhat, tau], u = F_u(z_o).
+
+f_o is a bottleneck 2-layer MLP (ReLU hidden, tanh out) giving the top rows of the
+matrix; the bottom n rows are [I_n 0], so the x sub-vector of z_o follows xhat.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float, PRNGKeyArray
+
+from ..config import PolicyConfig
+from ..nn import ImageEncoder, mlp
+from ..normalise import Normaliser
+from ._common import Fusion, decoder, latent_dim
+from .base import AbstractPolicy
+
+
+class InFuser(AbstractPolicy):
+    config: PolicyConfig = eqx.field(static=True)
+    encoder: ImageEncoder
+    norm: Normaliser
+    fusion: Fusion
+    field: eqx.nn.MLP
+    decode: eqx.nn.MLP
+
+    def __init__(self, cfg: PolicyConfig, norm: Normaliser, *, key: PRNGKeyArray):
+        k1, k2, k3, k4 = jax.random.split(key, 4)
+        self.config = cfg
+        self.norm = norm
+        self.encoder = ImageEncoder(cfg.image_shape[2], cfg.encoder, key=k1)
+        self.fusion = Fusion(cfg, key=k2)
+        self.field = mlp(
+            cfg.encoder.embed + latent_dim(cfg),
+            cfg.fusion_out * (cfg.sensor_dim + 1),
+            cfg.cde_bottleneck,
+            2,
+            key=k3,
+            final_activation=jnp.tanh,
+        )
+        self.decode = decoder(cfg, cfg.action.out_dim, key=k4)
+
+    def field_matrix(
+        self, z_s: Float[Array, " e"], z: Float[Array, " d"]
+    ) -> Float[Array, "d n1"]:
+        """The full CDE matrix f_o(z_s, z), including the [I_n 0] block."""
+        cfg = self.config
+        n = cfg.sensor_dim
+        top = self.field(jnp.concatenate([z_s, z])).reshape(cfg.fusion_out, n + 1)
+        eye = jnp.concatenate([jnp.eye(n, dtype=z.dtype), jnp.zeros((n, 1))], axis=1)
+        return jnp.concatenate([top, eye], axis=0)
+
+    def initial_state(self, z_s, x0):
+        return self.fusion(z_s, x0)
+
+    def drift(self, z_s, state, X, dX):
+        return self.field_matrix(z_s, state) @ dX
+
+    def readout(self, z_s, state, X):
+        return self.decode(state)
+
+    def penalty(self) -> Array:
+        leaves = jax.tree_util.tree_leaves(eqx.filter(self.field, eqx.is_array))
+        return sum((jnp.sum(w**2) for w in leaves), jnp.zeros(()))

@@ -1,0 +1,259 @@
+"""Multi-rate streams, episodes and the (T, N) training windows built from them.
+
+Every stream carries its own timestamps. An episode of K control steps holds
+- the image stream (one frame every T0 control steps, any subset of control times),
+- one or more high-rate sensor streams with K * N + 1 samples (one at reset, then N
+  per control step, the last of each step at the step's end),
+- the action stream, one action per control step.
+
+Windows re-pair one image with the next T control steps of samples and actions, as
+Throttled-BC does: no new data, only a different grouping.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+from jaxtyping import Bool, Float, Int, UInt8
+
+_NOT_1D = "Stream `{name}`: timestamps must be one-dimensional, got shape {shape}."
+_EMPTY = "Stream `{name}` is empty: at least one sample is required."
+_LENGTH = (
+    "Stream `{name}`: {n_t} timestamps but {n_v} values; "
+    "the first axis of `values` must match the timestamps."
+)
+_NAN_T = "Stream `{name}`: timestamps must be finite, found NaN or inf at index {i}."
+_MONOTONIC = (
+    "Stream `{name}`: timestamps must be monotonically strictly increasing, "
+    "but t[{i}]={a} >= t[{j}]={b}."
+)
+_NAN_V = "Stream `{name}`: values must be finite, found NaN or inf at sample {i}."
+
+
+@dataclasses.dataclass(frozen=True)
+class Stream:
+    """Timestamped samples of one signal: `values[i]` was measured at `t[i]`."""
+
+    t: Float[np.ndarray, " K"]
+    values: np.ndarray
+    name: str = "stream"
+
+    def __post_init__(self) -> None:
+        t = np.asarray(self.t, dtype=np.float64)
+        values = np.asarray(self.values)
+        if t.ndim != 1:
+            raise ValueError(_NOT_1D.format(name=self.name, shape=t.shape))
+        if t.shape[0] == 0:
+            raise ValueError(_EMPTY.format(name=self.name))
+        if values.ndim == 0 or values.shape[0] != t.shape[0]:
+            n_v = values.shape[0] if values.ndim else "a scalar of"
+            raise ValueError(_LENGTH.format(name=self.name, n_t=t.shape[0], n_v=n_v))
+        bad = np.flatnonzero(~np.isfinite(t))
+        if bad.size:
+            raise ValueError(_NAN_T.format(name=self.name, i=int(bad[0])))
+        order = np.flatnonzero(np.diff(t) <= 0)
+        if order.size:
+            i = int(order[0])
+            raise ValueError(
+                _MONOTONIC.format(name=self.name, i=i, a=t[i], j=i + 1, b=t[i + 1])
+            )
+        if np.issubdtype(values.dtype, np.floating):
+            finite = np.isfinite(values.reshape(values.shape[0], -1)).all(axis=1)
+            bad = np.flatnonzero(~finite)
+            if bad.size:
+                raise ValueError(_NAN_V.format(name=self.name, i=int(bad[0])))
+        object.__setattr__(self, "t", t)
+        object.__setattr__(self, "values", values)
+
+    def __len__(self) -> int:
+        return int(self.t.shape[0])
+
+
+_NO_SENSORS = "Episode needs at least one high-rate sensor stream, got none."
+_SENSOR_TIMES = (
+    "High-rate streams must share timestamps to be fused; `{a}` and `{b}` differ."
+)
+_SAMPLES = (
+    "Episode with {k} actions needs K * N + 1 high-rate samples for an integer N >= 1 "
+    "(one at reset, N per control step); got {m} samples."
+)
+_IMAGE_TIMES = (
+    "Image at t={t} is not at a control time (control_dt={dt}, first action at {t0})."
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class Episode:
+    """One demonstration: an image stream, high-rate sensor streams and actions."""
+
+    images: Stream
+    sensors: Mapping[str, Stream]
+    actions: Stream
+    control_dt: float
+
+    def __post_init__(self) -> None:
+        if not self.sensors:
+            raise ValueError(_NO_SENSORS)
+        names = list(self.sensors)
+        first = self.sensors[names[0]]
+        for name in names[1:]:
+            other = self.sensors[name]
+            if len(other) != len(first) or not np.allclose(other.t, first.t):
+                raise ValueError(_SENSOR_TIMES.format(a=names[0], b=name))
+        k, m = len(self.actions), len(first)
+        if (m - 1) % k != 0 or m - 1 < k:
+            raise ValueError(_SAMPLES.format(k=k, m=m))
+        steps = (self.images.t - self.actions.t[0]) / self.control_dt
+        off = np.flatnonzero(np.abs(steps - np.round(steps)) > 1e-3)
+        if off.size:
+            raise ValueError(
+                _IMAGE_TIMES.format(
+                    t=self.images.t[off[0]], dt=self.control_dt, t0=self.actions.t[0]
+                )
+            )
+
+    @property
+    def num_steps(self) -> int:
+        return len(self.actions)
+
+    @property
+    def samples_per_step(self) -> int:
+        return (len(self.sensor_t) - 1) // self.num_steps
+
+    @property
+    def sensor_t(self) -> Float[np.ndarray, " M"]:
+        return next(iter(self.sensors.values())).t
+
+    def sensor_values(self) -> Float[np.ndarray, "M n"]:
+        """All high-rate streams side by side, in the order they were given."""
+        parts = [
+            np.asarray(s.values, np.float32).reshape(len(s), -1)
+            for s in self.sensors.values()
+        ]
+        return np.concatenate(parts, axis=1)
+
+    def image_steps(self) -> Int[np.ndarray, " I"]:
+        """The control step at which each image was taken."""
+        steps = (self.images.t - self.actions.t[0]) / self.control_dt
+        return np.round(steps).astype(np.int64)
+
+
+@dataclasses.dataclass(frozen=True)
+class Windows:
+    """A batch of (T, N) windows: one image, then T control steps of data.
+
+    `tau` is in control steps from the window's start, so actions sit at
+    tau = 0, 1, ..., T-1 and sample j*N is the one at the j-th action. Samples run
+    up to the last action, tau = T-1: the BC loss integrates over [0, T-1].
+    """
+
+    image: UInt8[np.ndarray, "B H W C"]
+    image_age: Int[np.ndarray, " B"]
+    tau: Float[np.ndarray, "B K"]
+    x: Float[np.ndarray, "B K n"]
+    u: Float[np.ndarray, "B T m"]
+
+    @property
+    def T(self) -> int:
+        return int(self.u.shape[1])
+
+    @property
+    def N(self) -> int:
+        return (self.tau.shape[1] - 1) // max(self.T - 1, 1)
+
+    def __len__(self) -> int:
+        return int(self.u.shape[0])
+
+    def take(self, idx: np.ndarray) -> Windows:
+        return Windows(
+            image=self.image[idx],
+            image_age=self.image_age[idx],
+            tau=self.tau[idx],
+            x=self.x[idx],
+            u=self.u[idx],
+        )
+
+
+_T_BAD = "T must be a positive integer, got {T!r}."
+_P_BAD = "p_drop must be in [0, 1), got {p!r}."
+_NO_WINDOWS = (
+    "No window of T={T} fits in any episode (shortest has {k} control steps); "
+    "use a smaller T or longer episodes."
+)
+_N_MIX = "Episodes disagree on N (high-rate samples per control step): {ns}."
+_NO_FIRST_IMAGE = "Episode {e} has no image at or before its first window."
+
+
+def drop_mask(num: int, p_drop: float, rng: np.random.Generator) -> Bool[np.ndarray, " W"]:
+    """Bernoulli image drops; the first image of an episode is always delivered."""
+    if not 0.0 <= p_drop < 1.0:
+        raise ValueError(_P_BAD.format(p=p_drop))
+    dropped = rng.random(num) < p_drop
+    if num:
+        dropped[0] = False
+    return dropped
+
+
+def make_windows(
+    episodes: Sequence[Episode],
+    T: int,
+    *,
+    p_drop: float = 0.0,
+    rng: np.random.Generator | None = None,
+) -> Windows:
+    """Cut episodes into non-overlapping windows of T control steps.
+
+    A window starts at every T-th control step. Its image is the latest one taken at
+    or before the start and not dropped; `image_age` counts the control steps since
+    that image was taken (0 when it is fresh). With `p_drop > 0` each window's own
+    image is dropped with that probability (never an episode's first), and the
+    window reuses the last delivered one as if it were new, as the paper does.
+    """
+    if not isinstance(T, int | np.integer) or T < 1:
+        raise ValueError(_T_BAD.format(T=T))
+    if p_drop and rng is None:
+        raise ValueError("p_drop > 0 needs an explicit `rng` so drops are repeatable.")
+    ns = sorted({ep.samples_per_step for ep in episodes})
+    if len(ns) > 1:
+        raise ValueError(_N_MIX.format(ns=ns))
+    images, ages, taus, xs, us = [], [], [], [], []
+    for e, ep in enumerate(episodes):
+        N = ep.samples_per_step
+        starts = np.arange(0, ep.num_steps - T + 1, T)
+        if starts.size == 0:
+            continue
+        dropped = (
+            drop_mask(starts.size, p_drop, rng)
+            if rng is not None and p_drop
+            else np.zeros(starts.size, bool)
+        )
+        img_steps = ep.image_steps()
+        x_all = ep.sensor_values()
+        t_all = ep.sensor_t
+        u_all = np.asarray(ep.actions.values, np.float32).reshape(ep.num_steps, -1)
+        last_delivered: int | None = None
+        for w, s in enumerate(starts):
+            avail = np.flatnonzero(img_steps <= s)
+            if not dropped[w] and avail.size:
+                last_delivered = int(avail[-1])
+            if last_delivered is None:
+                raise ValueError(_NO_FIRST_IMAGE.format(e=e))
+            lo, hi = s * N, (s + T - 1) * N + 1
+            t0 = t_all[lo]
+            images.append(ep.images.values[last_delivered])
+            ages.append(s - img_steps[last_delivered])
+            taus.append((t_all[lo:hi] - t0) / ep.control_dt)
+            xs.append(x_all[lo:hi])
+            us.append(u_all[s : s + T])
+    if not us:
+        k = min((ep.num_steps for ep in episodes), default=0)
+        raise ValueError(_NO_WINDOWS.format(T=T, k=k))
+    return Windows(
+        image=np.stack(images),
+        image_age=np.asarray(ages, np.int64),
+        tau=np.stack(taus).astype(np.float32),
+        x=np.stack(xs).astype(np.float32),
+        u=np.stack(us).astype(np.float32),
+    )
