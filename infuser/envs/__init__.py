@@ -1,0 +1,38 @@
+"""Environment registry: `make(name, **overrides)` with a frozen default config."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from typing import Any
+
+from .oscillator import OscillatorConfig as OscillatorConfig
+from .oscillator import OscillatorEnv as OscillatorEnv
+from .oscillator import collect as collect_oscillator
+
+_REGISTRY: dict[str, tuple[Callable[..., Any], Any]] = {
+    "oscillator": (OscillatorEnv, OscillatorConfig()),
+}
+
+
+def names() -> tuple[str, ...]:
+    return tuple(sorted(_REGISTRY))
+
+
+def default_config(name: str) -> Any:
+    return _lookup(name)[1]
+
+
+def _lookup(name: str):
+    try:
+        return _REGISTRY[name]
+    except KeyError:
+        raise ValueError(
+            f"Unknown environment {name!r}; registered: {', '.join(names())}."
+        ) from None
+
+
+def make(name: str, **overrides: Any) -> Any:
+    """Build a registered environment; `overrides` replace config fields."""
+    cls, config = _lookup(name)
+    return cls(dataclasses.replace(config, **overrides))
