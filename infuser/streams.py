@@ -186,7 +186,9 @@ _N_MIX = "Episodes disagree on N (high-rate samples per control step): {ns}."
 _NO_FIRST_IMAGE = "Episode {e} has no image at or before its first window."
 
 
-def drop_mask(num: int, p_drop: float, rng: np.random.Generator) -> Bool[np.ndarray, " W"]:
+def drop_mask(
+    num: int, p_drop: float, rng: np.random.Generator
+) -> Bool[np.ndarray, " W"]:
     """Bernoulli image drops; the first image of an episode is always delivered."""
     if not 0.0 <= p_drop < 1.0:
         raise ValueError(_P_BAD.format(p=p_drop))

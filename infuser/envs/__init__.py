@@ -8,7 +8,7 @@ from typing import Any
 
 from .oscillator import OscillatorConfig as OscillatorConfig
 from .oscillator import OscillatorEnv as OscillatorEnv
-from .oscillator import collect as collect_oscillator
+from .oscillator import collect as collect
 
 _REGISTRY: dict[str, tuple[Callable[..., Any], Any]] = {
     "oscillator": (OscillatorEnv, OscillatorConfig()),

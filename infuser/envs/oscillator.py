@@ -146,9 +146,7 @@ class OscillatorEnv:
         return np.clip(u, -1.0, 1.0).astype(np.float32)
 
 
-def collect(
-    config: OscillatorConfig, episodes: int, *, seed: int = 0
-) -> list[Episode]:
+def collect(config: OscillatorConfig, episodes: int, *, seed: int = 0) -> list[Episode]:
     """Expert demonstrations as multi-rate episodes (images every T steps)."""
     env = OscillatorEnv(config)
     out = []

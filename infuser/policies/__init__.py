@@ -11,6 +11,7 @@ from .base import OnlineState as OnlineState
 from .base import advance as advance
 from .base import embed as embed
 from .base import flow as flow
+from .base import online_restart as online_restart
 from .base import online_start as online_start
 from .base import online_step as online_step
 from .infuser import InFuser as InFuser

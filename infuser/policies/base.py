@@ -174,7 +174,13 @@ def online_start(
     policy: AbstractPolicy, image: Array, x0: Float[Array, " n"]
 ) -> tuple[OnlineState, Float[Array, " out"]]:
     """Begin an interval on a new image: the state at tau = 0 and u(0)."""
-    z_s = embed(policy, image)
+    return online_restart(policy, embed(policy, image), x0)
+
+
+def online_restart(
+    policy: AbstractPolicy, z_s: Float[Array, " e"], x0: Float[Array, " n"]
+) -> tuple[OnlineState, Float[Array, " out"]]:
+    """Begin an interval on an already embedded image (a stale one, after a drop)."""
     xn = policy.norm.x(x0)
     state, u0 = _x0_state(policy, z_s, xn)
     return OnlineState(z_s, state, jnp.zeros(()), xn), u0

@@ -1,0 +1,111 @@
+"""Checkpoints: one file, a JSON header then Equinox-serialised leaves. No pickle:
+loading can only read arrays into a tree whose structure comes from the config.
+
+Layout: MAGIC | u64 header length | header JSON | payload. The header records the
+payload's length and SHA-256, so a truncated or corrupted file is refused before a
+byte of it is trusted. Writes go to a temporary file in the same directory, are
+fsynced, then renamed over the target, so a crash never leaves half a checkpoint.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import struct
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import equinox as eqx
+from jaxtyping import PyTree
+
+MAGIC = b"INFUSER-CKPT\x01"
+FORMAT = 1
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file that is missing, truncated, corrupted or of another format."""
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def write_json_atomic(path: Path, obj: Any) -> None:
+    _atomic_write(Path(path), (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode())
+
+
+def save(path: str | Path, header: dict[str, Any], tree: PyTree) -> None:
+    buf = io.BytesIO()
+    eqx.tree_serialise_leaves(buf, tree)
+    payload = buf.getvalue()
+    full = dict(header)
+    full["format"] = FORMAT
+    full["payload_bytes"] = len(payload)
+    full["payload_sha256"] = hashlib.sha256(payload).hexdigest()
+    head = json.dumps(full, sort_keys=True).encode()
+    _atomic_write(Path(path), MAGIC + struct.pack("<Q", len(head)) + head + payload)
+
+
+def read(path: str | Path) -> tuple[dict[str, Any], bytes]:
+    """The header and the verified payload of a checkpoint file."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"No checkpoint at {path}.")
+    data = path.read_bytes()
+    n = len(MAGIC)
+    if data[:n] != MAGIC:
+        raise CheckpointError(
+            f"{path} is not an infuser checkpoint: expected it to start with "
+            f"{MAGIC!r}, found {data[:n]!r}."
+        )
+    if len(data) < n + 8:
+        raise CheckpointError(f"{path} is truncated: it ends inside the header length.")
+    (hlen,) = struct.unpack("<Q", data[n : n + 8])
+    head_end = n + 8 + hlen
+    if len(data) < head_end:
+        raise CheckpointError(
+            f"{path} is truncated: header of {hlen} bytes, file has {len(data)}."
+        )
+    try:
+        header = json.loads(data[n + 8 : head_end])
+    except ValueError as e:
+        raise CheckpointError(f"{path} has a corrupted header: {e}.") from None
+    if header.get("format") != FORMAT:
+        raise CheckpointError(
+            f"{path} has checkpoint format {header.get('format')!r}; "
+            f"this version reads format {FORMAT}."
+        )
+    payload = data[head_end:]
+    want = header["payload_bytes"]
+    if len(payload) != want:
+        raise CheckpointError(
+            f"{path} is truncated or padded: expected {want} payload bytes, "
+            f"found {len(payload)}."
+        )
+    if hashlib.sha256(payload).hexdigest() != header["payload_sha256"]:
+        raise CheckpointError(f"{path} is corrupted: payload checksum mismatch.")
+    return header, payload
+
+
+def restore(payload: bytes, like: PyTree) -> PyTree:
+    """Read the payload's leaves into a tree of the structure of `like`."""
+    try:
+        return eqx.tree_deserialise_leaves(io.BytesIO(payload), like)
+    except Exception as e:  # numpy raises several types on mismatched data
+        raise CheckpointError(
+            f"Checkpoint payload does not match the model its header describes: {e}"
+        ) from None
