@@ -45,7 +45,9 @@ def _atomic_write(path: Path, data: bytes) -> None:
 
 
 def write_json_atomic(path: Path, obj: Any) -> None:
-    _atomic_write(Path(path), (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode())
+    _atomic_write(
+        Path(path), (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode()
+    )
 
 
 def save(path: str | Path, header: dict[str, Any], tree: PyTree) -> None:

@@ -14,6 +14,10 @@ from .streams import Windows
 _FLOOR = 1e-6
 
 
+def _along_last(v: Array, like: Array) -> Array:
+    return jnp.broadcast_to(v, like.shape)
+
+
 def _safe_std(std: np.ndarray) -> np.ndarray:
     # A constant channel carries no information; leave it unscaled.
     return np.where(std < _FLOOR, 1.0, std).astype(np.float32)
@@ -61,22 +65,26 @@ class Normaliser(eqx.Module):
 
     def image(self, pixels: Array) -> Float[Array, "H W C"]:
         mean, std = jax.lax.stop_gradient((self.image_mean, self.image_std))
-        return (pixels.astype(jnp.float32) / 255.0 - mean) / std
+        img = pixels.astype(jnp.float32) / 255.0
+        return (img - _along_last(mean, img)) / _along_last(std, img)
 
     def x(self, x: Array) -> Array:
         mean, std = jax.lax.stop_gradient((self.x_mean, self.x_std))
-        return (x - mean) / std
+        return (x - _along_last(mean, x)) / _along_last(std, x)
 
     def u(self, u: Array) -> Array:
         """Stored actions -> training targets (continuous dims standardised)."""
         mean, std = jax.lax.stop_gradient((self.u_mean, self.u_std))
         m = mean.shape[0]
-        return jnp.concatenate([(u[..., :m] - mean) / std, u[..., m:]], axis=-1)
+        cont = u[..., :m]
+        cont = (cont - _along_last(mean, cont)) / _along_last(std, cont)
+        return jnp.concatenate([cont, u[..., m:]], axis=-1)
 
     def action(self, raw: Array, spec: ActionSpec) -> Array:
         """Raw policy output -> an action in the env's units (binary as 0/1)."""
         m = spec.continuous
-        cont = raw[..., :m] * self.u_std + self.u_mean
+        cont = raw[..., :m]
+        cont = cont * _along_last(self.u_std, cont) + _along_last(self.u_mean, cont)
         logits = raw[..., m:].reshape(*raw.shape[:-1], spec.binary, 2)
         binary = jnp.argmax(logits, axis=-1).astype(cont.dtype)
         return jnp.concatenate([cont, binary], axis=-1)

@@ -96,9 +96,7 @@ def make_ensemble(
 
 def member(ensemble: AbstractPolicy, i: int) -> AbstractPolicy:
     """One seed's policy out of a vmapped ensemble."""
-    return jax.tree_util.tree_map(
-        lambda a: a[i] if eqx.is_array(a) else a, ensemble
-    )
+    return jax.tree_util.tree_map(lambda a: a[i] if eqx.is_array(a) else a, ensemble)
 
 
 _optimiser = optax.scale_by_adam()
@@ -124,7 +122,9 @@ def _eval_loss(models, image, tau, x, u):
     )(models)
 
 
-def evaluate_loss(models: AbstractPolicy, windows: Windows, chunk: int = 256) -> np.ndarray:
+def evaluate_loss(
+    models: AbstractPolicy, windows: Windows, chunk: int = 256
+) -> np.ndarray:
     """Mean held-out BC loss of every ensemble member."""
     total = None
     for lo in range(0, len(windows), chunk):
@@ -227,7 +227,9 @@ def load_train_state(path: str | Path):
     try:
         policy_cfg = PolicyConfig.from_json(header["policy"])
     except (KeyError, TypeError, ValueError) as e:
-        raise ckpt.CheckpointError(f"{path} has an invalid policy config: {e}") from None
+        raise ckpt.CheckpointError(
+            f"{path} has an invalid policy config: {e}"
+        ) from None
     models, opt_state = ckpt.restore(payload, _skeleton(policy_cfg, header["ensemble"]))
     return header, models, opt_state
 
@@ -316,7 +318,9 @@ def train(
         if epoch not in window_cache:
             window_cache.clear()
             rng = np.random.default_rng([cfg.seed, 11, epoch])
-            window_cache[epoch] = make_windows(train_eps, cfg.T, p_drop=cfg.p_drop, rng=rng)
+            window_cache[epoch] = make_windows(
+                train_eps, cfg.T, p_drop=cfg.p_drop, rng=rng
+            )
         return window_cache[epoch]
 
     bar = Progress(

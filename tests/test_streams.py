@@ -1,0 +1,97 @@
+import numpy as np
+import pytest
+
+from infuser.streams import Episode, Stream, drop_mask, make_windows
+
+
+def episode(K=8, N=3, T0=2, n=2, m=1, seed=0):
+    rng = np.random.default_rng(seed)
+    dt = 0.1
+    ts = np.arange(K * N + 1) * dt / N
+    img_steps = np.arange(0, K, T0)
+    images = Stream(img_steps * dt, rng.integers(0, 255, (len(img_steps), 4, 4, 3)))
+    sensors = {"s": Stream(ts, rng.normal(size=(K * N + 1, n)), "s")}
+    actions = Stream(np.arange(K) * dt, rng.normal(size=(K, m)), "a")
+    return Episode(images=images, sensors=sensors, actions=actions, control_dt=dt)
+
+
+@pytest.mark.parametrize(
+    "t, values, match",
+    [
+        ([[0.0, 1.0]], np.zeros((1, 2)), "one-dimensional"),
+        ([], np.zeros((0, 2)), "empty"),
+        ([0.0, 1.0], np.zeros((3, 2)), "2 timestamps but 3 values"),
+        ([0.0, np.nan], np.zeros((2, 2)), "finite"),
+        ([0.0, 0.5, 0.5], np.zeros((3, 2)), "strictly increasing"),
+        ([0.0, 0.7, 0.5], np.zeros((3, 2)), r"t\[1\]=0.7 >= t\[2\]=0.5"),
+        ([0.0, 1.0], np.array([[0.0], [np.nan]]), "values must be finite"),
+    ],
+)
+def test_stream_rejects_bad_input(t, values, match):
+    with pytest.raises(ValueError, match=match):
+        Stream(np.asarray(t, float), values, "s")
+
+
+def test_episode_rejects_mismatched_lengths():
+    ep = episode()
+    short = Stream(ep.sensor_t[:-1], ep.sensor_values()[:-1], "s")
+    with pytest.raises(ValueError, match=r"K \* N \+ 1 high-rate samples"):
+        Episode(ep.images, {"s": short}, ep.actions, ep.control_dt)
+    with pytest.raises(ValueError, match="at least one high-rate sensor"):
+        Episode(ep.images, {}, ep.actions, ep.control_dt)
+    off = Stream(np.array([0.0, 0.05]), ep.images.values[:2], "image")
+    with pytest.raises(ValueError, match="not at a control time"):
+        Episode(off, ep.sensors, ep.actions, ep.control_dt)
+
+
+def test_windows_repair_longer_runs_with_one_image():
+    ep = episode(K=8, N=3, T0=2)
+    w2 = make_windows([ep], 2)
+    w4 = make_windows([ep], 4)
+    assert len(w2) == 4 and len(w4) == 2
+    assert w4.x.shape == (2, 3 * 3 + 1, 2) and w4.u.shape == (2, 4, 1)
+    x, u = ep.sensor_values(), ep.actions.values
+    # Window 1 of T=4 starts at control step 4: samples 12..21, actions 4..7.
+    np.testing.assert_allclose(w4.x[1], x[12:22])
+    np.testing.assert_allclose(w4.u[1], u[4:8])
+    np.testing.assert_allclose(w4.tau[1], np.arange(10) / 3, atol=1e-6)
+    np.testing.assert_array_equal(w4.image[1], ep.images.values[2])
+    np.testing.assert_array_equal(w4.image_age, [0, 0])
+
+
+def test_window_between_images_uses_latest_with_its_age():
+    ep = episode(K=9, N=2, T0=3)
+    w = make_windows([ep], 2)  # starts 0, 2, 4, 6; images at 0, 3, 6
+    np.testing.assert_array_equal(w.image_age, [0, 2, 1, 0])
+    np.testing.assert_array_equal(w.image[2], ep.images.values[1])
+
+
+def test_dropped_images_reuse_the_last_delivered():
+    ep = episode(K=40, N=2, T0=2)
+    rng = np.random.default_rng(3)
+    w = make_windows([ep], 2, p_drop=0.5, rng=rng)
+    dropped = drop_mask(20, 0.5, np.random.default_rng(3))
+    assert dropped.any() and not dropped[0]
+    last = 0
+    for i in range(20):
+        if not dropped[i]:
+            last = i
+        np.testing.assert_array_equal(w.image[i], ep.images.values[last])
+        assert w.image_age[i] == 2 * (i - last)
+
+
+def test_drop_rate_matches_probability():
+    d = drop_mask(20000, 0.3, np.random.default_rng(0))
+    assert abs(d[1:].mean() - 0.3) < 0.015
+
+
+def test_window_errors():
+    ep = episode(K=4)
+    with pytest.raises(ValueError, match="No window of T=5"):
+        make_windows([ep], 5)
+    with pytest.raises(ValueError, match="positive integer"):
+        make_windows([ep], 0)
+    with pytest.raises(ValueError, match=r"p_drop must be in \[0, 1\)"):
+        make_windows([ep], 2, p_drop=1.5, rng=np.random.default_rng(0))
+    with pytest.raises(ValueError, match="explicit `rng`"):
+        make_windows([ep], 2, p_drop=0.1)

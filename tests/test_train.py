@@ -1,0 +1,146 @@
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from infuser.checkpoint import CheckpointError
+from infuser.config import ActionSpec, EncoderConfig, PolicyConfig
+from infuser.envs import OscillatorConfig, collect
+from infuser.normalise import Normaliser
+from infuser.streams import make_windows
+from infuser.train import (
+    CHECKPOINT,
+    TrainConfig,
+    evaluate_loss,
+    load_policy,
+    make_ensemble,
+    member,
+    train,
+)
+
+ENV = OscillatorConfig(image_size=16, N=5, max_steps=40)
+
+
+@pytest.fixture(scope="module")
+def episodes():
+    return collect(ENV, 6)
+
+
+def config(model: str) -> PolicyConfig:
+    return PolicyConfig(
+        model=model,
+        image_shape=(16, 16, 3),
+        sensor_dim=4,
+        samples_per_step=ENV.N,
+        action=ActionSpec(2),
+        encoder=EncoderConfig(width=8, embed=16),
+    )
+
+
+@pytest.mark.parametrize("model", ["infuser", "sb", "masb", "ndp"])
+def test_training_overfits_the_synthetic_task(model, episodes, tmp_path):
+    pc = config(model)
+    tc = TrainConfig(
+        T=2,
+        batch_size=32,
+        seeds=1,
+        max_steps=250,
+        eval_every=1000,
+        min_lr=3e-3,
+        constant_lr=True,
+        test_fraction=0.0,
+    )
+    windows = make_windows(episodes, 2)
+    before = evaluate_loss(
+        make_ensemble(pc, Normaliser.fit(windows, pc.action), 1, tc.seed), windows
+    )
+    after = evaluate_loss(train(tmp_path, pc, tc, episodes, progress=False), windows)
+    assert before[0] / after[0] >= 10.0, (before, after)
+
+
+def _leaves(tree):
+    return [np.asarray(a) for a in jax.tree_util.tree_leaves(tree)]
+
+
+def test_resume_gives_the_same_weights(episodes, tmp_path):
+    pc = config("infuser")
+    full = TrainConfig(
+        T=2,
+        batch_size=16,
+        seeds=2,
+        max_steps=12,
+        eval_every=4,
+        checkpoint_every=5,
+        test_fraction=0.2,
+    )
+    straight = train(tmp_path / "a", pc, full, episodes, progress=False)
+    # Interrupted after its checkpoint at step 5, then resumed to the end.
+    cut = TrainConfig(**{**full.__dict__, "max_steps": 5})
+    train(tmp_path / "b", pc, cut, episodes, progress=False)
+    resumed = train(tmp_path / "b", pc, full, episodes, resume=True, progress=False)
+    for a, b in zip(_leaves(straight), _leaves(resumed), strict=True):
+        np.testing.assert_array_equal(a, b)
+    rows = [
+        json.loads(r)
+        for r in (tmp_path / "b" / "metrics.jsonl").read_text().splitlines()
+    ]
+    assert [r["step"] for r in rows] == [4, 5, 8, 12]
+    assert all(len(r["test_loss"]) == 2 for r in rows)
+
+
+def test_checkpoint_round_trip_and_corruption(episodes, tmp_path):
+    pc = config("ndp")
+    tc = TrainConfig(T=2, batch_size=16, seeds=2, max_steps=3, test_fraction=0.0)
+    trained = train(tmp_path, pc, tc, episodes, progress=False)
+    loaded, header = load_policy(tmp_path / CHECKPOINT)
+    assert header["step"] == 3 and header["ensemble"] == 2
+    for a, b in zip(_leaves(trained), _leaves(loaded), strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert member(loaded, 1).config == pc
+
+    data = (tmp_path / CHECKPOINT).read_bytes()
+    bad = tmp_path / "bad.ckpt"
+    bad.write_bytes(data[: len(data) - 100])
+    with pytest.raises(CheckpointError, match="truncated"):
+        load_policy(bad)
+    flipped = bytearray(data)
+    flipped[-50] ^= 0xFF
+    bad.write_bytes(bytes(flipped))
+    with pytest.raises(CheckpointError, match="checksum mismatch"):
+        load_policy(bad)
+    bad.write_bytes(b"PK\x03\x04 not ours")
+    with pytest.raises(CheckpointError, match="not an infuser checkpoint"):
+        load_policy(bad)
+    with pytest.raises(CheckpointError, match="No checkpoint"):
+        load_policy(tmp_path / "missing.ckpt")
+
+
+def test_warm_start_and_bad_configs(episodes, tmp_path):
+    pc = config("sb")
+    tc = TrainConfig(T=2, batch_size=16, seeds=2, max_steps=2, test_fraction=0.0)
+    train(tmp_path / "t0", pc, tc, episodes, progress=False)
+    tuned = train(
+        tmp_path / "t4",
+        pc,
+        TrainConfig(T=4, batch_size=16, seeds=2, max_steps=2, test_fraction=0.0),
+        episodes,
+        init_from=tmp_path / "t0" / CHECKPOINT,
+        progress=False,
+    )
+    assert jax.tree_util.tree_leaves(tuned)[0].shape[0] == 2
+    with pytest.raises(ValueError, match="it has 2 members, this run trains 3"):
+        train(
+            tmp_path / "x",
+            pc,
+            TrainConfig(T=2, seeds=3, max_steps=1),
+            episodes,
+            init_from=tmp_path / "t0" / CHECKPOINT,
+            progress=False,
+        )
+    with pytest.raises(ValueError, match="Cannot resume"):
+        train(
+            tmp_path / "t0", config("masb"), tc, episodes, resume=True, progress=False
+        )
+    with pytest.raises(ValueError, match="batch_size >= 1"):
+        TrainConfig(T=2, batch_size=0)
