@@ -79,7 +79,8 @@ class PolicyConfig:
             raise ValueError(f"Unknown model {self.model!r}; expected one of {MODELS}.")
         if self.interpolation not in KINDS:
             raise ValueError(
-                f"Unknown interpolation {self.interpolation!r}; expected one of {KINDS}."
+                f"Unknown interpolation {self.interpolation!r}; "
+                f"expected one of {KINDS}."
             )
         if self.solver not in SOLVERS:
             raise ValueError(

@@ -64,6 +64,8 @@ class Controller:
         self.control_dt = float(control_dt)
         self.image_period = int(image_period)
         self.drop_mode: DropMode = drop_mode
+        # Timestamps closer than this count as the same instant (float round-off).
+        self._eps = 1e-6 * self.control_dt
         self.reset()
 
     def reset(self) -> None:
@@ -129,7 +131,7 @@ class Controller:
         assert self._carry is not None
         ts = list(self._buffer_t)
         xs = list(self._buffer_x)
-        if not ts or ts[-1] < t:
+        if not ts or ts[-1] < t - self._eps:
             # Zero-order hold up to now: the last value is the best causal estimate.
             ts.append(t)
             xs.append(self._latest_x())
@@ -157,15 +159,15 @@ class Controller:
             )
         if self._last_x is None and not self._buffer_x:
             raise ValueError("action() before any sensor message.")
-        if self._buffer_t and self._buffer_t[-1] > t:
+        if self._buffer_t and self._buffer_t[-1] > t + self._eps:
             raise ValueError(
                 f"action at t={t} but a sensor sample at t={self._buffer_t[-1]} is "
                 "already buffered; ask for actions in time order."
             )
         due = self._carry is not None and (t - self._interval_t0) >= (
-            self.image_period * self.control_dt - 1e-9 * self.control_dt
+            self.image_period * self.control_dt - self._eps
         )
-        if self._pending is not None and self._last_image_t <= t:
+        if self._pending is not None and self._last_image_t <= t + self._eps:
             raw = self._begin(t, self._pending)
             self._pending = None
         elif due and self.drop_mode == "stale":

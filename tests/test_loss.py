@@ -21,16 +21,16 @@ def _sb_emitting_first_sample(key):
         weights.append(w)
     return eqx.tree_at(
         lambda p: (
-            [l.weight for l in p.decode.layers] + [l.bias for l in p.decode.layers]
+            [x.weight for x in p.decode.layers] + [x.bias for x in p.decode.layers]
         ),
         policy,
-        weights + [jnp.zeros_like(l.bias) for l in layers],
+        weights + [jnp.zeros_like(layer.bias) for layer in layers],
     )
 
 
 def test_integral_loss_matches_analytic_piecewise_linear(getkey):
     policy = _sb_emitting_first_sample(getkey())
-    T, N = 4, policy.config.samples_per_step
+    T = 4
     image, tau, x = window_inputs(policy.config, T, getkey())
     x = jnp.abs(x)
     u = jnp.array([[0.5], [-1.0], [2.0], [0.25]])

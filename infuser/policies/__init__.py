@@ -41,4 +41,4 @@ def make_policy(
         norm = Normaliser.identity(
             config.image_shape[2], config.sensor_dim, config.action
         )
-    return cls(config, norm, key=key)  # type: ignore[call-arg]
+    return cls(config, norm, key=key)  # type: ignore[call-arg, arg-type]

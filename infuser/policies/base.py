@@ -24,7 +24,7 @@ import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float, PyTree, Scalar
+from jaxtyping import Array, Float, Scalar
 
 from ..config import PolicyConfig
 from ..interpolation import PiecewisePath, interval_path, window_paths
@@ -32,7 +32,7 @@ from ..nn import ImageEncoder
 from ..normalise import Normaliser
 from ..solvers import make_solver
 
-State = PyTree[Array]
+State = Any  # a PyTree of arrays; its structure is the policy's own
 # integrand(raw_output, tau) -> running cost density; integrated against dtau.
 Integrand = Callable[[Array, Array], Scalar]
 

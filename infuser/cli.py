@@ -1,0 +1,263 @@
+"""The `infuser` command line: train, eval and demo. Each writes to a run directory."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from rich.console import Console
+
+from . import envs
+from .checkpoint import CheckpointError, write_json_atomic
+from .config import MODELS, ActionSpec, preset
+from .controller import Controller
+from .evaluate import expert_rollouts, policy_rollouts, summarise
+from .train import CHECKPOINT, TrainConfig, load_policy, member, train
+
+console = Console()
+
+
+def _env_config(args) -> Any:
+    over: dict[str, Any] = {}
+    for field in ("T", "p_drop", "image_size"):
+        v = getattr(args, field, None)
+        if v is not None:
+            over[field] = v
+    return dataclasses.replace(envs.default_config(args.env), **over)
+
+
+def _collect(args, env_cfg):
+    if args.env != "oscillator":
+        raise SystemExit(f"Collection for env {args.env!r} is not available yet.")
+    t = time.perf_counter()
+    eps = envs.collect(env_cfg, args.episodes, seed=args.seed)
+    console.print(
+        f"collected {len(eps)} expert episodes of {args.env} "
+        f"({sum(e.num_steps for e in eps)} control steps) "
+        f"in {time.perf_counter() - t:.1f}s"
+    )
+    return eps
+
+
+def _policy_config(args, env_cfg):
+    env = envs.make(args.env)
+    size = env_cfg.image_size
+    return preset(
+        args.preset,
+        model=args.model,
+        image_shape=(size, size, 3),
+        sensor_dim=env.sensor_dim,
+        samples_per_step=env_cfg.N,
+        action=ActionSpec(env.action_dim),
+        interpolation=args.interpolation,
+    )
+
+
+def cmd_train(args) -> dict[str, Any]:
+    env_cfg = _env_config(
+        argparse.Namespace(
+            env=args.env, T=None, p_drop=None, image_size=args.image_size
+        )
+    )
+    eps = _collect(args, env_cfg)
+    pc = _policy_config(args, env_cfg)
+    tc = TrainConfig(
+        T=args.T,
+        batch_size=args.batch_size,
+        min_lr=args.lr,
+        constant_lr=args.constant_lr,
+        max_steps=args.steps,
+        eval_every=args.eval_every,
+        checkpoint_every=args.checkpoint_every,
+        seeds=args.seeds,
+        seed=args.seed,
+        p_drop=args.p_drop,
+        stall_epochs=args.stall_epochs,
+        stop_epochs=args.stop_epochs,
+    )
+    out = Path(args.out)
+    t = time.perf_counter()
+    train(out, pc, tc, eps, resume=args.resume, init_from=args.init_from)
+    rows = [json.loads(r) for r in (out / "metrics.jsonl").read_text().splitlines()]
+    last = rows[-1] if rows else {}
+    summary = {
+        "run_dir": str(out),
+        "seconds": time.perf_counter() - t,
+        "step": last.get("step"),
+        "train_loss": last.get("train_loss"),
+        "test_loss": last.get("test_loss"),
+    }
+    console.print(f"trained {pc.model} x{tc.seeds} seeds: {summary}")
+    return summary
+
+
+def cmd_eval(args) -> dict[str, Any]:
+    try:
+        models, header = load_policy(args.checkpoint)
+    except CheckpointError as e:
+        raise SystemExit(str(e)) from None
+    policy_cfg = header["policy"]
+    size = policy_cfg["image_shape"][0]
+    env_cfg = _env_config(
+        argparse.Namespace(env=args.env, T=args.T, p_drop=args.p_drop, image_size=size)
+    )
+    env = envs.make(args.env, **dataclasses.asdict(env_cfg))
+    seeds = [10_000_000 + args.seed * 1000 + i for i in range(args.rollouts)]
+    result: dict[str, Any] = {
+        "env": args.env,
+        "T": args.T,
+        "p_drop": args.p_drop,
+        "drop_mode": args.drop_mode,
+        "members": [],
+    }
+    for i in range(header["ensemble"]):
+        ctrl = Controller(
+            member(models, i),
+            control_dt=env_cfg.control_dt,
+            image_period=args.T,
+            drop_mode=args.drop_mode,
+        )
+        rolls = policy_rollouts(env, ctrl, seeds)
+        stats: dict[str, Any] = dict(summarise(rolls))
+        stats["per_rollout"] = [r.to_json() for r in rolls]
+        result["members"].append(stats)
+        console.print(
+            f"member {i}: r_max {stats['r_max_mean']:.3f}  "
+            f"r_sum {stats['r_sum_mean']:.3f}  over {len(rolls)} rollouts"
+        )
+    expert = summarise(expert_rollouts(env, seeds))
+    result["expert"] = expert
+    console.print(
+        f"expert:   r_max {expert['r_max_mean']:.3f}  r_sum {expert['r_sum_mean']:.3f}"
+    )
+    out = Path(args.out) if args.out else Path(args.checkpoint).parent
+    write_json_atomic(out / "eval.json", result)
+    console.print(f"wrote {out / 'eval.json'}")
+    return result
+
+
+def cmd_demo(args) -> None:
+    out = Path(args.out)
+    console.rule("infuser demo: synthetic multi-rate oscillator")
+    console.print(
+        "Images (goal + mass) every 2 control steps, mass position/velocity at 10x "
+        "the control rate; an analytic expert provides demonstrations."
+    )
+    train_args = argparse.Namespace(
+        env="oscillator",
+        episodes=args.episodes,
+        seed=0,
+        image_size=16,
+        model=args.model,
+        preset="cpu",
+        interpolation="cubic",
+        T=2,
+        batch_size=64,
+        lr=1e-3,
+        constant_lr=False,
+        steps=args.steps,
+        eval_every=100,
+        checkpoint_every=500,
+        seeds=args.seeds,
+        p_drop=0.0,
+        stall_epochs=50,
+        stop_epochs=100,
+        out=str(out),
+        resume=False,
+        init_from=None,
+    )
+    summary = cmd_train(train_args)
+    result: dict[str, Any] = {"train": summary, "eval": {}}
+    for T in (2, 4):
+        console.rule(f"closed-loop evaluation at T={T}")
+        eval_args = argparse.Namespace(
+            checkpoint=str(out / CHECKPOINT),
+            env="oscillator",
+            T=T,
+            p_drop=0.0,
+            drop_mode="stale",
+            rollouts=args.rollouts,
+            seed=0,
+            out=str(out / f"eval_T{T}"),
+        )
+        res = cmd_eval(eval_args)
+        result["eval"][T] = {
+            "members": [
+                {k: v for k, v in m.items() if k != "per_rollout"}
+                for m in res["members"]
+            ],
+            "expert": res["expert"],
+        }
+    write_json_atomic(out / "demo.json", result)
+    console.print(f"demo finished; outputs in {out}")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="infuser", description=__doc__)
+    sub = p.add_subparsers(dest="command", required=True)
+
+    t = sub.add_parser("train", help="behaviour-clone a policy on expert data")
+    t.add_argument("--env", default="oscillator", choices=envs.names())
+    t.add_argument("--episodes", type=int, default=200)
+    t.add_argument("--image-size", type=int, default=16)
+    t.add_argument("--model", default="infuser", choices=MODELS)
+    t.add_argument("--preset", default="cpu", choices=("cpu", "paper"))
+    t.add_argument(
+        "--interpolation", default="cubic", choices=("cubic", "linear", "rectilinear")
+    )
+    t.add_argument("--T", type=int, default=2, help="control steps per image")
+    t.add_argument("--batch-size", type=int, default=128)
+    t.add_argument("--lr", type=float, default=1e-3, help="minimum learning rate")
+    t.add_argument("--constant-lr", action="store_true")
+    t.add_argument("--steps", type=int, default=2000)
+    t.add_argument("--eval-every", type=int, default=200)
+    t.add_argument("--checkpoint-every", type=int, default=500)
+    t.add_argument("--seeds", type=int, default=3, help="ensemble members")
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--p-drop", type=float, default=0.0)
+    t.add_argument("--stall-epochs", type=int, default=50)
+    t.add_argument("--stop-epochs", type=int, default=100)
+    t.add_argument("--out", required=True, help="run directory")
+    t.add_argument("--resume", action="store_true")
+    t.add_argument("--init-from", default=None, help="checkpoint to warm-start from")
+    t.set_defaults(func=cmd_train)
+
+    e = sub.add_parser("eval", help="closed-loop rollouts of a checkpoint")
+    e.add_argument("--checkpoint", required=True)
+    e.add_argument("--env", default="oscillator", choices=envs.names())
+    e.add_argument("--T", type=int, default=2)
+    e.add_argument("--p-drop", type=float, default=0.0)
+    e.add_argument("--drop-mode", default="stale", choices=("stale", "continue"))
+    e.add_argument("--rollouts", type=int, default=20)
+    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--out", default=None)
+    e.set_defaults(func=cmd_eval)
+
+    d = sub.add_parser("demo", help="collect, train and evaluate end to end")
+    d.add_argument("--out", default="runs/demo")
+    d.add_argument("--model", default="infuser", choices=MODELS)
+    d.add_argument("--episodes", type=int, default=120)
+    d.add_argument("--steps", type=int, default=1500)
+    d.add_argument("--seeds", type=int, default=2)
+    d.add_argument("--rollouts", type=int, default=10)
+    d.set_defaults(func=cmd_demo)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        args.func(args)
+    except ValueError as e:
+        console.print(f"[red]error:[/red] {e}")
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,130 @@
+import equinox as eqx
+import numpy as np
+import pytest
+
+from infuser.controller import Controller
+from infuser.policies import flow
+
+from .helpers import tiny_policy, window_inputs
+
+DT = 0.02
+
+
+def feed(ctrl, image, tau, x, N, steps, t0=0.0, image_every=None):
+    """Drive a controller like a control loop; returns raw outputs per step."""
+    out = []
+    ctrl.sensor(t0, x[0])
+    ctrl.image(t0, image)
+    out.append(ctrl.raw_action(t0))
+    for j in range(1, steps):
+        for i in range((j - 1) * N + 1, j * N + 1):
+            ctrl.sensor(t0 + float(tau[i]) * DT, x[i])
+        if image_every and j % image_every == 0:
+            ctrl.image(t0 + j * DT, image)
+        out.append(ctrl.raw_action(t0 + j * DT))
+    return np.stack(out)
+
+
+@pytest.mark.parametrize("model", ["infuser", "ndp"])
+def test_controller_matches_flow(model, getkey):
+    policy = tiny_policy(model, getkey())
+    T, N = 4, policy.config.samples_per_step
+    image, tau, x = window_inputs(policy.config, T, getkey())
+    ref, _ = eqx.filter_jit(flow)(policy, image, tau, x)
+    ctrl = Controller(policy, control_dt=DT, image_period=T)
+    got = feed(ctrl, np.asarray(image), np.asarray(tau), np.asarray(x), N, T)
+    np.testing.assert_allclose(got, ref, rtol=1e-5, atol=1e-5)
+
+
+def test_drop_modes(getkey):
+    policy = tiny_policy("infuser", getkey())
+    N = policy.config.samples_per_step
+    image, tau, x = window_inputs(policy.config, 5, getkey())
+    image, tau, x = np.asarray(image), np.asarray(tau), np.asarray(x)
+    # The image due at step 2 never comes.
+    cont = feed(
+        Controller(policy, control_dt=DT, image_period=2, drop_mode="continue"),
+        image,
+        tau,
+        x,
+        N,
+        5,
+    )
+    stale = feed(
+        Controller(policy, control_dt=DT, image_period=2, drop_mode="stale"),
+        image,
+        tau,
+        x,
+        N,
+        5,
+    )
+    # "continue" is a throttled interval of 5 steps on one image.
+    ref, _ = eqx.filter_jit(flow)(policy, image, tau, x)
+    np.testing.assert_allclose(cont, ref, rtol=1e-5, atol=1e-5)
+    # "stale" is as if the old image had been delivered again every 2 steps.
+    resent = feed(
+        Controller(policy, control_dt=DT, image_period=2),
+        image,
+        tau,
+        x,
+        N,
+        5,
+        image_every=2,
+    )
+    np.testing.assert_allclose(stale, resent, rtol=1e-6)
+    np.testing.assert_allclose(stale[:2], cont[:2], rtol=1e-6)
+    assert not np.allclose(stale[2:], cont[2:])
+
+
+def test_nan_is_rejected_without_corrupting_state(getkey):
+    policy = tiny_policy("masb", getkey())
+    N = policy.config.samples_per_step
+    image, tau, x = (np.asarray(a) for a in window_inputs(policy.config, 3, getkey()))
+    clean = Controller(policy, control_dt=DT, image_period=4)
+    ref = feed(clean, image, tau, x, N, 3)
+
+    ctrl = Controller(policy, control_dt=DT, image_period=4)
+    ctrl.sensor(0.0, x[0])
+    ctrl.image(0.0, image)
+    got = [ctrl.raw_action(0.0)]
+    for j in range(1, 3):
+        for i in range((j - 1) * N + 1, j * N + 1):
+            t = float(tau[i]) * DT
+            bad = x[i].copy()
+            bad[1] = np.nan
+            with pytest.raises(ValueError, match="NaN or inf values; it was rejected"):
+                ctrl.sensor(t, bad)
+            ctrl.sensor(t, x[i])
+        got.append(ctrl.raw_action(j * DT))
+    np.testing.assert_array_equal(np.stack(got), ref)
+
+
+def test_controller_rejects_bad_messages(getkey):
+    policy = tiny_policy("sb", getkey())
+    image = np.zeros(policy.config.image_shape, np.uint8)
+    ctrl = Controller(policy, control_dt=DT, image_period=2)
+    with pytest.raises(ValueError, match="before any image"):
+        ctrl.action(0.0)
+    ctrl.image(0.0, image)
+    with pytest.raises(ValueError, match="before any sensor"):
+        ctrl.action(0.0)
+    with pytest.raises(
+        ValueError, match=r"expected shape \(8, 8, 3\), got \(4, 4, 3\)"
+    ):
+        ctrl.image(1.0, np.zeros((4, 4, 3)))
+    with pytest.raises(ValueError, match="image message at t=0.0 is not after"):
+        ctrl.image(0.0, image)
+    ctrl.sensor(0.0, np.zeros(3))
+    with pytest.raises(ValueError, match="sensor message at t=0.0 is not after"):
+        ctrl.sensor(0.0, np.zeros(3))
+    with pytest.raises(ValueError, match=r"expected shape \(3,\), got \(2,\)"):
+        ctrl.sensor(0.1, np.zeros(2))
+    u = ctrl.action(0.0)
+    assert u.shape == (3,) and u[2] in (0.0, 1.0)
+    with pytest.raises(ValueError, match="action message at t=0.0 is not after"):
+        ctrl.action(0.0)
+    ctrl.action(0.01)  # no new sample: the last one is held
+    with pytest.raises(ValueError, match="not after the previous action at t=0.01"):
+        ctrl.sensor(0.005, np.zeros(3))
+    with pytest.raises(ValueError, match="drop_mode"):
+        Controller(policy, control_dt=DT, image_period=2, drop_mode="hold")  # type: ignore[arg-type]
