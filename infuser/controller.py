@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -36,12 +36,6 @@ _SHAPE = "{kind} message: expected shape {want}, got {got}."
 _NAN = "sensor message at t={t} has NaN or inf values; it was rejected."
 
 
-_start = eqx.filter_jit(online_start)
-
-_restart = eqx.filter_jit(online_restart)
-_step = eqx.filter_jit(online_step)
-
-
 class Controller:
     def __init__(
         self,
@@ -61,6 +55,15 @@ class Controller:
                 f"{control_dt} and {image_period}."
             )
         self.policy = policy
+        # The weights are closed over, so they are compiled in as constants and a
+        # call passes only the latent and the new samples: a fraction of the
+        # dispatch cost of passing the whole module.
+        self._start = jax.jit(lambda image, x0: online_start(policy, image, x0))
+        self._restart = jax.jit(lambda z_s, x0: online_restart(policy, z_s, x0))
+        self._step = jax.jit(lambda carry, tau, x: online_step(policy, carry, tau, x))
+        norm = policy.norm
+        self._u_mean = np.asarray(norm.u_mean)
+        self._u_std = np.asarray(norm.u_std)
         self.control_dt = float(control_dt)
         self.image_period = int(image_period)
         self.drop_mode: DropMode = drop_mode
@@ -120,10 +123,10 @@ class Controller:
     def _begin(self, t: float, pixels: np.ndarray | None) -> np.ndarray:
         x0 = jnp.asarray(self._latest_x())
         if pixels is not None:
-            self._carry, raw = _start(self.policy, jnp.asarray(pixels), x0)
+            self._carry, raw = self._start(jnp.asarray(pixels), x0)
         else:
             assert self._carry is not None
-            self._carry, raw = _restart(self.policy, self._carry.z_s, x0)
+            self._carry, raw = self._restart(self._carry.z_s, x0)
         self._interval_t0 = t
         return np.asarray(raw)
 
@@ -136,8 +139,7 @@ class Controller:
             ts.append(t)
             xs.append(self._latest_x())
         tau = (np.asarray(ts, np.float64) - self._interval_t0) / self.control_dt
-        self._carry, raw = _step(
-            self.policy,
+        self._carry, raw = self._step(
             self._carry,
             jnp.asarray(tau, jnp.float32),
             jnp.asarray(np.stack(xs)),
@@ -183,6 +185,8 @@ class Controller:
     def action(self, t: float) -> np.ndarray:
         """u(t) in the environment's units (binary dimensions as 0/1)."""
         raw = self.raw_action(t)
-        return np.asarray(
-            self.policy.norm.action(jnp.asarray(raw), self.policy.config.action)
-        )
+        spec = self.policy.config.action
+        m = spec.continuous
+        cont = raw[:m] * self._u_std + self._u_mean
+        binary = np.argmax(raw[m:].reshape(spec.binary, 2), axis=-1)
+        return np.concatenate([cont, binary.astype(cont.dtype)])
