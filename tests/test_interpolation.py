@@ -1,3 +1,4 @@
+import diffrax
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -63,3 +64,21 @@ def test_bad_interpolation_input():
         interval_path("cubic", jnp.zeros(1), jnp.zeros((1, 1)))
     with pytest.raises(ValueError, match=r"not \(T-1\) \* N \+ 1"):
         window_paths("cubic", jnp.zeros(6), jnp.zeros((6, 1)), 4)
+
+
+def test_path_drives_a_diffrax_cde():
+    """dz = dX on a cubic path integrates to z(0) + X(t1) - X(t0) exactly."""
+    tau = jnp.linspace(0.0, 1.0, 6)
+    x = jnp.sin(3.0 * tau)[:, None]
+    path = interval_path("cubic", tau, x)
+    term = diffrax.ControlTerm(lambda t, y, args: jnp.eye(2), path).to_ode()
+    sol = diffrax.diffeqsolve(
+        term,
+        diffrax.Tsit5(),
+        0.0,
+        1.0,
+        None,
+        jnp.zeros(2),
+        stepsize_controller=diffrax.StepTo(ts=tau),
+    )
+    np.testing.assert_allclose(sol.ys[-1], [x[-1, 0] - x[0, 0], 1.0], atol=1e-5)

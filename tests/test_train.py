@@ -144,3 +144,33 @@ def test_warm_start_and_bad_configs(episodes, tmp_path):
         )
     with pytest.raises(ValueError, match="batch_size >= 1"):
         TrainConfig(T=2, batch_size=0)
+
+
+def test_cyclical_schedule_and_stall_decay():
+    from infuser.train import _lr, _Schedule
+
+    cfg = TrainConfig(
+        T=2, min_lr=1e-3, lr_ratio=5.0, cycle_epochs=8, stall_epochs=2, stop_epochs=4
+    )
+    top = np.array([5e-3])
+    # Cycle of 8 epochs x 10 steps: min at 0 and 80, max at 40, linear between.
+    assert _lr(cfg, 0, 10, top)[0] == pytest.approx(1e-3)
+    assert _lr(cfg, 20, 10, top)[0] == pytest.approx(3e-3)
+    assert _lr(cfg, 40, 10, top)[0] == pytest.approx(5e-3)
+    assert _lr(cfg, 80, 10, top)[0] == pytest.approx(1e-3)
+    s = _Schedule(
+        max_lr=np.array([5e-3]),
+        best=np.array([np.inf]),
+        since_best=np.zeros(1, np.int64),
+        stopped=np.zeros(1, bool),
+        epoch_sum=np.zeros(1),
+        epoch_steps=0,
+    )
+    for loss in [1.0, 2.0, 2.0]:  # a new best, then two stalled epochs
+        s.epoch_sum[:], s.epoch_steps = loss, 1
+        s.end_epoch(cfg)
+    assert s.max_lr[0] == pytest.approx(1e-3) and not s.stopped[0]
+    for _ in range(2):
+        s.epoch_sum[:], s.epoch_steps = 3.0, 1
+        s.end_epoch(cfg)
+    assert s.stopped[0]
