@@ -33,7 +33,8 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from infuser import ActionSpec, Controller, make_policy, preset  # noqa: E402
-from infuser.envs import OscillatorConfig, collect  # noqa: E402
+from infuser.data import collect_episodes  # noqa: E402
+from infuser.envs import OscillatorConfig  # noqa: E402
 from infuser.normalise import Normaliser  # noqa: E402
 from infuser.policies import online_start, online_step  # noqa: E402
 from infuser.streams import make_windows  # noqa: E402
@@ -157,7 +158,7 @@ def main() -> None:
     cmd = [sys.executable, "-m", "benchmarks.run", ONE_CORE]
     subprocess.run(cmd + (["--quick"] if args.quick else []), check=True)
     env = OscillatorConfig(image_size=16)
-    windows = make_windows(collect(env, 40), 2)
+    windows = make_windows(collect_episodes("oscillator", env, 40), 2)
     print("\ntraining step, batch 128, T=2, N=10, 16x16 images, CPU preset, all cores")
     print(
         f"{'model':8s} {'1 seed':>12s} {'3 seeds':>12s}   (steps/s; 3 seeds = one "

@@ -10,12 +10,14 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from rich.console import Console
 
 from . import envs
 from .checkpoint import CheckpointError, write_json_atomic
 from .config import MODELS, ActionSpec, preset
 from .controller import Controller
+from .data import DatasetError, collect_episodes, collect_to_store, load_episodes
 from .evaluate import expert_rollouts, policy_rollouts, summarise
 from .train import CHECKPOINT, TrainConfig, load_policy, member, train
 
@@ -31,41 +33,52 @@ def _env_config(args) -> Any:
     return dataclasses.replace(envs.default_config(args.env), **over)
 
 
-def _collect(args, env_cfg):
-    if args.env != "oscillator":
-        raise SystemExit(f"Collection for env {args.env!r} is not available yet.")
+def _episodes(args):
+    """Training episodes: a collected dataset (--data), or the synthetic task
+    collected on the fly (--env oscillator)."""
     t = time.perf_counter()
-    eps = envs.collect(env_cfg, args.episodes, seed=args.seed)
+    if args.data:
+        try:
+            eps = load_episodes(args.data)
+        except DatasetError as e:
+            raise SystemExit(str(e)) from None
+        source = f"dataset {args.data}"
+    elif args.env == "oscillator":
+        cfg = dataclasses.replace(
+            envs.default_config("oscillator"), image_size=args.image_size
+        )
+        eps = collect_episodes("oscillator", cfg, args.episodes, seed=args.seed)
+        source = "the oscillator expert"
+    else:
+        raise SystemExit(
+            f"Train on {args.env} from a dataset: `infuser collect --env {args.env} "
+            "--out DIR`, then `infuser train --data DIR`."
+        )
     console.print(
-        f"collected {len(eps)} expert episodes of {args.env} "
-        f"({sum(e.num_steps for e in eps)} control steps) "
-        f"in {time.perf_counter() - t:.1f}s"
+        f"loaded {len(eps)} episodes ({sum(e.num_steps for e in eps)} control steps) "
+        f"from {source} in {time.perf_counter() - t:.1f}s"
     )
     return eps
 
 
-def _policy_config(args, env_cfg):
-    env = envs.make(args.env)
-    size = env_cfg.image_size
+def _policy_config(args, eps):
+    ep = eps[0]
     return preset(
         args.preset,
         model=args.model,
-        image_shape=(size, size, 3),
-        sensor_dim=env.sensor_dim,
-        samples_per_step=env_cfg.N,
-        action=ActionSpec(env.action_dim),
+        image_shape=tuple(ep.images.values.shape[1:]),
+        sensor_dim=ep.sensor_values().shape[1],
+        samples_per_step=ep.samples_per_step,
+        action=ActionSpec(
+            np.asarray(ep.actions.values).reshape(ep.num_steps, -1).shape[1]
+        ),
         interpolation=args.interpolation,
     )
 
 
 def cmd_train(args) -> dict[str, Any]:
-    env_cfg = _env_config(
-        argparse.Namespace(
-            env=args.env, T=None, p_drop=None, image_size=args.image_size
-        )
-    )
-    eps = _collect(args, env_cfg)
-    pc = _policy_config(args, env_cfg)
+    eps = _episodes(args)
+    pc = _policy_config(args, eps)
     tc = TrainConfig(
         T=args.T,
         batch_size=args.batch_size,
@@ -94,6 +107,19 @@ def cmd_train(args) -> dict[str, Any]:
     }
     console.print(f"trained {pc.model} x{tc.seeds} seeds: {summary}")
     return summary
+
+
+def cmd_collect(args) -> dict[str, Any]:
+    cfg = dataclasses.replace(envs.default_config(args.env), T=args.T)
+    stats = collect_to_store(
+        args.env, cfg, args.episodes, args.out, seed=args.seed, workers=args.workers
+    )
+    console.print(
+        f"{args.env}: {stats['new_episodes']} new episodes, {stats['skipped']} "
+        f"already complete, {stats['steps_per_s']:.0f} control steps/s, "
+        f"expert success {stats['success']}"
+    )
+    return stats
 
 
 def cmd_eval(args) -> dict[str, Any]:
@@ -202,7 +228,13 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
 
     t = sub.add_parser("train", help="behaviour-clone a policy on expert data")
-    t.add_argument("--env", default="oscillator", choices=envs.names())
+    t.add_argument("--data", default=None, help="dataset written by `collect`")
+    t.add_argument(
+        "--env",
+        default="oscillator",
+        choices=envs.names(),
+        help="without --data: the synthetic task, collected on the fly",
+    )
     t.add_argument("--episodes", type=int, default=200)
     t.add_argument("--image-size", type=int, default=16)
     t.add_argument("--model", default="infuser", choices=MODELS)
@@ -226,6 +258,15 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--resume", action="store_true")
     t.add_argument("--init-from", default=None, help="checkpoint to warm-start from")
     t.set_defaults(func=cmd_train)
+
+    c = sub.add_parser("collect", help="write expert demonstrations to a dataset")
+    c.add_argument("--env", required=True, choices=envs.names())
+    c.add_argument("--episodes", type=int, default=1000)
+    c.add_argument("--out", required=True)
+    c.add_argument("--T", type=int, default=2, help="image period of the data (T0)")
+    c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--workers", type=int, default=2)
+    c.set_defaults(func=cmd_collect)
 
     e = sub.add_parser("eval", help="closed-loop rollouts of a checkpoint")
     e.add_argument("--checkpoint", required=True)

@@ -32,7 +32,7 @@ def _feed(ctrl: Controller, obs: dict[str, Any]) -> None:
     for t, x in zip(obs["x_t"], obs["x"], strict=True):
         ctrl.sensor(float(t), x)
     if obs["image_new"]:
-        ctrl.image(float(obs["image_t"]), obs["image"])
+        ctrl.image(float(obs["image_t"][0]), obs["image"])
 
 
 def rollout(

@@ -6,7 +6,8 @@ import pytest
 
 from infuser.checkpoint import CheckpointError
 from infuser.config import ActionSpec, EncoderConfig, PolicyConfig
-from infuser.envs import OscillatorConfig, collect
+from infuser.data import collect_episodes
+from infuser.envs import OscillatorConfig
 from infuser.normalise import Normaliser
 from infuser.streams import make_windows
 from infuser.train import (
@@ -24,7 +25,7 @@ ENV = OscillatorConfig(image_size=16, N=5, max_steps=40)
 
 @pytest.fixture(scope="module")
 def episodes():
-    return collect(ENV, 6)
+    return collect_episodes("oscillator", ENV, 6)
 
 
 def config(model: str) -> PolicyConfig:

@@ -6,12 +6,15 @@ import dataclasses
 from collections.abc import Callable
 from typing import Any
 
+from .ball_in_cup import BallInCupConfig as BallInCupConfig
+from .ball_in_cup import BallInCupEnv as BallInCupEnv
 from .oscillator import OscillatorConfig as OscillatorConfig
 from .oscillator import OscillatorEnv as OscillatorEnv
-from .oscillator import collect as collect
 
 _REGISTRY: dict[str, tuple[Callable[..., Any], Any]] = {
     "oscillator": (OscillatorEnv, OscillatorConfig()),
+    "bic": (BallInCupEnv, BallInCupConfig()),
+    "vbic": (BallInCupEnv, BallInCupConfig(variable=True, max_steps=120)),
 }
 
 

@@ -11,9 +11,8 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
-
-from ..streams import Episode, Stream
 
 
 @dataclasses.dataclass(frozen=True)
@@ -50,16 +49,29 @@ def _blob(size: int, pos: np.ndarray) -> np.ndarray:
     return np.outer(gy, gx)
 
 
-class OscillatorEnv:
-    """Gymnasium-style `reset`/`step`; observations hold the latest image (with a
-    flag saying whether it is new and its timestamp) and the high-rate samples since
-    the previous step with their timestamps. Privileged state goes in `info`."""
+class OscillatorEnv(gym.Env):
+    """Observations hold the latest image (with a flag saying whether it is new and
+    its timestamp) and the N high-rate samples since the previous step with their
+    timestamps (at reset: N samples of history at rest, ending at t = 0).
+    Privileged state goes in `info["privileged"]`."""
 
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
     sensor_dim = 4
     action_dim = 2
 
     def __init__(self, config: OscillatorConfig = OscillatorConfig()):
         self.config = config
+        s, N = config.image_size, config.N
+        self.observation_space = gym.spaces.Dict(
+            {
+                "image": gym.spaces.Box(0, 255, (s, s, 3), np.uint8),
+                "image_new": gym.spaces.Discrete(2),
+                "image_t": gym.spaces.Box(-np.inf, np.inf, (1,), np.float64),
+                "x": gym.spaces.Box(-np.inf, np.inf, (N, 4), np.float32),
+                "x_t": gym.spaces.Box(-np.inf, np.inf, (N,), np.float64),
+            }
+        )
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
         self._rng = np.random.default_rng()
         self._p = np.zeros(2)
         self._v = np.zeros(2)
@@ -80,22 +92,24 @@ class OscillatorEnv:
         return (np.clip(img, 0.0, 1.0) * 255).astype(np.uint8)
 
     def _info(self) -> dict[str, Any]:
-        return {
+        priv = {
             "position": self._p.copy(),
             "velocity": self._v.copy(),
             "goal": self._goal.copy(),
         }
+        return {"privileged": priv, "step": self._step}
 
     def _obs(self, new_image: bool, xs: np.ndarray, ts: np.ndarray) -> dict[str, Any]:
         return {
-            "image": self._image,
-            "image_new": new_image,
-            "image_t": self._image_t,
+            "image": self._image.copy(),
+            "image_new": int(new_image),
+            "image_t": np.array([self._image_t]),
             "x": xs.astype(np.float32),
-            "x_t": ts,
+            "x_t": np.asarray(ts, np.float64),
         }
 
-    def reset(self, *, seed: int | None = None) -> tuple[dict[str, Any], dict]:
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
         if seed is not None:
             self._rng = np.random.default_rng(seed)
         self._p = self._rng.uniform(-0.8, 0.8, 2)
@@ -104,8 +118,10 @@ class OscillatorEnv:
         self._step = 0
         self._image = self._render()
         self._image_t = 0.0
-        x0 = np.concatenate([self._p, self._v])[None]
-        return self._obs(True, x0, np.zeros(1)), self._info()
+        N = self.config.N
+        x0 = np.repeat(np.concatenate([self._p, self._v])[None], N, axis=0)
+        ts = (np.arange(N) - (N - 1)) * self.config.control_dt / N
+        return self._obs(True, x0, ts), self._info()
 
     def _accel(self, p, v, u):
         c = self.config
@@ -140,40 +156,8 @@ class OscillatorEnv:
 
     def expert(self, info: dict[str, Any]) -> np.ndarray:
         c = self.config
-        p, v, g = info["position"], info["velocity"], info["goal"]
+        priv = info["privileged"]
+        p, v, g = priv["position"], priv["velocity"], priv["goal"]
         cancel = c.omega**2 * p + 2 * c.zeta * c.omega * v
         u = (cancel + c.kp * (g - p) - c.kd * v) / c.gain
         return np.clip(u, -1.0, 1.0).astype(np.float32)
-
-
-def collect(config: OscillatorConfig, episodes: int, *, seed: int = 0) -> list[Episode]:
-    """Expert demonstrations as multi-rate episodes (images every T steps)."""
-    env = OscillatorEnv(config)
-    out = []
-    for e in range(episodes):
-        obs, info = env.reset(seed=seed * 100_003 + e)
-        img_t, imgs = [obs["image_t"]], [obs["image"]]
-        x_t, xs = [obs["x_t"]], [obs["x"]]
-        u_t, us = [], []
-        done = False
-        while not done:
-            a = env.expert(info)
-            u_t.append(env.time)
-            us.append(a)
-            obs, _, terminated, truncated, info = env.step(a)
-            done = terminated or truncated
-            x_t.append(obs["x_t"])
-            xs.append(obs["x"])
-            if obs["image_new"] and not done:
-                img_t.append(obs["image_t"])
-                imgs.append(obs["image"])
-        x = np.concatenate(xs)
-        out.append(
-            Episode(
-                images=Stream(np.asarray(img_t), np.stack(imgs), "image"),
-                sensors={"state": Stream(np.concatenate(x_t), x, "state")},
-                actions=Stream(np.asarray(u_t), np.stack(us), "action"),
-                control_dt=config.control_dt,
-            )
-        )
-    return out

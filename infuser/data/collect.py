@@ -1,0 +1,143 @@
+"""Run an expert in a multi-rate environment and record every stream.
+
+Episode i of a collection is seeded from (seed, i) alone, so a collection is
+deterministic, and an interrupted one resumes by collecting the indices missing from
+the store. Workers are separate processes (spawned, so each owns its MuJoCo and GL
+state) that each write their own episodes atomically.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import multiprocessing as mp
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from rich.progress import Progress
+
+from .. import envs
+from ..streams import Episode, Stream
+from . import dataset
+
+
+def episode_seed(seed: int, index: int) -> int:
+    return int(np.random.SeedSequence([seed, index]).generate_state(1)[0])
+
+
+def make_expert(name: str, env: Any) -> Callable[[dict[str, Any]], np.ndarray]:
+    """The privileged expert of a registered environment."""
+    if name == "oscillator":
+        return env.expert
+    from ..experts import load_expert
+
+    return load_expert(name)
+
+
+def _flatten_privileged(rows: list[dict[str, Any]]) -> dict[str, np.ndarray]:
+    keys = rows[0].keys()
+    return {k: np.stack([np.asarray(r[k], np.float64) for r in rows]) for k in keys}
+
+
+def expert_episode(
+    env: Any, expert: Callable[[dict[str, Any]], np.ndarray], seed: int
+) -> tuple[Episode, np.ndarray, dict[str, np.ndarray]]:
+    """One expert episode as streams, with rewards and privileged state per step
+    (K + 1 rows: at reset and after each step)."""
+    obs, info = env.reset(seed=seed)
+    img_t, imgs = [float(obs["image_t"][0])], [obs["image"]]
+    x_t, xs = [obs["x_t"][-1:]], [obs["x"][-1:]]
+    u_t, us, rewards, priv = [], [], [], [info["privileged"]]
+    while True:
+        a = np.asarray(expert(info), np.float32)
+        u_t.append(env.time)
+        us.append(a)
+        obs, r, terminated, truncated, info = env.step(a)
+        rewards.append(r)
+        priv.append(info["privileged"])
+        x_t.append(obs["x_t"])
+        xs.append(obs["x"])
+        if terminated or truncated:
+            break
+        if obs["image_new"]:
+            img_t.append(float(obs["image_t"][0]))
+            imgs.append(obs["image"])
+    episode = Episode(
+        images=Stream(np.asarray(img_t), np.stack(imgs), "image"),
+        sensors={"x": Stream(np.concatenate(x_t), np.concatenate(xs), "x")},
+        actions=Stream(np.asarray(u_t), np.stack(us), "action"),
+        control_dt=env.config.control_dt,
+    )
+    return episode, np.asarray(rewards, np.float32), _flatten_privileged(priv)
+
+
+def collect_episodes(
+    name: str, config: Any, count: int, *, seed: int = 0
+) -> list[Episode]:
+    """In-memory collection (small sets, tests and the synthetic task)."""
+    env = envs.make(name, **dataclasses.asdict(config))
+    expert = make_expert(name, env)
+    return [expert_episode(env, expert, episode_seed(seed, i))[0] for i in range(count)]
+
+
+_worker: dict[str, Any] = {}
+
+
+def _init_worker(name: str, config: dict[str, Any]) -> None:
+    env = envs.make(name, **config)
+    _worker.update(env=env, expert=make_expert(name, env), name=name)
+
+
+def _collect_one(args: tuple[str, int, int]) -> dict[str, Any]:
+    out, index, seed = args
+    env, expert = _worker["env"], _worker["expert"]
+    s = episode_seed(seed, index)
+    ep, rewards, priv = expert_episode(env, expert, s)
+    dataset.write_episode(
+        out, index, ep, rewards=rewards, privileged=priv, attrs={"seed": s}
+    )
+    return {
+        "index": index,
+        "steps": ep.num_steps,
+        "return": float(rewards.sum()),
+        "success": bool((rewards > 0).any()),
+    }
+
+
+def collect_to_store(
+    name: str,
+    config: Any,
+    count: int,
+    out: str | Path,
+    *,
+    seed: int = 0,
+    workers: int = 2,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Collect episodes 0..count-1 into the dataset at `out`, skipping those already
+    complete; returns counts and throughput."""
+    cfg = dataclasses.asdict(config)
+    dataset.create_or_open(out, {"env": name, "env_config": cfg, "seed": seed})
+    have = set(dataset.complete_indices(out))
+    todo = [(str(out), i, seed) for i in range(count) if i not in have]
+    results: list[dict[str, Any]] = []
+    t0 = time.perf_counter()
+    with Progress(disable=not progress) as bar:
+        task = bar.add_task(f"collect {name}", total=count, completed=len(have))
+        if todo:
+            ctx = mp.get_context("spawn")
+            with ctx.Pool(workers, _init_worker, (name, cfg)) as pool:
+                for r in pool.imap_unordered(_collect_one, todo):
+                    results.append(r)
+                    bar.advance(task)
+    seconds = time.perf_counter() - t0
+    steps = sum(r["steps"] for r in results)
+    return {
+        "new_episodes": len(results),
+        "skipped": len(have),
+        "seconds": seconds,
+        "steps_per_s": steps / seconds if seconds > 0 else 0.0,
+        "success": float(np.mean([r["success"] for r in results])) if results else None,
+    }

@@ -1,0 +1,285 @@
+"""Ball-in-Cup (BiC) and variable Ball-in-Cup (vBiC) as multi-rate environments.
+
+Physics is the DeepMind Control Suite model: a planar cup on two slide joints and a
+ball on a string tendon of maximum length 0.3 m, physics step 2 ms, control step
+20 ms, so N = 10 high-rate samples per control step.
+
+- BiC: the high-rate sample is the cup's position and velocity (n = 4).
+- vBiC: ball mass and string length drawn within +-1/3 of nominal at every reset;
+  the high-rate sample is a force-torque reading at the cup mount (planar force x,
+  z and torque about y, n = 3).
+
+Reward 1 while the ball is in the cup (the suite's target test), else -0.05; an
+episode terminates after 5 consecutive in-cup steps. Images come from a fixed camera
+framing the reachable workspace every T control steps, each dropped with
+probability p_drop. Privileged state lives in `info`, never in the observation.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import functools
+import os
+from typing import Any
+
+# Headless rendering; must be chosen before MuJoCo is imported.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import gymnasium as gym  # noqa: E402
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+
+NOMINAL_STRING = 0.3
+IN_CUP_TO_FINISH = 5
+
+
+@dataclasses.dataclass(frozen=True)
+class BallInCupConfig:
+    variable: bool = False
+    T: int = 2
+    p_drop: float = 0.0
+    image_size: int = 64
+    N: int = 10
+    max_steps: int = 100
+    jitter: float = 0.0  # timestamp jitter, as a fraction of the sample spacing
+    render: bool = True
+
+    def __post_init__(self) -> None:
+        if self.T < 1 or self.image_size < 8 or self.max_steps < 1:
+            raise ValueError(
+                "BallInCupConfig needs T >= 1, image_size >= 8, max_steps >= 1; got "
+                f"T={self.T}, image_size={self.image_size}, max_steps={self.max_steps}."
+            )
+        if self.N != 10:
+            raise ValueError(
+                f"Ball-in-Cup samples at every 2 ms physics step of a 20 ms control "
+                f"step, so N must be 10, got {self.N}."
+            )
+        if not 0.0 <= self.p_drop < 1.0:
+            raise ValueError(f"p_drop must be in [0, 1), got {self.p_drop}.")
+        if not 0.0 <= self.jitter < 0.5:
+            raise ValueError(f"jitter must be in [0, 0.5), got {self.jitter}.")
+
+    @property
+    def control_dt(self) -> float:
+        return 0.02
+
+
+def _pair(a: int, b: int) -> slice:
+    if b != a + 1:
+        raise RuntimeError(f"Expected adjacent joint addresses, got {a} and {b}.")
+    return slice(a, a + 2)
+
+
+def _model_xml() -> tuple[str, dict[str, bytes]]:
+    from dm_control.suite import ball_in_cup
+
+    xml, assets = ball_in_cup.get_model_and_assets()
+    xml = xml.decode() if isinstance(xml, bytes) else xml
+    # A camera looking along +y at the workspace's centre, wide enough for the cup's
+    # travel plus the string; a site at the cup's mount for the force-torque sensor.
+    xml = xml.replace(
+        '<camera name="cam1"',
+        '<camera name="fixed" pos="0 -1.6 0.55" xyaxes="1 0 0 0 0 1" fovy="38"/>\n'
+        '    <camera name="cam1"',
+    )
+    xml = xml.replace(
+        '<site name="cup" pos="0 0 -.108" size=".005"/>',
+        '<site name="cup" pos="0 0 -.108" size=".005"/>\n'
+        '      <site name="mount" pos="0 0 0" size=".005" group="4"/>',
+    )
+    xml = xml.replace(
+        "</mujoco>",
+        '  <sensor>\n    <force name="mount_force" site="mount"/>\n'
+        '    <torque name="mount_torque" site="mount"/>\n  </sensor>\n</mujoco>',
+    )
+    return xml, assets
+
+
+@functools.cache
+def _template_model() -> mujoco.MjModel:
+    return mujoco.MjModel.from_xml_string(*_model_xml())
+
+
+class BallInCupEnv(gym.Env):
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 50}
+
+    def __init__(self, config: BallInCupConfig = BallInCupConfig()):
+        self.config = config
+        # Each env owns a copy: vBiC changes mass and string length per reset.
+        self.model = copy.deepcopy(_template_model())
+        self.data = mujoco.MjData(self.model)
+        m = self.model
+        self._ball = m.body("ball").id
+        self._nominal_mass = float(m.body_mass[self._ball])
+        self._string = m.tendon("string").id
+        self._target = m.site("target").id
+        self._ball_geom = m.geom("ball").id
+        # x and z joints are declared together, so each pair is a contiguous slice
+        # (slices are several times cheaper than fancy indexing on the hot path).
+        self._cup_q = _pair(m.joint("cup_x").qposadr[0], m.joint("cup_z").qposadr[0])
+        self._cup_v = _pair(m.joint("cup_x").dofadr[0], m.joint("cup_z").dofadr[0])
+        self._ball_q = _pair(m.joint("ball_x").qposadr[0], m.joint("ball_z").qposadr[0])
+        self._ball_v = _pair(m.joint("ball_x").dofadr[0], m.joint("ball_z").dofadr[0])
+        self._force = m.sensor("mount_force").adr[0]
+        self._torque = m.sensor("mount_torque").adr[0]
+        self.sensor_dim = 3 if config.variable else 4
+        self.action_dim = 2
+        s, N = config.image_size, config.N
+        self.observation_space = gym.spaces.Dict(
+            {
+                "image": gym.spaces.Box(0, 255, (s, s, 3), np.uint8),
+                "image_new": gym.spaces.Discrete(2),
+                "image_t": gym.spaces.Box(-np.inf, np.inf, (1,), np.float64),
+                "x": gym.spaces.Box(-np.inf, np.inf, (N, self.sensor_dim), np.float32),
+                "x_t": gym.spaces.Box(-np.inf, np.inf, (N,), np.float64),
+            }
+        )
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+        self._renderer: mujoco.Renderer | None = None
+        self._rng = np.random.default_rng()
+        self._step = 0
+        self._in_cup = 0
+        self._image = np.zeros((s, s, 3), np.uint8)
+        self._image_t = 0.0
+
+    # -- physics ---------------------------------------------------------------
+
+    @property
+    def time(self) -> float:
+        return self._step * self.config.control_dt
+
+    def _sample(self, out: np.ndarray) -> None:
+        d = self.data
+        if self.config.variable:
+            sd = d.sensordata
+            out[0] = sd[self._force]
+            out[1] = sd[self._force + 2]
+            out[2] = sd[self._torque + 1]
+        else:
+            out[:2] = d.qpos[self._cup_q]
+            out[2:] = d.qvel[self._cup_v]
+
+    def in_cup(self) -> bool:
+        d, m = self.data, self.model
+        offset = np.abs(d.site_xpos[self._target, [0, 2]] - d.xpos[self._ball, [0, 2]])
+        size = m.site_size[self._target, [0, 2]] - m.geom_size[self._ball_geom, 0]
+        return bool(np.all(offset < size))
+
+    def privileged(self, in_cup: bool | None = None) -> dict[str, Any]:
+        d, m = self.data, self.model
+        return {
+            "cup_pos": d.qpos[self._cup_q].copy(),
+            "cup_vel": d.qvel[self._cup_v].copy(),
+            "ball_pos": d.xpos[self._ball, [0, 2]].copy(),
+            "ball_vel": d.qvel[self._ball_v].copy(),
+            "ball_mass": float(m.body_mass[self._ball]),
+            "string_length": float(m.tendon_range[self._string, 1]),
+            "in_cup": self.in_cup() if in_cup is None else in_cup,
+        }
+
+    def _render(self) -> np.ndarray:
+        if not self.config.render:
+            return self._image
+        if self._renderer is None:
+            s = self.config.image_size
+            self._renderer = mujoco.Renderer(self.model, s, s)
+            flags = self._renderer.scene.flags
+            for flag in ("mjRND_SHADOW", "mjRND_REFLECTION", "mjRND_SKYBOX"):
+                flags[getattr(mujoco.mjtRndFlag, flag)] = False
+        self._renderer.update_scene(self.data, camera="fixed")
+        return self._renderer.render().copy()
+
+    def _timestamps(self, k0: int) -> np.ndarray:
+        """Timestamps of physics steps k0+1..k0+N (2 ms apart), jittered if asked."""
+        h = self.config.control_dt / self.config.N
+        t = (k0 + 1 + np.arange(self.config.N)) * h
+        if self.config.jitter:
+            t = t + self._rng.uniform(-1, 1, t.shape) * self.config.jitter * h
+        return t
+
+    # -- gymnasium API ---------------------------------------------------------
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)
+        m, d = self.model, self.data
+        if self.config.variable:
+            m.body_mass[self._ball] = self._nominal_mass * self._rng.uniform(
+                2 / 3, 4 / 3
+            )
+            m.tendon_range[self._string, 1] = NOMINAL_STRING * self._rng.uniform(
+                2 / 3, 4 / 3
+            )
+        # As the suite: a random collision-free ball position under a centred cup.
+        while True:
+            mujoco.mj_resetData(m, d)
+            bx = self._rng.uniform(-0.2, 0.2)
+            d.qpos[self._ball_q] = (bx, self._rng.uniform(0.2, 0.5))
+            mujoco.mj_forward(m, d)
+            if d.ncon == 0:
+                break
+        # N samples of sensor history at rest, ending at t = 0, so every observation
+        # has the same shape; the last one is the sample at the first action.
+        xs = np.empty((self.config.N, self.sensor_dim), np.float32)
+        self._sample(xs[0])
+        xs[1:] = xs[0]
+        self._step = 0
+        self._in_cup = 0
+        self._image = self._render()
+        self._image_t = 0.0
+        h = self.config.control_dt / self.config.N
+        ts = (np.arange(self.config.N) - (self.config.N - 1)) * h
+        return self._obs(True, xs, ts), self._info(self.in_cup())
+
+    def _obs(self, new: bool, xs: np.ndarray, ts: np.ndarray) -> dict[str, Any]:
+        return {
+            "image": self._image.copy(),
+            "image_new": int(new),
+            "image_t": np.array([self._image_t]),
+            "x": xs,
+            "x_t": ts,
+        }
+
+    def _info(self, in_cup: bool) -> dict[str, Any]:
+        return {"privileged": self.privileged(in_cup), "step": self._step}
+
+    def step(self, action):
+        a = np.clip(np.asarray(action, np.float64).reshape(2), -1.0, 1.0)
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"action must be finite, got {action!r}.")
+        self.data.ctrl[:] = a
+        N = self.config.N
+        xs = np.empty((N, self.sensor_dim), np.float32)
+        ts = self._timestamps(self._step * N)
+        m, d, variable = self.model, self.data, self.config.variable
+        for k in range(N):
+            mujoco.mj_step(m, d)
+            if variable:
+                # mj_step leaves sensors at the pre-step state; the force reading
+                # must be the one at the sample's own time.
+                mujoco.mj_forward(m, d)
+            self._sample(xs[k])
+        self._step += 1
+        caught = self.in_cup()
+        self._in_cup = self._in_cup + 1 if caught else 0
+        reward = 1.0 if caught else -0.05
+        terminated = self._in_cup >= IN_CUP_TO_FINISH
+        truncated = not terminated and self._step >= self.config.max_steps
+        new = False
+        if self._step % self.config.T == 0 and self._rng.random() >= self.config.p_drop:
+            self._image = self._render()
+            self._image_t = self.time
+            new = True
+        obs = self._obs(new, xs, ts)
+        return obs, reward, terminated, truncated, self._info(caught)
+
+    def render(self):
+        return self._render()
+
+    def close(self):
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None

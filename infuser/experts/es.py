@@ -1,0 +1,131 @@
+"""Train an MLP expert by an evolution strategy (antithetic Gaussian perturbations,
+centred-rank fitness, Adam), evaluating the whole population in lockstep."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .. import envs
+from .mlp_expert import WEIGHTS_DIR, MLPExpert, MLPShape, features, forward
+
+
+def evaluate_population(
+    env_name: str,
+    shape: MLPShape,
+    thetas: np.ndarray,
+    seeds: list[int],
+    pool: list,
+    shaping_weight: float = 1.0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Fitness, return and success of every (theta, seed) pair, shape [P, S]."""
+    P, S = thetas.shape[0], len(seeds)
+    variable = env_name == "vbic"
+    total = P * S
+    while len(pool) < total:
+        pool.append(envs.make(env_name, render=False))
+    active = pool[:total]
+    infos = [env.reset(seed=seeds[i % S])[1] for i, env in enumerate(active)]
+    theta = np.repeat(thetas, S, axis=0)
+    ret = np.zeros(total)
+    shaping = np.zeros(total)
+    caught = np.zeros(total, bool)
+    alive = np.ones(total, bool)
+    while alive.any():
+        idx = np.flatnonzero(alive)
+        x = np.stack([features(infos[i]["privileged"], variable) for i in idx])
+        acts = forward(shape, theta[idx], x)
+        for j, i in enumerate(idx):
+            _, r, term, trunc, info = active[i].step(acts[j])
+            infos[i] = info
+            ret[i] += r
+            # Dense shaping: the ball's height above the cup's bottom (clipped at the
+            # rim), which rises only by swinging the ball up: the catch is the rest.
+            p = info["privileged"]
+            rise = p["ball_pos"][1] - (p["cup_pos"][1] + 0.6 - 0.1)
+            shaping[i] += np.clip(rise + 0.3, 0.0, 0.4)
+            caught[i] |= r > 0
+            if term or trunc:
+                alive[i] = False
+    steps = envs.default_config(env_name).max_steps
+    fitness = ret + shaping_weight * shaping / steps
+    return fitness.reshape(P, S), ret.reshape(P, S), caught.reshape(P, S)
+
+
+def _centred_ranks(x: np.ndarray) -> np.ndarray:
+    ranks = np.empty(x.size)
+    ranks[np.argsort(x)] = np.arange(x.size)
+    return ranks / (x.size - 1) - 0.5
+
+
+def train_expert(
+    env_name: str,
+    *,
+    iterations: int = 300,
+    population: int = 48,
+    episodes: int = 4,
+    sigma: float = 0.05,
+    lr: float = 0.02,
+    seed: int = 0,
+    check_every: int = 10,
+    check_episodes: int = 64,
+    out: Path = WEIGHTS_DIR,
+    log=print,
+) -> MLPExpert:
+    variable = env_name == "vbic"
+    shape = MLPShape(inputs=10 if variable else 8)
+    rng = np.random.default_rng(seed)
+    theta = rng.normal(0, 1, shape.size) / np.sqrt(shape.inputs) * 0.5
+    m = np.zeros_like(theta)
+    v = np.zeros_like(theta)
+    pool: list = []
+    # Progress is judged on a fixed held-out set: each iteration's own seeds are
+    # too few to tell a better policy from easier episodes.
+    check_seeds = [10**9 + i for i in range(check_episodes)]
+    best = (-np.inf, theta.copy())
+    t0 = time.perf_counter()
+    history = []
+    for it in range(1, iterations + 1):
+        half = population // 2
+        eps = rng.normal(0, 1, (half, shape.size))
+        thetas = np.concatenate([theta + sigma * eps, theta - sigma * eps])
+        seeds = [int(s) for s in rng.integers(0, 2**31, episodes)]
+        fit, ret, caught = evaluate_population(env_name, shape, thetas, seeds, pool)
+        score = _centred_ranks(fit.mean(1))
+        grad = (score[:half] - score[half:]) @ eps / (population * sigma)
+        m = 0.9 * m + 0.1 * grad
+        v = 0.999 * v + 0.001 * grad**2
+        step = lr * (m / (1 - 0.9**it)) / (np.sqrt(v / (1 - 0.999**it)) + 1e-8)
+        theta = theta + step - 0.0005 * lr * theta
+        if it % check_every == 0 or it == iterations:
+            _, ret, caught = evaluate_population(
+                env_name, shape, theta[None], check_seeds, pool
+            )
+            mean_ret, success = float(ret.mean()), float(caught.mean())
+            if mean_ret > best[0]:
+                best = (mean_ret, theta.copy())
+            history.append({"iteration": it, "return": mean_ret, "success": success})
+            log(
+                f"{env_name} it {it}: held-out return {mean_ret:.2f}, "
+                f"success {success:.2f}, {time.perf_counter() - t0:.0f}s"
+            )
+    expert = MLPExpert(env_name, shape, best[1])
+    expert.save(
+        out / f"{env_name}_expert",
+        {
+            "trainer": "antithetic ES, centred ranks, Adam",
+            "iterations": iterations,
+            "population": population,
+            "episodes": episodes,
+            "sigma": sigma,
+            "lr": lr,
+            "seed": seed,
+            "seconds": time.perf_counter() - t0,
+            "held_out_return": best[0],
+        },
+    )
+    (out / f"{env_name}_expert_history.json").write_text(json.dumps(history) + "\n")
+    return expert

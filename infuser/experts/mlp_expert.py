@@ -1,0 +1,112 @@
+"""An MLP expert on privileged Ball-in-Cup state, trained by an evolution strategy.
+
+Features: cup position and velocity, ball position relative to the cup and ball
+velocity (vBiC adds ball mass and string length relative to nominal), each scaled to
+order one. The network is small (two tanh layers) so that a population of them can
+be evaluated in lockstep with one matrix product per control step.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+WEIGHTS_DIR = Path(__file__).parent / "weights"
+_NOMINAL_MASS = 0.0654498469497874
+
+
+def features(priv: dict[str, Any], variable: bool) -> np.ndarray:
+    cup, ball = priv["cup_pos"], priv["ball_pos"] - np.array([0.0, 0.6])
+    f = [
+        cup / 0.3,
+        priv["cup_vel"] / 2.0,
+        (ball - cup) / 0.3,
+        priv["ball_vel"] / 3.0,
+    ]
+    if variable:
+        f.append(
+            np.array(
+                [
+                    priv["ball_mass"] / _NOMINAL_MASS - 1.0,
+                    priv["string_length"] / 0.3 - 1.0,
+                ]
+            )
+            * 3.0
+        )
+    return np.concatenate(f).astype(np.float64)
+
+
+@dataclasses.dataclass(frozen=True)
+class MLPShape:
+    inputs: int
+    hidden: int = 32
+    outputs: int = 2
+
+    @property
+    def size(self) -> int:
+        h, i, o = self.hidden, self.inputs, self.outputs
+        return i * h + h + h * h + h + h * o + o
+
+
+def unflatten(shape: MLPShape, theta: np.ndarray) -> list[np.ndarray]:
+    i, h, o = shape.inputs, shape.hidden, shape.outputs
+    sizes = [(i, h), (h,), (h, h), (h,), (h, o), (o,)]
+    out, k = [], 0
+    for s in sizes:
+        n = int(np.prod(s))
+        out.append(theta[..., k : k + n].reshape(*theta.shape[:-1], *s))
+        k += n
+    return out
+
+
+def forward(shape: MLPShape, theta: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Batched: theta [P, size], x [P, inputs] -> actions [P, outputs] in [-1, 1]."""
+    w1, b1, w2, b2, w3, b3 = unflatten(shape, theta)
+    h = np.tanh(np.einsum("pi,pih->ph", x, w1) + b1)
+    h = np.tanh(np.einsum("pi,pih->ph", h, w2) + b2)
+    return np.tanh(np.einsum("pi,pio->po", h, w3) + b3)
+
+
+@dataclasses.dataclass(frozen=True)
+class MLPExpert:
+    env: str
+    shape: MLPShape
+    theta: np.ndarray
+
+    @property
+    def variable(self) -> bool:
+        return self.env == "vbic"
+
+    def __call__(self, info: dict[str, Any]) -> np.ndarray:
+        x = features(info["privileged"], self.variable)[None]
+        return forward(self.shape, self.theta[None], x)[0].astype(np.float32)
+
+    def save(self, path: Path, meta: dict[str, Any]) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        np.savez(path.with_suffix(".npz"), theta=self.theta)
+        info = {"env": self.env, "shape": dataclasses.asdict(self.shape), **meta}
+        path.with_suffix(".json").write_text(json.dumps(info, indent=2) + "\n")
+
+
+def load_expert(env: str, directory: Path = WEIGHTS_DIR) -> MLPExpert:
+    base = directory / f"{env}_expert"
+    try:
+        meta = json.loads(base.with_suffix(".json").read_text())
+        with np.load(base.with_suffix(".npz"), allow_pickle=False) as z:
+            theta = np.asarray(z["theta"], np.float64)
+    except FileNotFoundError:
+        raise ValueError(
+            f"No expert weights for {env!r} in {directory}; train them with "
+            f"`infuser expert train --env {env}`."
+        ) from None
+    shape = MLPShape(**meta["shape"])
+    if theta.shape != (shape.size,):
+        raise ValueError(
+            f"Expert weights for {env!r} have shape {theta.shape}, "
+            f"expected ({shape.size},)."
+        )
+    return MLPExpert(env, shape, theta)

@@ -1,0 +1,43 @@
+import shutil
+
+import numpy as np
+import pytest
+
+from infuser.data import DatasetError, collect_episodes, collect_to_store, load_episodes
+from infuser.data.dataset import complete_indices, create_or_open, read_episode
+from infuser.envs import OscillatorConfig
+
+CFG = OscillatorConfig(max_steps=12)
+
+
+def test_round_trip_resume_and_determinism(tmp_path):
+    out = tmp_path / "ds"
+    first = collect_to_store("oscillator", CFG, 3, out, workers=2, progress=False)
+    assert first["new_episodes"] == 3
+    # An interrupted writer leaves only a hidden temporary group behind.
+    (out / "episodes" / ".tmp-000003-deadbeef").mkdir()
+    again = collect_to_store("oscillator", CFG, 5, out, workers=1, progress=False)
+    assert again["skipped"] == 3 and again["new_episodes"] == 2
+    assert complete_indices(out) == [0, 1, 2, 3, 4]
+    stored = load_episodes(out)
+    fresh = collect_episodes("oscillator", CFG, 5)
+    for a, b in zip(stored, fresh, strict=True):
+        np.testing.assert_array_equal(a.sensor_values(), b.sensor_values())
+        np.testing.assert_array_equal(a.actions.values, b.actions.values)
+        np.testing.assert_array_equal(a.images.values, b.images.values)
+        np.testing.assert_allclose(a.images.t, b.images.t)
+    ep, extras = read_episode(out, 0)
+    assert ep.num_steps == 12 and len(extras["reward"]) == 12
+    assert extras["privileged"]["goal"].shape == (13, 2)
+
+
+def test_bad_stores(tmp_path):
+    out = tmp_path / "ds"
+    collect_to_store("oscillator", CFG, 2, out, workers=1, progress=False)
+    with pytest.raises(DatasetError, match="other settings"):
+        create_or_open(out, {"env": "oscillator", "env_config": {}, "seed": 1})
+    shutil.rmtree(out / "episodes" / "000001" / "action")
+    with pytest.raises(DatasetError, match="Episode 1 .* (lacks|unreadable)"):
+        load_episodes(out)
+    with pytest.raises(DatasetError, match="No dataset at"):
+        load_episodes(tmp_path / "nothing")

@@ -1,0 +1,130 @@
+"""Conformance of every registered environment, in the style of dm_control's suite
+tests, plus the Ball-in-Cup rules."""
+
+import mujoco
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+from infuser import envs
+
+NAMES = envs.names()
+
+
+def run(env, seed, steps=12):
+    obs, _ = env.reset(seed=seed)
+    traj = [obs]
+    rng = np.random.default_rng(seed)
+    for _ in range(steps):
+        obs, r, term, trunc, _ = env.step(rng.uniform(-1, 1, 2))
+        traj.append(obs)
+        if term or trunc:
+            break
+    return traj
+
+
+@pytest.mark.filterwarnings("ignore:.*Box observation space.*:UserWarning")
+@pytest.mark.parametrize("name", NAMES)
+def test_check_env(name):
+    check_env(envs.make(name), skip_render_check=True)
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_conformance(name):
+    env = envs.make(name)
+    a = run(env, 3)
+    for obs in a:
+        assert env.observation_space.contains(obs)
+        assert np.all(np.isfinite(obs["x"])) and np.all(np.isfinite(obs["x_t"]))
+    b = run(env, 3)
+    for oa, ob in zip(a, b, strict=True):
+        np.testing.assert_array_equal(oa["x"], ob["x"])
+        np.testing.assert_array_equal(oa["image"], ob["image"])
+    starts = [env.reset(seed=s)[1]["privileged"] for s in range(4)]
+    first = next(iter(starts[0]))
+    assert (
+        len({tuple(np.atleast_1d(s[first]).round(6)) for s in starts}) > 1
+        or len({str(s) for s in starts}) > 1
+    )
+    xs = np.concatenate([o["x"] for o in a[1:]])
+    assert np.all(xs.std(axis=0) > 0), "a high-rate channel is constant"
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_rates(name):
+    env = envs.make(name, T=3)
+    obs, _ = env.reset(seed=0)
+    h = env.config.control_dt / env.config.N
+    times = list(obs["x_t"])
+    new_at = []
+    for k in range(1, 10):
+        obs, *_ = env.step(np.zeros(2))
+        times.extend(obs["x_t"])
+        if obs["image_new"]:
+            new_at.append(k)
+            assert obs["image_t"][0] == pytest.approx(k * env.config.control_dt)
+    np.testing.assert_allclose(np.diff(times), h, rtol=1e-6)
+    assert obs["x_t"][-1] == pytest.approx(env.time)
+    assert new_at == [3, 6, 9]
+
+
+def test_drop_rate():
+    env = envs.make("bic", T=1, p_drop=0.3, render=False, max_steps=10**6)
+    env.reset(seed=0)
+    n = sum(env.step(np.zeros(2))[0]["image_new"] for _ in range(3000))
+    assert abs(1 - n / 3000 - 0.3) < 0.03
+
+
+def test_reward_and_termination_on_a_scripted_catch():
+    env = envs.make("bic", render=False)
+    env.reset(seed=0)
+    m, d = env.model, env.data
+    target = d.site_xpos[m.site("target").id]
+    d.qpos[m.joint("ball_x").qposadr[0]] = target[0]
+    d.qpos[m.joint("ball_z").qposadr[0]] = target[2] - 0.2  # body origin at z=0.2
+    d.qvel[:] = 0
+    mujoco.mj_forward(m, d)
+    assert env.in_cup()
+    rewards, term = [], False
+    while not term:
+        _, r, term, trunc, _ = env.step(np.zeros(2))
+        rewards.append(r)
+        assert not trunc
+    assert rewards == [1.0] * 5
+    env.reset(seed=0)
+    _, r, term, _, info = env.step(np.zeros(2))
+    assert r == -0.05 and not term and not info["privileged"]["in_cup"]
+
+
+def test_vbic_parameters_vary_within_a_third():
+    env = envs.make("vbic", render=False)
+    mass, length = [], []
+    for s in range(200):
+        p = env.reset(seed=s)[1]["privileged"]
+        mass.append(p["ball_mass"])
+        length.append(p["string_length"])
+    mass, length = np.asarray(mass), np.asarray(length)
+    nominal = envs.make("bic", render=False).reset(seed=0)[1]["privileged"]
+    for v, nom in ((mass, nominal["ball_mass"]), (length, 0.3)):
+        assert v.min() >= nom * 2 / 3 and v.max() <= nom * 4 / 3
+        assert v.min() < nom * 0.72 and v.max() > nom * 1.28
+
+
+def test_privileged_state_stays_out_of_observations():
+    obs, info = envs.make("vbic").reset(seed=0)
+    assert set(obs) == {"image", "image_new", "image_t", "x", "x_t"}
+    assert obs["x"].shape == (10, 3) and "ball_pos" in info["privileged"]
+
+
+def test_ball_is_at_least_three_pixels_across():
+    env = envs.make("bic")
+    env.reset(seed=0)
+    size = env.config.image_size
+    renderer = mujoco.Renderer(env.model, size, size)
+    renderer.enable_segmentation_rendering()
+    renderer.update_scene(env.data, camera="fixed")
+    ids = renderer.render()[..., 0]
+    renderer.close()
+    mask = ids == env.model.geom("ball").id
+    rows, cols = np.flatnonzero(mask.any(1)), np.flatnonzero(mask.any(0))
+    assert rows.size >= 3 or cols.size >= 3, (rows, cols)
