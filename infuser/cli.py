@@ -16,21 +16,13 @@ from rich.console import Console
 from . import envs
 from .checkpoint import CheckpointError, write_json_atomic
 from .config import MODELS, ActionSpec, preset
-from .controller import Controller
 from .data import DatasetError, collect_episodes, collect_to_store, load_episodes
+from .data.collect import make_expert
 from .evaluate import expert_rollouts, policy_rollouts, summarise
 from .train import CHECKPOINT, TrainConfig, load_policy, member, train
+from .video import write_video
 
 console = Console()
-
-
-def _env_config(args) -> Any:
-    over: dict[str, Any] = {}
-    for field in ("T", "p_drop", "image_size"):
-        v = getattr(args, field, None)
-        if v is not None:
-            over[field] = v
-    return dataclasses.replace(envs.default_config(args.env), **over)
 
 
 def _episodes(args):
@@ -122,46 +114,65 @@ def cmd_collect(args) -> dict[str, Any]:
     return stats
 
 
+def _success_threshold(env: str) -> float:
+    # A catch is reward 1 in Ball-in-Cup; the oscillator counts ending within 0.05.
+    return 0.5 if env in ("bic", "vbic") else -0.05
+
+
 def cmd_eval(args) -> dict[str, Any]:
     try:
         models, header = load_policy(args.checkpoint)
     except CheckpointError as e:
         raise SystemExit(str(e)) from None
-    policy_cfg = header["policy"]
-    size = policy_cfg["image_shape"][0]
-    env_cfg = _env_config(
-        argparse.Namespace(env=args.env, T=args.T, p_drop=args.p_drop, image_size=size)
+    size = header["policy"]["image_shape"][0]
+    env_cfg = dataclasses.replace(
+        envs.default_config(args.env), T=args.T, p_drop=args.p_drop, image_size=size
     )
-    env = envs.make(args.env, **dataclasses.asdict(env_cfg))
-    seeds = [10_000_000 + args.seed * 1000 + i for i in range(args.rollouts)]
+
+    def make_env():
+        return envs.make(args.env, **dataclasses.asdict(env_cfg))
+
+    seeds = [10_000_000 + args.seed * 100_000 + i for i in range(args.rollouts)]
+    cut = _success_threshold(args.env)
     result: dict[str, Any] = {
         "env": args.env,
         "T": args.T,
         "p_drop": args.p_drop,
         "drop_mode": args.drop_mode,
+        "checkpoint": str(args.checkpoint),
         "members": [],
     }
+    out = Path(args.out) if args.out else Path(args.checkpoint).parent
+    t = time.perf_counter()
     for i in range(header["ensemble"]):
-        ctrl = Controller(
+        rolls, frames = policy_rollouts(
+            make_env,
             member(models, i),
-            control_dt=env_cfg.control_dt,
+            seeds,
             image_period=args.T,
             drop_mode=args.drop_mode,
+            record=args.video if i == 0 else 0,
         )
-        rolls = policy_rollouts(env, ctrl, seeds)
-        stats: dict[str, Any] = dict(summarise(rolls))
+        stats: dict[str, Any] = dict(summarise(rolls, cut))
         stats["per_rollout"] = [r.to_json() for r in rolls]
         result["members"].append(stats)
         console.print(
             f"member {i}: r_max {stats['r_max_mean']:.3f}  "
-            f"r_sum {stats['r_sum_mean']:.3f}  over {len(rolls)} rollouts"
+            f"r_sum {stats['r_sum_mean']:.3f}  success {stats['success']:.2f}  "
+            f"over {len(rolls)} rollouts"
         )
-    expert = summarise(expert_rollouts(env, seeds))
-    result["expert"] = expert
+        if frames:
+            path = write_video(out / "rollouts.gif", frames, env_cfg.control_dt)
+            console.print(f"wrote {path}")
+    steps = sum(r["steps"] for m in result["members"] for r in m["per_rollout"])
+    result["control_steps_per_s"] = steps / (time.perf_counter() - t)
+    expert = make_expert(args.env, make_env())
+    ex = summarise(expert_rollouts(make_env, expert, seeds), cut)
+    result["expert"] = ex
     console.print(
-        f"expert:   r_max {expert['r_max_mean']:.3f}  r_sum {expert['r_sum_mean']:.3f}"
+        f"expert:   r_max {ex['r_max_mean']:.3f}  r_sum {ex['r_sum_mean']:.3f}  "
+        f"success {ex['success']:.2f}"
     )
-    out = Path(args.out) if args.out else Path(args.checkpoint).parent
     write_json_atomic(out / "eval.json", result)
     console.print(f"wrote {out / 'eval.json'}")
     return result
@@ -277,6 +288,13 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--rollouts", type=int, default=20)
     e.add_argument("--seed", type=int, default=0)
     e.add_argument("--out", default=None)
+    e.add_argument(
+        "--video",
+        type=int,
+        default=0,
+        metavar="K",
+        help="write a GIF of the first K rollouts",
+    )
     e.set_defaults(func=cmd_eval)
 
     d = sub.add_parser("demo", help="collect, train and evaluate end to end")

@@ -1,9 +1,9 @@
-"""Closed-loop rollouts of a policy through the online controller.
+"""Closed-loop evaluation: many environments in lockstep, one batched policy call
+per control step, each policy seeing only what a real loop would.
 
-An environment here follows the multi-rate observation contract: `obs["x"]` and
-`obs["x_t"]` hold the high-rate samples since the previous step with their
-timestamps, and `obs["image"]` is delivered when `obs["image_new"]` is set, stamped
-`obs["image_t"]`. The controller sees exactly what a real loop would.
+An environment follows the multi-rate observation contract: `obs["x"]` and
+`obs["x_t"]` hold the N high-rate samples since the previous step with their
+timestamps, and `obs["image"]` is delivered when `obs["image_new"]` is set.
 """
 
 from __future__ import annotations
@@ -12,9 +12,11 @@ import dataclasses
 from collections.abc import Callable
 from typing import Any
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
-from .controller import Controller
+from .policies import AbstractPolicy, embed, online_restart, online_start, online_step
 
 
 @dataclasses.dataclass(frozen=True)
@@ -28,57 +30,134 @@ class Rollout:
         return dataclasses.asdict(self)
 
 
-def _feed(ctrl: Controller, obs: dict[str, Any]) -> None:
-    for t, x in zip(obs["x_t"], obs["x"], strict=True):
-        ctrl.sensor(float(t), x)
-    if obs["image_new"]:
-        ctrl.image(float(obs["image_t"][0]), obs["image"])
+def _batched_fns(policy: AbstractPolicy):
+    """Jitted lockstep functions over a batch of environments: one policy call per
+    control step, restarting the envs that begin an interval and stepping the
+    rest."""
+
+    def restart_or_step(carry, z_s, restart, tau, x):
+        fresh, u0 = jax.vmap(lambda z, x0: online_restart(policy, z, x0))(z_s, x[:, -1])
+        moved, u = jax.vmap(lambda c, t, xs: online_step(policy, c, t, xs))(
+            carry, tau, x
+        )
+        pick = lambda a, b: jnp.where(  # noqa: E731
+            restart.reshape(-1, *([1] * (a.ndim - 1))), a, b
+        )
+        return jax.tree_util.tree_map(pick, fresh, moved), pick(u0, u)
+
+    @jax.jit
+    def with_images(carry, images, new, restart, tau, x):
+        z_new = jax.vmap(lambda im: embed(policy, im))(images)
+        z_s = jnp.where(new[:, None], z_new, carry.z_s)
+        return restart_or_step(carry, z_s, restart, tau, x)
+
+    @jax.jit
+    def without_images(carry, restart, tau, x):
+        return restart_or_step(carry, carry.z_s, restart, tau, x)
+
+    return with_images, without_images
 
 
-def rollout(
-    env: Any,
-    act: Callable[[dict[str, Any], dict[str, Any]], np.ndarray],
+def policy_rollouts(
+    make_env: Callable[[], Any],
+    policy: AbstractPolicy,
+    seeds: list[int],
     *,
-    seed: int,
-    on_reset: Callable[[], None] | None = None,
-    observe: Callable[[dict[str, Any]], None] | None = None,
-) -> Rollout:
-    """Run one episode; `act(obs, info)` gives the action."""
-    obs, info = env.reset(seed=seed)
-    if on_reset is not None:
-        on_reset()
-    if observe is not None:
-        observe(obs)
-    rewards = []
-    while True:
-        obs, r, terminated, truncated, info = env.step(act(obs, info))
-        rewards.append(r)
-        if observe is not None and not (terminated or truncated):
-            observe(obs)
-        if terminated or truncated:
-            break
-    return Rollout(seed, float(np.sum(rewards)), float(np.max(rewards)), len(rewards))
-
-
-def policy_rollouts(env: Any, ctrl: Controller, seeds: list[int]) -> list[Rollout]:
-    def act(obs, info):
-        return ctrl.action(env.time)
-
-    return [
-        rollout(env, act, seed=s, on_reset=ctrl.reset, observe=lambda o: _feed(ctrl, o))
-        for s in seeds
+    image_period: int,
+    drop_mode: str = "stale",
+    record: int = 0,
+) -> tuple[list[Rollout], list[list[dict[str, Any]]]]:
+    """Roll out `policy` in len(seeds) environments in lockstep. An interval restarts
+    on a delivered image, or (drop_mode "stale") when an image was due and dropped.
+    Returns the rollouts and, for the first `record` of them, per-step frames."""
+    if drop_mode not in ("stale", "continue"):
+        raise ValueError(f"drop_mode must be 'stale' or 'continue', got {drop_mode!r}.")
+    with_images, without_images = _batched_fns(policy)
+    spec = policy.config.action
+    u_mean, u_std = np.asarray(policy.norm.u_mean), np.asarray(policy.norm.u_std)
+    envs_ = [make_env() for _ in seeds]
+    B = len(envs_)
+    obs = [env.reset(seed=s)[0] for env, s in zip(envs_, seeds, strict=True)]
+    dt = envs_[0].config.control_dt
+    eps = 1e-6 * dt
+    t0 = np.zeros(B)
+    alive = np.ones(B, bool)
+    rewards: list[list[float]] = [[] for _ in range(B)]
+    frames: list[list[dict[str, Any]]] = [[] for _ in range(min(record, B))]
+    n = policy.config.sensor_dim
+    # A carry of the right structure to start from; every env restarts at step 0.
+    img0 = jnp.asarray(np.stack([o["image"] for o in obs]))
+    x0 = jnp.asarray(np.stack([o["x"][-1] for o in obs]))
+    carry, _ = jax.vmap(lambda im, x: online_start(policy, im, x))(img0, x0)
+    k = 0
+    while alive.any():
+        t = k * dt
+        new = np.array([bool(o["image_new"]) for o in obs])
+        due = (t - t0) >= image_period * dt - eps
+        restart = new | (due & (drop_mode == "stale"))
+        t0 = np.where(restart, t, t0)
+        x = np.stack([o["x"] for o in obs]).reshape(B, -1, n)
+        tau = (np.stack([o["x_t"] for o in obs]) - t0[:, None]) / dt
+        args = (jnp.asarray(restart), jnp.asarray(tau, jnp.float32), jnp.asarray(x))
+        if new.any():
+            images = jnp.asarray(np.stack([o["image"] for o in obs]))
+            carry, raw = with_images(carry, images, jnp.asarray(new), *args)
+        else:
+            carry, raw = without_images(carry, *args)
+        raw = np.asarray(raw)
+        m = spec.continuous
+        act = raw[:, :m] * u_std + u_mean
+        if spec.binary:
+            bits = np.argmax(raw[:, m:].reshape(B, spec.binary, 2), axis=-1)
+            act = np.concatenate([act, bits.astype(act.dtype)], axis=1)
+        for b in np.flatnonzero(alive):
+            if b < len(frames):
+                frames[b].append(
+                    {
+                        "image": obs[b]["image"],
+                        "image_new": bool(new[b]),
+                        "x": obs[b]["x"],
+                        "x_t": obs[b]["x_t"],
+                        "action": act[b],
+                    }
+                )
+            obs[b], r, term, trunc, _ = envs_[b].step(act[b])
+            rewards[b].append(r)
+            if term or trunc:
+                alive[b] = False
+        k += 1
+    rolls = [
+        Rollout(s, float(np.sum(r)), float(np.max(r)), len(r))
+        for s, r in zip(seeds, rewards, strict=True)
     ]
+    return rolls, frames
 
 
-def expert_rollouts(env: Any, seeds: list[int]) -> list[Rollout]:
-    return [rollout(env, lambda obs, info: env.expert(info), seed=s) for s in seeds]
+def expert_rollouts(
+    make_env: Callable[[], Any], expert, seeds: list[int]
+) -> list[Rollout]:
+    env = make_env()
+    out = []
+    for s in seeds:
+        obs, info = env.reset(seed=s)
+        rs: list[float] = []
+        while True:
+            obs, r, term, trunc, info = env.step(expert(info))
+            rs.append(r)
+            if term or trunc:
+                break
+        out.append(Rollout(s, float(np.sum(rs)), float(np.max(rs)), len(rs)))
+    return out
 
 
-def summarise(rollouts: list[Rollout]) -> dict[str, float]:
+def summarise(rollouts: list[Rollout], success_above: float = 0.0) -> dict[str, float]:
+    """Means of r_max and r_sum, and the share of rollouts whose r_max exceeds
+    `success_above` (a catch in Ball-in-Cup: r_max = 1)."""
     rs = np.asarray([r.reward_sum for r in rollouts])
     rm = np.asarray([r.reward_max for r in rollouts])
     return {
         "rollouts": len(rollouts),
+        "success": float(np.mean(rm > success_above)),
         "r_sum_mean": float(rs.mean()),
         "r_sum_std": float(rs.std()),
         "r_max_mean": float(rm.mean()),

@@ -8,7 +8,8 @@ from infuser.evaluate import expert_rollouts
 
 
 def test_oscillator_expert_reaches_the_goal():
-    rolls = expert_rollouts(envs.make("oscillator"), list(range(10)))
+    env = envs.make("oscillator")
+    rolls = expert_rollouts(lambda: env, env.expert, list(range(10)))
     assert all(r.reward_max > -0.02 for r in rolls)
 
 
@@ -52,12 +53,15 @@ def test_cli_train_and_eval(tmp_path, capsys):
             "continue",
             "--rollouts",
             "2",
+            "--video",
+            "1",
         ]
     )
     assert code == 0
     result = json.loads((run / "eval.json").read_text())
     assert len(result["members"]) == 2 and result["T"] == 4
     assert len(result["members"][0]["per_rollout"]) == 2
+    assert (run / "rollouts.gif").stat().st_size > 1000
     (tmp_path / "junk.ckpt").write_bytes(b"junk")
     with pytest.raises(SystemExit, match="not an infuser checkpoint"):
         main(["eval", "--checkpoint", str(tmp_path / "junk.ckpt")])
