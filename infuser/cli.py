@@ -178,6 +178,52 @@ def cmd_eval(args) -> dict[str, Any]:
     return result
 
 
+def cmd_expert_train(args) -> None:
+    from .experts.es import train_expert
+
+    out = Path(args.out) if args.out else None
+    kwargs = {"out": out} if out else {}
+    expert = train_expert(
+        args.env,
+        iterations=args.iterations,
+        population=args.population,
+        episodes=args.episodes,
+        sigma=args.sigma,
+        lr=args.lr,
+        seed=args.seed,
+        log=console.print,
+        **kwargs,
+    )
+    console.print(f"saved the {expert.env} expert")
+
+
+def cmd_expert_eval(args) -> dict[str, Any]:
+    cfg = envs.default_config(args.env)
+
+    def make_env():
+        return (
+            envs.make(args.env, render=False)
+            if args.env != "oscillator"
+            else (envs.make(args.env))
+        )
+
+    expert = make_expert(args.env, make_env())
+    seeds = [20_000_000 + i for i in range(args.episodes)]
+    t = time.perf_counter()
+    rolls = expert_rollouts(make_env, expert, seeds)
+    stats = summarise(rolls, _success_threshold(args.env))
+    steps = sum(r.steps for r in rolls)
+    stats["mean_steps"] = steps / len(rolls)
+    stats["control_steps_per_s"] = steps / (time.perf_counter() - t)
+    console.print(
+        f"{args.env} expert over {len(rolls)} held-out episodes: success "
+        f"{stats['success']:.3f}, r_sum {stats['r_sum_mean']:.3f}, r_max "
+        f"{stats['r_max_mean']:.3f}, {stats['mean_steps']:.1f} steps/episode "
+        f"(max {cfg.max_steps})"
+    )
+    return stats
+
+
 def cmd_demo(args) -> None:
     out = Path(args.out)
     console.rule("infuser demo: synthetic multi-rate oscillator")
@@ -296,6 +342,23 @@ def build_parser() -> argparse.ArgumentParser:
         help="write a GIF of the first K rollouts",
     )
     e.set_defaults(func=cmd_eval)
+
+    x = sub.add_parser("expert", help="train or evaluate a privileged expert")
+    xs = x.add_subparsers(dest="expert_command", required=True)
+    xt = xs.add_parser("train", help="evolution strategy on privileged state")
+    xt.add_argument("--env", required=True, choices=("bic", "vbic"))
+    xt.add_argument("--iterations", type=int, default=300)
+    xt.add_argument("--population", type=int, default=32)
+    xt.add_argument("--episodes", type=int, default=6)
+    xt.add_argument("--sigma", type=float, default=0.05)
+    xt.add_argument("--lr", type=float, default=0.01)
+    xt.add_argument("--seed", type=int, default=0)
+    xt.add_argument("--out", default=None, help="default: the package's weights")
+    xt.set_defaults(func=cmd_expert_train)
+    xe = xs.add_parser("eval", help="success and r_sum on held-out episodes")
+    xe.add_argument("--env", required=True, choices=envs.names())
+    xe.add_argument("--episodes", type=int, default=500)
+    xe.set_defaults(func=cmd_expert_eval)
 
     d = sub.add_parser("demo", help="collect, train and evaluate end to end")
     d.add_argument("--out", default="runs/demo")
