@@ -180,9 +180,8 @@ def cmd_eval(args) -> dict[str, Any]:
 
 def cmd_expert_train(args) -> None:
     from .experts.es import train_expert
+    from .experts.mlp_expert import WEIGHTS_DIR
 
-    out = Path(args.out) if args.out else None
-    kwargs = {"out": out} if out else {}
     expert = train_expert(
         args.env,
         iterations=args.iterations,
@@ -192,7 +191,7 @@ def cmd_expert_train(args) -> None:
         lr=args.lr,
         seed=args.seed,
         log=console.print,
-        **kwargs,
+        out=Path(args.out) if args.out else WEIGHTS_DIR,
     )
     console.print(f"saved the {expert.env} expert")
 
