@@ -178,6 +178,11 @@ def cmd_eval(args) -> dict[str, Any]:
     return result
 
 
+def _load_theta(path: str) -> np.ndarray:
+    with np.load(path, allow_pickle=False) as z:
+        return np.asarray(z["theta"], np.float64)
+
+
 def cmd_expert_train(args) -> None:
     from .experts.es import train_expert
     from .experts.mlp_expert import WEIGHTS_DIR
@@ -192,6 +197,7 @@ def cmd_expert_train(args) -> None:
         seed=args.seed,
         log=console.print,
         out=Path(args.out) if args.out else WEIGHTS_DIR,
+        init=_load_theta(args.init) if args.init else None,
     )
     console.print(f"saved the {expert.env} expert")
 
@@ -349,8 +355,9 @@ def build_parser() -> argparse.ArgumentParser:
     xt.add_argument("--iterations", type=int, default=300)
     xt.add_argument("--population", type=int, default=32)
     xt.add_argument("--episodes", type=int, default=6)
-    xt.add_argument("--sigma", type=float, default=0.05)
-    xt.add_argument("--lr", type=float, default=0.01)
+    xt.add_argument("--sigma", type=float, default=0.1)
+    xt.add_argument("--lr", type=float, default=0.03)
+    xt.add_argument("--init", default=None, help="continue from these weights (.npz)")
     xt.add_argument("--seed", type=int, default=0)
     xt.add_argument("--out", default=None, help="default: the package's weights")
     xt.set_defaults(func=cmd_expert_train)

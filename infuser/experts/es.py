@@ -65,13 +65,15 @@ def train_expert(
     env_name: str,
     *,
     iterations: int = 300,
-    population: int = 48,
-    episodes: int = 4,
-    sigma: float = 0.05,
-    lr: float = 0.02,
+    population: int = 32,
+    episodes: int = 6,
+    sigma: float = 0.1,
+    lr: float = 0.03,
     seed: int = 0,
     check_every: int = 10,
     check_episodes: int = 64,
+    shaping: float = 10.0,
+    init: np.ndarray | None = None,
     out: Path = WEIGHTS_DIR,
     log=print,
 ) -> MLPExpert:
@@ -79,6 +81,10 @@ def train_expert(
     shape = MLPShape(inputs=10 if variable else 8)
     rng = np.random.default_rng(seed)
     theta = rng.normal(0, 1, shape.size) / np.sqrt(shape.inputs) * 0.5
+    if init is not None:
+        if init.shape != theta.shape:
+            raise ValueError(f"init has shape {init.shape}, expected {theta.shape}.")
+        theta = np.asarray(init, np.float64).copy()
     m = np.zeros_like(theta)
     v = np.zeros_like(theta)
     pool: list = []
@@ -93,7 +99,9 @@ def train_expert(
         eps = rng.normal(0, 1, (half, shape.size))
         thetas = np.concatenate([theta + sigma * eps, theta - sigma * eps])
         seeds = [int(s) for s in rng.integers(0, 2**31, episodes)]
-        fit, ret, caught = evaluate_population(env_name, shape, thetas, seeds, pool)
+        fit, ret, caught = evaluate_population(
+            env_name, shape, thetas, seeds, pool, shaping_weight=shaping
+        )
         score = _centred_ranks(fit.mean(1))
         grad = (score[:half] - score[half:]) @ eps / (population * sigma)
         m = 0.9 * m + 0.1 * grad
@@ -122,6 +130,7 @@ def train_expert(
             "episodes": episodes,
             "sigma": sigma,
             "lr": lr,
+            "shaping": shaping,
             "seed": seed,
             "seconds": time.perf_counter() - t0,
             "held_out_return": best[0],
