@@ -128,3 +128,51 @@ def test_controller_rejects_bad_messages(getkey):
         ctrl.sensor(0.005, np.zeros(3))
     with pytest.raises(ValueError, match="drop_mode"):
         Controller(policy, control_dt=DT, image_period=2, drop_mode="hold")  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("drop_mode", ["stale", "continue"])
+def test_batched_evaluation_matches_the_controller(drop_mode, getkey):
+    """The lockstep evaluator and the real-time Controller are independent code
+    paths over the same policy; on the same episodes they must act the same."""
+    from infuser import envs
+    from infuser.config import ActionSpec
+    from infuser.evaluate import policy_rollouts
+
+    policy = tiny_policy(
+        "infuser",
+        getkey(),
+        image_shape=(16, 16, 3),
+        sensor_dim=4,
+        samples_per_step=10,
+        action=ActionSpec(2),
+    )
+
+    def make_env():
+        return envs.make("oscillator", T=3, p_drop=0.3, max_steps=15)
+
+    seeds = [5, 6]
+    rolls, frames = policy_rollouts(
+        make_env, policy, seeds, image_period=3, drop_mode=drop_mode, record=2
+    )
+    due = [f for fr in frames for f in fr[3::3]]
+    assert not all(f["image_new"] for f in due), "no image was dropped"
+    for seed, roll, frame in zip(seeds, rolls, frames, strict=True):
+        env = make_env()
+        ctrl = Controller(
+            policy,
+            control_dt=env.config.control_dt,
+            image_period=3,
+            drop_mode=drop_mode,
+        )
+        obs, _ = env.reset(seed=seed)
+        total = 0.0
+        for k in range(roll.steps):
+            for t, x in zip(obs["x_t"], obs["x"], strict=True):
+                ctrl.sensor(float(t), x)
+            if obs["image_new"]:
+                ctrl.image(float(obs["image_t"][0]), obs["image"])
+            u = ctrl.action(env.time)
+            np.testing.assert_allclose(u, frame[k]["action"], rtol=1e-4, atol=1e-5)
+            obs, r, *_ = env.step(frame[k]["action"])
+            total += r
+        assert total == pytest.approx(roll.reward_sum)
