@@ -119,6 +119,15 @@ def test_flow_rejects_bad_shapes(getkey):
         flow(policy, image, tau[:-1], x[:-1])
 
 
+def test_flow_rejects_bad_values(getkey):
+    policy = tiny_policy("sb", getkey())
+    image, tau, x = window_inputs(policy.config, 3, getkey())
+    with pytest.raises(eqx.EquinoxRuntimeError, match="monotonically strictly"):
+        flow_jit(policy, image, tau.at[3].set(tau[2]), x)
+    with pytest.raises(eqx.EquinoxRuntimeError, match="must be finite"):
+        flow_jit(policy, image, tau, x.at[2, 1].set(jnp.nan))
+
+
 def test_unknown_model_and_solver():
     with pytest.raises(ValueError, match="Unknown model 'rnn'"):
         tiny_config("rnn")

@@ -184,7 +184,14 @@ class BallInCupEnv(gym.Env):
             return self._image
         if self._renderer is None:
             s = self.config.image_size
-            self._renderer = mujoco.Renderer(self.model, s, s)
+            try:
+                self._renderer = mujoco.Renderer(self.model, s, s)
+            except mujoco.FatalError as e:
+                raise RuntimeError(
+                    f"Could not create a MuJoCo renderer ({e}). Headless rendering "
+                    "needs MUJOCO_GL=egl set before mujoco is first imported, or "
+                    "pass render=False."
+                ) from e
             flags = self._renderer.scene.flags
             for flag in ("mjRND_SHADOW", "mjRND_REFLECTION", "mjRND_SKYBOX"):
                 flags[getattr(mujoco.mjtRndFlag, flag)] = False

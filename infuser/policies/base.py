@@ -145,6 +145,14 @@ def flow(
         raise ValueError(
             f"A window needs (T-1) * N + 1 samples for N={N}, got {tau.shape[0]}."
         )
+    tau = eqx.error_if(
+        tau,
+        jnp.any(jnp.diff(tau) <= 0),
+        "`tau` must be monotonically strictly increasing.",
+    )
+    x = eqx.error_if(
+        x, ~jnp.all(jnp.isfinite(x)), "`x` must be finite (no NaN or inf)."
+    )
     z_s = embed(policy, image)
     xn = policy.norm.x(x)
     state, u0 = _x0_state(policy, z_s, xn[0])
