@@ -229,15 +229,39 @@ def cmd_expert_eval(args) -> dict[str, Any]:
     return stats
 
 
+_DEMO_TEXT = {
+    "bic": (
+        "Ball-in-Cup: 64x64 images every 2 control steps (25 Hz), cup position and "
+        "velocity at 500 Hz; the shipped ES expert provides demonstrations."
+    ),
+    "oscillator": (
+        "Synthetic oscillator: images (goal + mass) every 2 control steps, mass "
+        "position/velocity at 10x the control rate; an analytic expert."
+    ),
+}
+
+
 def cmd_demo(args) -> None:
     out = Path(args.out)
-    console.rule("infuser demo: synthetic multi-rate oscillator")
-    console.print(
-        "Images (goal + mass) every 2 control steps, mass position/velocity at 10x "
-        "the control rate; an analytic expert provides demonstrations."
-    )
+    console.rule(f"infuser demo: {args.env}")
+    console.print(_DEMO_TEXT[args.env])
+    data = None
+    if args.env != "oscillator":
+        data = out / "data"
+        console.rule(f"collect {args.episodes} expert episodes")
+        cmd_collect(
+            argparse.Namespace(
+                env=args.env,
+                T=2,
+                episodes=args.episodes,
+                out=str(data),
+                seed=0,
+                workers=2,
+            )
+        )
     train_args = argparse.Namespace(
-        env="oscillator",
+        data=str(data) if data else None,
+        env=args.env,
         episodes=args.episodes,
         seed=0,
         image_size=16,
@@ -255,25 +279,28 @@ def cmd_demo(args) -> None:
         p_drop=0.0,
         stall_epochs=50,
         stop_epochs=100,
-        out=str(out),
+        out=str(out / "train"),
         resume=False,
         init_from=None,
     )
+    console.rule(f"train {args.model}")
     summary = cmd_train(train_args)
     result: dict[str, Any] = {"train": summary, "eval": {}}
     for T in (2, 4):
         console.rule(f"closed-loop evaluation at T={T}")
-        eval_args = argparse.Namespace(
-            checkpoint=str(out / CHECKPOINT),
-            env="oscillator",
-            T=T,
-            p_drop=0.0,
-            drop_mode="stale",
-            rollouts=args.rollouts,
-            seed=0,
-            out=str(out / f"eval_T{T}"),
+        res = cmd_eval(
+            argparse.Namespace(
+                checkpoint=str(out / "train" / CHECKPOINT),
+                env=args.env,
+                T=T,
+                p_drop=0.0,
+                drop_mode="stale",
+                rollouts=args.rollouts,
+                seed=0,
+                out=str(out / f"eval_T{T}"),
+                video=2 if T == 2 else 0,
+            )
         )
-        res = cmd_eval(eval_args)
         result["eval"][T] = {
             "members": [
                 {k: v for k, v in m.items() if k != "per_rollout"}
@@ -368,6 +395,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     d = sub.add_parser("demo", help="collect, train and evaluate end to end")
     d.add_argument("--out", default="runs/demo")
+    d.add_argument("--env", default="bic", choices=("bic", "oscillator"))
     d.add_argument("--model", default="infuser", choices=MODELS)
     d.add_argument("--episodes", type=int, default=120)
     d.add_argument("--steps", type=int, default=1500)

@@ -65,3 +65,28 @@ def test_cli_train_and_eval(tmp_path, capsys):
     (tmp_path / "junk.ckpt").write_bytes(b"junk")
     with pytest.raises(SystemExit, match="not an infuser checkpoint"):
         main(["eval", "--checkpoint", str(tmp_path / "junk.ckpt")])
+
+
+def test_demo_runs_end_to_end(tmp_path):
+    out = tmp_path / "demo"
+    code = main(
+        [
+            "demo",
+            "--env",
+            "oscillator",
+            "--out",
+            str(out),
+            "--episodes",
+            "6",
+            "--steps",
+            "3",
+            "--seeds",
+            "1",
+            "--rollouts",
+            "2",
+        ]
+    )
+    assert code == 0
+    result = json.loads((out / "demo.json").read_text())
+    assert set(result["eval"]) == {"2", "4"}
+    assert (out / "eval_T2" / "rollouts.gif").is_file()
