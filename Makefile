@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml requirements.lock
 setup: $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/infuser demo --out runs/demo
+	MUJOCO_GL=egl $(BIN)/infuser demo --out runs/demo
 
 lint: $(STAMP)
 	$(BIN)/ruff check infuser tests benchmarks
@@ -25,12 +25,12 @@ typecheck: $(STAMP)
 	$(BIN)/mypy infuser
 
 pytest: $(STAMP)
-	$(BIN)/python -m pytest -q
+	MUJOCO_GL=egl $(BIN)/python -m pytest -q
 
 test: lint typecheck pytest
 
 bench: $(STAMP)
-	$(BIN)/python -m benchmarks.run
+	MUJOCO_GL=egl $(BIN)/python -m benchmarks.run
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache .mypy_cache .ruff_cache

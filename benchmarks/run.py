@@ -26,6 +26,7 @@ if ONE_CORE in sys.argv and hasattr(os, "sched_setaffinity"):
         "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
     )
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+os.environ.setdefault("MUJOCO_GL", "egl")
 
 import equinox as eqx  # noqa: E402
 import jax  # noqa: E402
@@ -141,6 +142,37 @@ def online_table(reps: int) -> None:
         )
 
 
+def env_throughput(steps: int) -> None:
+    """Control steps/s of one environment, with and without rendering, against
+    plain dm_control ball_in_cup stepping (10 physics steps per control step)."""
+    from dm_control import suite
+
+    from infuser import envs
+
+    print("\nenvironment, one process, random actions (control steps/s)")
+    rng = np.random.default_rng(0)
+    for name in ("bic", "vbic"):
+        for render in (True, False):
+            env = envs.make(name, render=render)
+            env.reset(seed=0)
+            t0 = time.perf_counter()
+            for _ in range(steps):
+                *_, term, trunc, _ = env.step(rng.uniform(-1, 1, 2))
+                if term or trunc:
+                    env.reset()
+            rate = steps / (time.perf_counter() - t0)
+            label = "with images (T=2)" if render else "no images"
+            print(f"{name:5s} {label:18s} {rate:10.0f}", flush=True)
+    dm = suite.load("ball_in_cup", "catch", task_kwargs={"random": 0})
+    dm.reset()
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        if dm.step(rng.uniform(-1, 1, 2)).last():
+            dm.reset()
+    rate = steps / (time.perf_counter() - t0)
+    print(f"{'dm_control ball_in_cup (state only)':24s} {rate:10.0f}", flush=True)
+
+
 def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--quick", action="store_true")
@@ -155,6 +187,7 @@ def main() -> None:
         f"machine: {platform.machine()}, {os.cpu_count()} cores, jax {jax.__version__}"
     )
     sys.stdout.flush()
+    env_throughput(500 if args.quick else 3000)
     cmd = [sys.executable, "-m", "benchmarks.run", ONE_CORE]
     subprocess.run(cmd + (["--quick"] if args.quick else []), check=True)
     env = OscillatorConfig(image_size=16)

@@ -184,20 +184,27 @@ def _load_theta(path: str) -> np.ndarray:
 
 
 def cmd_expert_train(args) -> None:
-    from .experts.es import train_expert
+    from .experts.es import DEFAULT_STAGES, Stage, train_staged
     from .experts.mlp_expert import WEIGHTS_DIR
 
-    expert = train_expert(
+    stages: tuple[Stage, ...] = DEFAULT_STAGES
+    if args.iterations is not None:
+        stages = (
+            Stage(
+                args.iterations,
+                args.sigma,
+                args.lr,
+                args.population,
+                args.episodes,
+                args.seed,
+            ),
+        )
+    expert = train_staged(
         args.env,
-        iterations=args.iterations,
-        population=args.population,
-        episodes=args.episodes,
-        sigma=args.sigma,
-        lr=args.lr,
-        seed=args.seed,
-        log=console.print,
+        stages,
         out=Path(args.out) if args.out else WEIGHTS_DIR,
         init=_load_theta(args.init) if args.init else None,
+        log=console.print,
     )
     console.print(f"saved the {expert.env} expert")
 
@@ -379,7 +386,13 @@ def build_parser() -> argparse.ArgumentParser:
     xs = x.add_subparsers(dest="expert_command", required=True)
     xt = xs.add_parser("train", help="evolution strategy on privileged state")
     xt.add_argument("--env", required=True, choices=("bic", "vbic"))
-    xt.add_argument("--iterations", type=int, default=300)
+    xt.add_argument(
+        "--iterations",
+        type=int,
+        default=None,
+        help="one stage of this many iterations instead of the default "
+        "three-stage schedule",
+    )
     xt.add_argument("--population", type=int, default=32)
     xt.add_argument("--episodes", type=int, default=6)
     xt.add_argument("--sigma", type=float, default=0.1)

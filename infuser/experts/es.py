@@ -3,6 +3,7 @@ centred-rank fitness, Adam), evaluating the whole population in lockstep."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -137,4 +138,53 @@ def train_expert(
         },
     )
     (out / f"{env_name}_expert_history.json").write_text(json.dumps(history) + "\n")
+    return expert
+
+
+@dataclasses.dataclass(frozen=True)
+class Stage:
+    iterations: int
+    sigma: float
+    lr: float
+    population: int
+    episodes: int
+    seed: int
+
+
+# The schedule the shipped weights were trained with: broad exploration first, then
+# smaller steps on more episodes per candidate once catches are common.
+DEFAULT_STAGES = (
+    Stage(iterations=300, sigma=0.1, lr=0.03, population=32, episodes=6, seed=0),
+    Stage(iterations=250, sigma=0.05, lr=0.01, population=48, episodes=8, seed=1),
+    Stage(iterations=150, sigma=0.03, lr=0.005, population=48, episodes=12, seed=1),
+)
+
+
+def train_staged(
+    env_name: str,
+    stages: tuple[Stage, ...] = DEFAULT_STAGES,
+    *,
+    out: Path = WEIGHTS_DIR,
+    init: np.ndarray | None = None,
+    log=print,
+) -> MLPExpert:
+    """Run the stages in order, each warm-started from the previous best."""
+    theta = init
+    expert = None
+    for i, st in enumerate(stages):
+        log(f"{env_name} stage {i + 1}/{len(stages)}: {st}")
+        expert = train_expert(
+            env_name,
+            iterations=st.iterations,
+            population=st.population,
+            episodes=st.episodes,
+            sigma=st.sigma,
+            lr=st.lr,
+            seed=st.seed,
+            init=theta,
+            out=out,
+            log=log,
+        )
+        theta = expert.theta
+    assert expert is not None
     return expert
