@@ -171,6 +171,8 @@ def train_staged(
     """Run the stages in order, each warm-started from the previous best."""
     theta = init
     expert = None
+    combined = []
+    history = out / f"{env_name}_expert_history.json"
     for i, st in enumerate(stages):
         log(f"{env_name} stage {i + 1}/{len(stages)}: {st}")
         expert = train_expert(
@@ -186,5 +188,7 @@ def train_staged(
             log=log,
         )
         theta = expert.theta
+        combined.append({"stage": i + 1, "history": json.loads(history.read_text())})
+    history.write_text(json.dumps(combined) + "\n")
     assert expert is not None
     return expert
