@@ -157,6 +157,7 @@ DEFAULT_STAGES = (
     Stage(iterations=300, sigma=0.1, lr=0.03, population=32, episodes=6, seed=0),
     Stage(iterations=250, sigma=0.05, lr=0.01, population=48, episodes=8, seed=1),
     Stage(iterations=150, sigma=0.03, lr=0.005, population=48, episodes=12, seed=1),
+    Stage(iterations=100, sigma=0.02, lr=0.003, population=48, episodes=16, seed=1),
 )
 
 
