@@ -184,10 +184,10 @@ def _load_theta(path: str) -> np.ndarray:
 
 
 def cmd_expert_train(args) -> None:
-    from .experts.es import DEFAULT_STAGES, Stage, train_staged
+    from .experts.es import Stage, train_staged
     from .experts.mlp_expert import WEIGHTS_DIR
 
-    stages: tuple[Stage, ...] = DEFAULT_STAGES
+    stages: tuple[Stage, ...] | None = None
     if args.iterations is not None:
         stages = (
             Stage(
@@ -390,8 +390,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--iterations",
         type=int,
         default=None,
-        help="one stage of this many iterations instead of the default "
-        "three-stage schedule",
+        help="one stage of this many iterations instead of the shipped "
+        "multi-stage schedule",
     )
     xt.add_argument("--population", type=int, default=32)
     xt.add_argument("--episodes", type=int, default=6)

@@ -151,25 +151,33 @@ class Stage:
     seed: int
 
 
-# The schedule the shipped weights were trained with: broad exploration first, then
+# The schedules the shipped weights were trained with: broad exploration first, then
 # smaller steps on more episodes per candidate once catches are common.
-DEFAULT_STAGES = (
-    Stage(iterations=300, sigma=0.1, lr=0.03, population=32, episodes=6, seed=0),
-    Stage(iterations=250, sigma=0.05, lr=0.01, population=48, episodes=8, seed=1),
-    Stage(iterations=150, sigma=0.03, lr=0.005, population=48, episodes=12, seed=1),
-    Stage(iterations=100, sigma=0.02, lr=0.003, population=48, episodes=16, seed=1),
-)
+DEFAULT_STAGES: dict[str, tuple[Stage, ...]] = {
+    "bic": (
+        Stage(iterations=300, sigma=0.1, lr=0.03, population=32, episodes=6, seed=0),
+        Stage(iterations=250, sigma=0.05, lr=0.01, population=48, episodes=8, seed=1),
+        Stage(iterations=150, sigma=0.03, lr=0.005, population=48, episodes=12, seed=1),
+        Stage(iterations=100, sigma=0.02, lr=0.003, population=48, episodes=16, seed=1),
+    ),
+    "vbic": (
+        Stage(iterations=400, sigma=0.1, lr=0.03, population=32, episodes=6, seed=0),
+        Stage(iterations=200, sigma=0.05, lr=0.01, population=48, episodes=8, seed=1),
+        Stage(iterations=120, sigma=0.03, lr=0.005, population=48, episodes=12, seed=1),
+    ),
+}
 
 
 def train_staged(
     env_name: str,
-    stages: tuple[Stage, ...] = DEFAULT_STAGES,
+    stages: tuple[Stage, ...] | None = None,
     *,
     out: Path = WEIGHTS_DIR,
     init: np.ndarray | None = None,
     log=print,
 ) -> MLPExpert:
     """Run the stages in order, each warm-started from the previous best."""
+    stages = DEFAULT_STAGES[env_name] if stages is None else stages
     theta = init
     expert = None
     combined = []
