@@ -99,7 +99,11 @@ def _model_xml() -> tuple[str, dict[str, bytes]]:
 
 @functools.cache
 def _template_model() -> mujoco.MjModel:
-    return mujoco.MjModel.from_xml_string(*_model_xml())
+    model = mujoco.MjModel.from_xml_string(*_model_xml())
+    # No multisample anti-aliasing: on a software GL it triples the render time of a
+    # 64x64 frame, for edges one pixel softer.
+    model.vis.quality.offsamples = 0
+    return model
 
 
 class BallInCupEnv(gym.Env):
