@@ -410,10 +410,10 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--out", default="runs/demo")
     d.add_argument("--env", default="bic", choices=("bic", "oscillator"))
     d.add_argument("--model", default="infuser", choices=MODELS)
-    d.add_argument("--episodes", type=int, default=120)
+    d.add_argument("--episodes", type=int, default=200)
     d.add_argument("--steps", type=int, default=1500)
-    d.add_argument("--seeds", type=int, default=2)
-    d.add_argument("--rollouts", type=int, default=10)
+    d.add_argument("--seeds", type=int, default=1)
+    d.add_argument("--rollouts", type=int, default=20)
     d.set_defaults(func=cmd_demo)
     return p
 
