@@ -128,3 +128,18 @@ def test_ball_is_at_least_three_pixels_across():
     mask = ids == env.model.geom("ball").id
     rows, cols = np.flatnonzero(mask.any(1)), np.flatnonzero(mask.any(0))
     assert rows.size >= 3 or cols.size >= 3, (rows, cols)
+
+
+def test_timestamp_jitter_keeps_streams_ordered():
+    env = envs.make("bic", render=False, jitter=0.3)
+    obs, _ = env.reset(seed=0)
+    h = env.config.control_dt / env.config.N
+    times = []
+    for _ in range(20):
+        obs, *_ = env.step(np.zeros(2))
+        times.extend(obs["x_t"])
+    gaps = np.diff(times)
+    assert np.all(gaps > 0)
+    assert gaps.std() > 0.05 * h and np.all(np.abs(gaps - h) <= 0.6 * h + 1e-12)
+    with pytest.raises(ValueError, match=r"jitter must be in \[0, 0.5\)"):
+        envs.make("bic", jitter=0.5)

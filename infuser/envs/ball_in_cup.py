@@ -207,7 +207,10 @@ class BallInCupEnv(gym.Env):
         h = self.config.control_dt / self.config.N
         t = (k0 + 1 + np.arange(self.config.N)) * h
         if self.config.jitter:
+            end = t[-1]
             t = t + self._rng.uniform(-1, 1, t.shape) * self.config.jitter * h
+            # The step's last sample is what its action sees: never stamp it later.
+            t[-1] = min(t[-1], end)
         return t
 
     # -- gymnasium API ---------------------------------------------------------
