@@ -40,9 +40,12 @@ def _batched_fns(policy: AbstractPolicy):
         moved, u = jax.vmap(lambda c, t, xs: online_step(policy, c, t, xs))(
             carry, tau, x
         )
-        pick = lambda a, b: jnp.where(  # noqa: E731
-            restart.reshape(-1, *([1] * (a.ndim - 1))), a, b
-        )
+
+        # Restarted envs take the fresh branch; their stepped branch (samples
+        # stamped before the new interval) is discarded, never read.
+        def pick(a, b):
+            return jnp.where(restart.reshape(-1, *([1] * (a.ndim - 1))), a, b)
+
         return jax.tree_util.tree_map(pick, fresh, moved), pick(u0, u)
 
     @jax.jit
