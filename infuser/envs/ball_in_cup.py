@@ -111,8 +111,10 @@ class BallInCupEnv(gym.Env):
 
     def __init__(self, config: BallInCupConfig = BallInCupConfig()):
         self.config = config
-        # Each env owns a copy: vBiC changes mass and string length per reset.
-        self.model = copy.deepcopy(_template_model())
+        # vBiC changes mass and string length per reset, so it owns a copy; BiC only
+        # reads the model and shares one (a copy carries ~10 MB of textures).
+        template = _template_model()
+        self.model = copy.deepcopy(template) if config.variable else template
         self.data = mujoco.MjData(self.model)
         m = self.model
         self._ball = m.body("ball").id
