@@ -159,10 +159,6 @@ class Windows:
     def T(self) -> int:
         return int(self.u.shape[1])
 
-    @property
-    def N(self) -> int:
-        return (self.tau.shape[1] - 1) // max(self.T - 1, 1)
-
     def __len__(self) -> int:
         return int(self.u.shape[0])
 
