@@ -68,11 +68,13 @@ def online_latency(model: str, reps: int) -> dict[str, float]:
     carry, _ = online_start(policy, image, x[0])
     # As the Controller compiles it: weights closed over as constants.
     step = jax.jit(lambda c, t, xs: online_step(policy, c, t, xs))
-    step(carry, tau[1:], x[1:])[1].block_until_ready()
+    # Slices made once: an eager slice is itself a dispatch, not part of the step.
+    tau1, x1 = tau[1:], x[1:]
+    step(carry, tau1, x1)[1].block_until_ready()
     times = np.empty(reps)
     for i in range(reps):
         t0 = time.perf_counter()
-        _, u = step(carry, tau[1:], x[1:])
+        _, u = step(carry, tau1, x1)
         u.block_until_ready()
         times[i] = time.perf_counter() - t0
 
