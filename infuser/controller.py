@@ -61,9 +61,6 @@ class Controller:
         self._start = jax.jit(lambda image, x0: online_start(policy, image, x0))
         self._restart = jax.jit(lambda z_s, x0: online_restart(policy, z_s, x0))
         self._step = jax.jit(lambda carry, tau, x: online_step(policy, carry, tau, x))
-        norm = policy.norm
-        self._u_mean = np.asarray(norm.u_mean)
-        self._u_std = np.asarray(norm.u_std)
         self.control_dt = float(control_dt)
         self.image_period = int(image_period)
         self.drop_mode: DropMode = drop_mode
@@ -184,9 +181,4 @@ class Controller:
 
     def action(self, t: float) -> np.ndarray:
         """u(t) in the environment's units (binary dimensions as 0/1)."""
-        raw = self.raw_action(t)
-        spec = self.policy.config.action
-        m = spec.continuous
-        cont = raw[:m] * self._u_std + self._u_mean
-        binary = np.argmax(raw[m:].reshape(spec.binary, 2), axis=-1)
-        return np.concatenate([cont, binary.astype(cont.dtype)])
+        return self.policy.norm.action(self.raw_action(t), self.policy.config.action)

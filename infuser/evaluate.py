@@ -77,7 +77,6 @@ def policy_rollouts(
         raise ValueError(f"drop_mode must be 'stale' or 'continue', got {drop_mode!r}.")
     with_images, without_images = _batched_fns(policy)
     spec = policy.config.action
-    u_mean, u_std = np.asarray(policy.norm.u_mean), np.asarray(policy.norm.u_std)
     envs_ = [make_env() for _ in seeds]
     B = len(envs_)
     obs = [env.reset(seed=s)[0] for env, s in zip(envs_, seeds, strict=True)]
@@ -107,12 +106,7 @@ def policy_rollouts(
             carry, raw = with_images(carry, images, jnp.asarray(new), *args)
         else:
             carry, raw = without_images(carry, *args)
-        raw = np.asarray(raw)
-        m = spec.continuous
-        act = raw[:, :m] * u_std + u_mean
-        if spec.binary:
-            bits = np.argmax(raw[:, m:].reshape(B, spec.binary, 2), axis=-1)
-            act = np.concatenate([act, bits.astype(act.dtype)], axis=1)
+        act = policy.norm.action(raw, spec)
         for b in np.flatnonzero(alive):
             if b < len(frames):
                 frames[b].append(

@@ -80,11 +80,13 @@ class Normaliser(eqx.Module):
         cont = (cont - _along_last(mean, cont)) / _along_last(std, cont)
         return jnp.concatenate([cont, u[..., m:]], axis=-1)
 
-    def action(self, raw: Array, spec: ActionSpec) -> Array:
-        """Raw policy output -> an action in the env's units (binary as 0/1)."""
+    def action(self, raw, spec: ActionSpec) -> np.ndarray:
+        """Raw policy output (any leading shape) -> actions in the env's units,
+        binary dimensions as 0/1. On the host: it runs once per control step,
+        where a device dispatch would cost more than the arithmetic."""
+        raw = np.asarray(raw)
         m = spec.continuous
-        cont = raw[..., :m]
-        cont = cont * _along_last(self.u_std, cont) + _along_last(self.u_mean, cont)
+        cont = raw[..., :m] * np.asarray(self.u_std) + np.asarray(self.u_mean)
         logits = raw[..., m:].reshape(*raw.shape[:-1], spec.binary, 2)
-        binary = jnp.argmax(logits, axis=-1).astype(cont.dtype)
-        return jnp.concatenate([cont, binary], axis=-1)
+        binary = np.argmax(logits, axis=-1).astype(cont.dtype)
+        return np.concatenate([cont, binary], axis=-1)
