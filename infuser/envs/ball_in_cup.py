@@ -30,6 +30,8 @@ import gymnasium as gym  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
+from .multirate import observation, observation_space  # noqa: E402
+
 NOMINAL_STRING = 0.3
 IN_CUP_TO_FINISH = 5
 
@@ -132,16 +134,8 @@ class BallInCupEnv(gym.Env):
         self._torque = m.sensor("mount_torque").adr[0]
         self.sensor_dim = 3 if config.variable else 4
         self.action_dim = 2
-        s, N = config.image_size, config.N
-        self.observation_space = gym.spaces.Dict(
-            {
-                "image": gym.spaces.Box(0, 255, (s, s, 3), np.uint8),
-                "image_new": gym.spaces.Discrete(2),
-                "image_t": gym.spaces.Box(-np.inf, np.inf, (1,), np.float64),
-                "x": gym.spaces.Box(-np.inf, np.inf, (N, self.sensor_dim), np.float32),
-                "x_t": gym.spaces.Box(-np.inf, np.inf, (N,), np.float64),
-            }
-        )
+        s = config.image_size
+        self.observation_space = observation_space(s, config.N, self.sensor_dim)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
         self._renderer: mujoco.Renderer | None = None
         self._rng = np.random.default_rng()
@@ -251,13 +245,7 @@ class BallInCupEnv(gym.Env):
         return self._obs(True, xs, ts), self._info(self.in_cup())
 
     def _obs(self, new: bool, xs: np.ndarray, ts: np.ndarray) -> dict[str, Any]:
-        return {
-            "image": self._image.copy(),
-            "image_new": int(new),
-            "image_t": np.array([self._image_t]),
-            "x": xs,
-            "x_t": ts,
-        }
+        return observation(self._image, new, self._image_t, xs, ts)
 
     def _info(self, in_cup: bool) -> dict[str, Any]:
         return {"privileged": self.privileged(in_cup), "step": self._step}

@@ -14,6 +14,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from .multirate import observation, observation_space
+
 
 @dataclasses.dataclass(frozen=True)
 class OscillatorConfig:
@@ -61,16 +63,7 @@ class OscillatorEnv(gym.Env):
 
     def __init__(self, config: OscillatorConfig = OscillatorConfig()):
         self.config = config
-        s, N = config.image_size, config.N
-        self.observation_space = gym.spaces.Dict(
-            {
-                "image": gym.spaces.Box(0, 255, (s, s, 3), np.uint8),
-                "image_new": gym.spaces.Discrete(2),
-                "image_t": gym.spaces.Box(-np.inf, np.inf, (1,), np.float64),
-                "x": gym.spaces.Box(-np.inf, np.inf, (N, 4), np.float32),
-                "x_t": gym.spaces.Box(-np.inf, np.inf, (N,), np.float64),
-            }
-        )
+        self.observation_space = observation_space(config.image_size, config.N, 4)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
         self._rng = np.random.default_rng()
         self._p = np.zeros(2)
@@ -100,13 +93,7 @@ class OscillatorEnv(gym.Env):
         return {"privileged": priv, "step": self._step}
 
     def _obs(self, new_image: bool, xs: np.ndarray, ts: np.ndarray) -> dict[str, Any]:
-        return {
-            "image": self._image.copy(),
-            "image_new": int(new_image),
-            "image_t": np.array([self._image_t]),
-            "x": xs.astype(np.float32),
-            "x_t": np.asarray(ts, np.float64),
-        }
+        return observation(self._image, new_image, self._image_t, xs, ts)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)

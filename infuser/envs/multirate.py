@@ -1,0 +1,40 @@
+"""The multi-rate observation every environment here emits.
+
+- `image` (H, W, 3) uint8: the latest delivered frame, `image_new` 1 if it arrived
+  this step, `image_t` (1,) its timestamp;
+- `x` (N, n) float32 and `x_t` (N,): the high-rate samples since the previous step
+  with their timestamps.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+
+def observation_space(image_size: int, N: int, n: int) -> gym.spaces.Dict:
+    s = image_size
+    return gym.spaces.Dict(
+        {
+            "image": gym.spaces.Box(0, 255, (s, s, 3), np.uint8),
+            "image_new": gym.spaces.Discrete(2),
+            "image_t": gym.spaces.Box(-np.inf, np.inf, (1,), np.float64),
+            "x": gym.spaces.Box(-np.inf, np.inf, (N, n), np.float32),
+            "x_t": gym.spaces.Box(-np.inf, np.inf, (N,), np.float64),
+        }
+    )
+
+
+def observation(
+    image: np.ndarray, new: bool, image_t: float, xs: np.ndarray, ts: np.ndarray
+) -> dict[str, Any]:
+    """A fresh observation dict (the image is copied: callers keep what they get)."""
+    return {
+        "image": image.copy(),
+        "image_new": int(new),
+        "image_t": np.array([image_t]),
+        "x": np.asarray(xs, np.float32),
+        "x_t": np.asarray(ts, np.float64),
+    }
