@@ -252,61 +252,67 @@ def cmd_demo(args) -> None:
     out = Path(args.out)
     console.rule(f"infuser demo: {args.env}")
     console.print(_DEMO_TEXT[args.env])
-    data = None
-    if args.env != "oscillator":
-        data = out / "data"
+    # Each stage is the real subcommand with its own parser defaults.
+    parser = build_parser()
+
+    def run(*argv):
+        sub = parser.parse_args([str(a) for a in argv])
+        return sub.func(sub)
+
+    train_argv = [
+        "train",
+        "--env",
+        args.env,
+        "--model",
+        args.model,
+        "--T",
+        2,
+        "--batch-size",
+        64,
+        "--steps",
+        args.steps,
+        "--eval-every",
+        100,
+        "--seeds",
+        args.seeds,
+        "--out",
+        out / "train",
+    ]
+    if args.env == "oscillator":
+        train_argv += ["--episodes", args.episodes]
+    else:
         console.rule(f"collect {args.episodes} expert episodes")
-        cmd_collect(
-            argparse.Namespace(
-                env=args.env,
-                T=2,
-                episodes=args.episodes,
-                out=str(data),
-                seed=0,
-                workers=2,
-            )
+        run(
+            "collect",
+            "--env",
+            args.env,
+            "--T",
+            2,
+            "--episodes",
+            args.episodes,
+            "--out",
+            out / "data",
         )
-    train_args = argparse.Namespace(
-        data=str(data) if data else None,
-        env=args.env,
-        episodes=args.episodes,
-        seed=0,
-        image_size=16,
-        model=args.model,
-        preset="cpu",
-        interpolation="cubic",
-        T=2,
-        batch_size=64,
-        lr=1e-3,
-        constant_lr=False,
-        steps=args.steps,
-        eval_every=100,
-        checkpoint_every=500,
-        seeds=args.seeds,
-        p_drop=0.0,
-        stall_epochs=50,
-        stop_epochs=100,
-        out=str(out / "train"),
-        resume=False,
-        init_from=None,
-    )
+        train_argv += ["--data", out / "data"]
     console.rule(f"train {args.model}")
-    summary = cmd_train(train_args)
+    summary = run(*train_argv)
     result: dict[str, Any] = {"train": summary, "eval": {}}
     for T in (2, 4):
         console.rule(f"closed-loop evaluation at T={T}")
-        res = cmd_eval(
-            argparse.Namespace(
-                checkpoint=str(out / "train" / CHECKPOINT),
-                env=args.env,
-                T=T,
-                p_drop=0.0,
-                drop_mode="stale",
-                rollouts=args.rollouts,
-                seed=0,
-                out=str(out / f"eval_T{T}"),
-                video=2 if T == 2 else 0,
-            )
+        res = run(
+            "eval",
+            "--checkpoint",
+            out / "train" / CHECKPOINT,
+            "--env",
+            args.env,
+            "--T",
+            T,
+            "--rollouts",
+            args.rollouts,
+            "--out",
+            out / f"eval_T{T}",
+            "--video",
+            2 if T == 2 else 0,
         )
         result["eval"][T] = {
             "members": [
