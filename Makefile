@@ -3,6 +3,7 @@ PYTHON ?= python3.11
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
+BENCH_STAMP := $(VENV)/.installed-reference
 
 .PHONY: setup demo test lint typecheck pytest bench clean
 
@@ -11,6 +12,11 @@ $(STAMP): pyproject.toml requirements.lock
 	$(BIN)/python -m pip install --quiet --upgrade pip==25.3
 	$(BIN)/python -m pip install --quiet -c requirements.lock -e '.[dev]'
 	touch $(STAMP)
+
+# The benchmarks also install the optional PyTorch/torchcde reference they compare to.
+$(BENCH_STAMP): $(STAMP)
+	$(BIN)/python -m pip install --quiet -c requirements.lock -e '.[dev,reference]'
+	touch $(BENCH_STAMP)
 
 setup: $(STAMP)
 
@@ -29,7 +35,7 @@ pytest: $(STAMP)
 
 test: lint typecheck pytest
 
-bench: $(STAMP)
+bench: $(BENCH_STAMP)
 	MUJOCO_GL=egl $(BIN)/python -m benchmarks.run
 
 clean:

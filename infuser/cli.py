@@ -197,6 +197,8 @@ def cmd_expert_train(args) -> None:
                 args.population,
                 args.episodes,
                 args.seed,
+                hard=args.hard,
+                check_episodes=args.check_episodes,
             ),
         )
     expert = train_staged(
@@ -405,6 +407,14 @@ def build_parser() -> argparse.ArgumentParser:
     xt.add_argument("--lr", type=float, default=0.03)
     xt.add_argument("--init", default=None, help="continue from these weights (.npz)")
     xt.add_argument("--seed", type=int, default=0)
+    xt.add_argument(
+        "--hard",
+        type=int,
+        default=0,
+        help="extra episodes per iteration replayed from starts the current "
+        "weights fail on",
+    )
+    xt.add_argument("--check-episodes", type=int, default=64)
     xt.add_argument("--out", default=None, help="default: the package's weights")
     xt.set_defaults(func=cmd_expert_train)
     xe = xs.add_parser("eval", help="success and r_sum on held-out episodes")

@@ -61,6 +61,22 @@ def _batched_fns(policy: AbstractPolicy):
     return with_images, without_images
 
 
+# A few policies' compiled lockstep functions, so repeated evaluations of the same
+# policy (small batches, one environment at a time) do not recompile. The entry
+# holds the policy itself, so its id cannot be reused while cached.
+_COMPILED: dict[int, tuple[AbstractPolicy, Any]] = {}
+
+
+def _compiled(policy: AbstractPolicy):
+    hit = _COMPILED.get(id(policy))
+    if hit is None or hit[0] is not policy:
+        if len(_COMPILED) >= 4:
+            _COMPILED.pop(next(iter(_COMPILED)))
+        hit = (policy, _batched_fns(policy))
+        _COMPILED[id(policy)] = hit
+    return hit[1]
+
+
 def policy_rollouts(
     make_env: Callable[[], Any],
     policy: AbstractPolicy,
@@ -75,7 +91,7 @@ def policy_rollouts(
     Returns the rollouts and, for the first `record` of them, per-step frames."""
     if drop_mode not in ("stale", "continue"):
         raise ValueError(f"drop_mode must be 'stale' or 'continue', got {drop_mode!r}.")
-    with_images, without_images = _batched_fns(policy)
+    with_images, without_images = _compiled(policy)
     spec = policy.config.action
     envs_ = [make_env() for _ in seeds]
     B = len(envs_)

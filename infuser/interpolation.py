@@ -73,6 +73,28 @@ def _with_time(tau: Float[Array, " M"], x: Float[Array, "M n"]) -> Float[Array, 
     return jnp.concatenate([x, tau[:, None]], axis=1)
 
 
+def _tridiagonal_solve(
+    diag: Float[Array, " m"], off: Float[Array, " m-1"], rhs: Float[Array, "m C"]
+) -> Float[Array, "m C"]:
+    """Solve a symmetric, diagonally dominant tridiagonal system (Thomas algorithm).
+
+    Unrolled at trace time: an interval has about ten samples, and a dozen fused
+    multiply-adds cost far less on the control loop's path than a LAPACK call."""
+    m = diag.shape[0]
+    c: list[Array] = []
+    d: list[Array] = []
+    for i in range(m):
+        denom = diag[i] if i == 0 else diag[i] - off[i - 1] * c[i - 1]
+        if i < m - 1:
+            c.append(off[i] / denom)
+        prev = rhs[i] if i == 0 else rhs[i] - off[i - 1] * d[i - 1]
+        d.append(prev / denom)
+    out = [d[-1]]
+    for i in range(m - 2, -1, -1):
+        out.append(d[i] - c[i] * out[-1])
+    return jnp.stack(out[::-1])
+
+
 def _natural_cubic(
     tau: Float[Array, " M"], y: Float[Array, "M C"]
 ) -> Float[Array, "M-1 4 C"]:
@@ -84,10 +106,9 @@ def _natural_cubic(
     if m == 2:
         second = jnp.zeros_like(y)
     else:
-        main = 2.0 * (h[:-1] + h[1:])
-        a = jnp.diag(main) + jnp.diag(h[1:-1], 1) + jnp.diag(h[1:-1], -1)
-        rhs = 6.0 * (slope[1:] - slope[:-1])
-        inner = jnp.linalg.solve(a, rhs)
+        inner = _tridiagonal_solve(
+            2.0 * (h[:-1] + h[1:]), h[1:-1], 6.0 * (slope[1:] - slope[:-1])
+        )
         zero = jnp.zeros_like(y[:1])
         second = jnp.concatenate([zero, inner, zero], axis=0)
     c0 = y[:-1]

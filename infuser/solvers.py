@@ -1,5 +1,5 @@
-"""Fixed-step solvers: classical RK4 (Diffrax has no class for it) and the named
-Diffrax explicit solvers a policy may be configured with."""
+"""Fixed-step solvers: classical RK4 and the 3/8 rule (Diffrax has a class for
+neither) and the named Diffrax explicit solvers a policy may be configured with."""
 
 from __future__ import annotations
 
@@ -22,6 +22,20 @@ _rk4_tableau = diffrax.ButcherTableau(
 )
 
 
+# Kutta's 3/8 rule: the fourth-order method torchdiffeq calls "rk4", so a reference
+# built on it can be checked against ours step for step.
+_rk38_tableau = diffrax.ButcherTableau(
+    a_lower=(
+        np.array([1 / 3]),
+        np.array([-1 / 3, 1.0]),
+        np.array([1.0, -1.0, 1.0]),
+    ),
+    b_sol=np.array([1 / 8, 3 / 8, 3 / 8, 1 / 8]),
+    b_error=np.zeros(4),
+    c=np.array([1 / 3, 2 / 3, 1.0]),
+)
+
+
 class RK4(diffrax.AbstractERK):
     """The classical fourth-order Runge--Kutta method, for fixed steps."""
 
@@ -35,8 +49,15 @@ class RK4(diffrax.AbstractERK):
         return 4
 
 
+class RK38(RK4):
+    """Kutta's fourth-order 3/8 rule, for fixed steps."""
+
+    tableau: ClassVar[diffrax.ButcherTableau] = _rk38_tableau
+
+
 SOLVERS: dict[str, Callable[[], diffrax.AbstractSolver]] = {
     "rk4": RK4,
+    "rk38": RK38,
     "euler": diffrax.Euler,
     "heun": diffrax.Heun,
     "midpoint": diffrax.Midpoint,

@@ -21,16 +21,36 @@ def evaluate_population(
     seeds: list[int],
     pool: list,
     shaping_weight: float = 1.0,
+    max_envs: int = 384,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Fitness, return and success of every (theta, seed) pair, shape [P, S]."""
+    """Fitness, return and success of every (theta, seed) pair, shape [P, S].
+
+    Pairs run in lockstep chunks of at most ``max_envs`` environments: vBiC
+    environments each own a model copy, so the pool must stay bounded."""
     P, S = thetas.shape[0], len(seeds)
+    theta = np.repeat(thetas, S, axis=0)
+    all_seeds = [seeds[i % S] for i in range(P * S)]
+    out = [np.zeros(P * S), np.zeros(P * S), np.zeros(P * S, bool)]
+    for k in range(0, P * S, max_envs):
+        part = slice(k, min(k + max_envs, P * S))
+        res = _lockstep(env_name, shape, theta[part], all_seeds[part], pool)
+        for o, r in zip(out, res, strict=True):
+            o[part] = r
+    ret, shaping, caught = out
+    steps = envs.default_config(env_name).max_steps
+    fitness = ret + shaping_weight * shaping / steps
+    return fitness.reshape(P, S), ret.reshape(P, S), caught.reshape(P, S)
+
+
+def _lockstep(
+    env_name: str, shape: MLPShape, theta: np.ndarray, seeds: list[int], pool: list
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    total = len(seeds)
     variable = env_name == "vbic"
-    total = P * S
     while len(pool) < total:
         pool.append(envs.make(env_name, render=False))
     active = pool[:total]
-    infos = [env.reset(seed=seeds[i % S])[1] for i, env in enumerate(active)]
-    theta = np.repeat(thetas, S, axis=0)
+    infos = [env.reset(seed=s)[1] for env, s in zip(active, seeds, strict=True)]
     ret = np.zeros(total)
     shaping = np.zeros(total)
     caught = np.zeros(total, bool)
@@ -51,9 +71,29 @@ def evaluate_population(
             caught[i] |= r > 0
             if term or trunc:
                 alive[i] = False
-    steps = envs.default_config(env_name).max_steps
-    fitness = ret + shaping_weight * shaping / steps
-    return fitness.reshape(P, S), ret.reshape(P, S), caught.reshape(P, S)
+    return ret, shaping, caught
+
+
+# Training episodes are drawn below the held-out ranges (evaluation uses 20_000_000+i,
+# the ES progress check 10**9+i), so no evaluation episode is ever trained on.
+_TRAIN_SEEDS = 20_000_000
+
+
+def _failing_seeds(
+    env_name: str,
+    shape: MLPShape,
+    theta: np.ndarray,
+    n: int,
+    rng: np.random.Generator,
+    pool: list,
+) -> list[int]:
+    """Fresh training episodes the current policy fails to catch in.
+
+    At a few percent failures, random episodes carry almost no signal about the
+    remaining hard starts; replaying them gives the gradient something to fix."""
+    seeds = [int(s) for s in rng.integers(0, _TRAIN_SEEDS, n)]
+    _, _, caught = evaluate_population(env_name, shape, theta[None], seeds, pool)
+    return [s for s, c in zip(seeds, caught[0], strict=True) if not c]
 
 
 def _centred_ranks(x: np.ndarray) -> np.ndarray:
@@ -74,6 +114,9 @@ def train_expert(
     check_every: int = 10,
     check_episodes: int = 64,
     shaping: float = 10.0,
+    hard: int = 0,
+    scan_every: int = 20,
+    scan_episodes: int = 1000,
     init: np.ndarray | None = None,
     out: Path = WEIGHTS_DIR,
     log=print,
@@ -92,14 +135,43 @@ def train_expert(
     # Progress is judged on a fixed held-out set: each iteration's own seeds are
     # too few to tell a better policy from easier episodes.
     check_seeds = [10**9 + i for i in range(check_episodes)]
-    best = (-np.inf, theta.copy())
+    # Best by held-out success, then return: at a few percent failures the return
+    # trades a missed catch against a few slower ones, and the catch comes first.
+    best = ((-np.inf, -np.inf), theta.copy())
+    if init is not None:
+        # A warm start must not end worse than it began.
+        _, ret, caught = evaluate_population(
+            env_name, shape, theta[None], check_seeds, pool
+        )
+        best = ((float(caught.mean()), float(ret.mean())), theta.copy())
+    meta = {
+        "trainer": "antithetic ES, centred ranks, Adam",
+        "iterations": iterations,
+        "population": population,
+        "episodes": episodes,
+        "sigma": sigma,
+        "lr": lr,
+        "shaping": shaping,
+        "hard": hard,
+        "seed": seed,
+        "check_episodes": check_episodes,
+    }
     t0 = time.perf_counter()
     history = []
+    hard_seeds: list[int] = []
     for it in range(1, iterations + 1):
+        if hard and (it - 1) % scan_every == 0:
+            hard_seeds = _failing_seeds(
+                env_name, shape, theta, scan_episodes, rng, pool
+            )
+            log(f"{env_name} it {it}: {len(hard_seeds)}/{scan_episodes} scanned fail")
         half = population // 2
         eps = rng.normal(0, 1, (half, shape.size))
         thetas = np.concatenate([theta + sigma * eps, theta - sigma * eps])
-        seeds = [int(s) for s in rng.integers(0, 2**31, episodes)]
+        seeds = [int(s) for s in rng.integers(0, _TRAIN_SEEDS, episodes)]
+        if hard_seeds:
+            pick = rng.choice(len(hard_seeds), min(hard, len(hard_seeds)), False)
+            seeds += [hard_seeds[i] for i in pick]
         fit, ret, caught = evaluate_population(
             env_name, shape, thetas, seeds, pool, shaping_weight=shaping
         )
@@ -114,8 +186,18 @@ def train_expert(
                 env_name, shape, theta[None], check_seeds, pool
             )
             mean_ret, success = float(ret.mean()), float(caught.mean())
-            if mean_ret > best[0]:
-                best = (mean_ret, theta.copy())
+            if (success, mean_ret) > best[0]:
+                best = ((success, mean_ret), theta.copy())
+                # Saved as it improves, so an interrupted run keeps its best.
+                MLPExpert(env_name, shape, best[1]).save(
+                    out / f"{env_name}_expert",
+                    {
+                        **meta,
+                        "iteration": it,
+                        "held_out_success": success,
+                        "held_out_return": mean_ret,
+                    },
+                )
             history.append({"iteration": it, "return": mean_ret, "success": success})
             log(
                 f"{env_name} it {it}: held-out return {mean_ret:.2f}, "
@@ -125,16 +207,10 @@ def train_expert(
     expert.save(
         out / f"{env_name}_expert",
         {
-            "trainer": "antithetic ES, centred ranks, Adam",
-            "iterations": iterations,
-            "population": population,
-            "episodes": episodes,
-            "sigma": sigma,
-            "lr": lr,
-            "shaping": shaping,
-            "seed": seed,
+            **meta,
             "seconds": time.perf_counter() - t0,
-            "held_out_return": best[0],
+            "held_out_success": best[0][0],
+            "held_out_return": best[0][1],
         },
     )
     (out / f"{env_name}_expert_history.json").write_text(json.dumps(history) + "\n")
@@ -149,6 +225,8 @@ class Stage:
     population: int
     episodes: int
     seed: int
+    hard: int = 0
+    check_episodes: int = 64
 
 
 # The schedules the shipped weights were trained with: broad exploration first, then
@@ -159,6 +237,18 @@ DEFAULT_STAGES: dict[str, tuple[Stage, ...]] = {
         Stage(iterations=250, sigma=0.05, lr=0.01, population=48, episodes=8, seed=1),
         Stage(iterations=150, sigma=0.03, lr=0.005, population=48, episodes=12, seed=1),
         Stage(iterations=100, sigma=0.02, lr=0.003, population=48, episodes=16, seed=1),
+        # Replaying starts the weights still fail on took held-out success from
+        # 0.972 to 0.994; the shipped weights are this stage's iteration 60.
+        Stage(
+            iterations=60,
+            sigma=0.02,
+            lr=0.002,
+            population=48,
+            episodes=12,
+            seed=2,
+            hard=12,
+            check_episodes=256,
+        ),
     ),
     "vbic": (
         Stage(iterations=400, sigma=0.1, lr=0.03, population=32, episodes=6, seed=0),
@@ -192,6 +282,8 @@ def train_staged(
             sigma=st.sigma,
             lr=st.lr,
             seed=st.seed,
+            hard=st.hard,
+            check_episodes=st.check_episodes,
             init=theta,
             out=out,
             log=log,

@@ -1,0 +1,49 @@
+import math
+
+import diffrax
+import jax
+import jax.numpy as jnp
+import pytest
+
+from infuser.solvers import make_solver
+
+
+def _integrate(name, f, y0, t1, steps):
+    with jax.enable_x64(True):
+        return _steps(name, f, y0, t1, steps)
+
+
+def _steps(name, f, y0, t1, steps):
+    solver = make_solver(name)
+    term = diffrax.ODETerm(lambda t, y, args: f(t, y))
+
+    @jax.jit
+    def step(a, b, y):
+        state = solver.init(term, a, b, y, None)
+        return solver.step(term, a, b, y, None, state, True)[0]
+
+    y = jnp.asarray(y0, jnp.float64)
+    ts = jnp.linspace(0.0, t1, steps + 1)
+    for a, b in zip(ts[:-1], ts[1:], strict=True):
+        y = step(a, b, y)
+    return float(y)
+
+
+@pytest.mark.parametrize("name", ["rk4", "rk38"])
+def test_one_step_on_linear_ode_is_the_degree_four_taylor_polynomial(name):
+    # Any 4-stage fourth-order Runge-Kutta method reproduces exp(h*lam) to h^4.
+    lam, h = -1.3, 0.4
+    got = _integrate(name, lambda t, y: lam * y, 1.0, h, 1)
+    want = sum((h * lam) ** k / math.factorial(k) for k in range(5))
+    assert got == pytest.approx(want, rel=1e-13)
+
+
+@pytest.mark.parametrize("name", ["rk4", "rk38"])
+def test_fourth_order_convergence_on_a_time_dependent_ode(name):
+    # y' = -2 t y, y(0) = 1 has y = exp(-t^2).
+    exact = math.exp(-4.0)
+    errs = [
+        abs(_integrate(name, lambda t, y: -2 * t * y, 1.0, 2.0, n) - exact)
+        for n in (80, 160)
+    ]
+    assert math.log2(errs[0] / errs[1]) == pytest.approx(4.0, abs=0.1), errs
