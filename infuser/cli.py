@@ -199,6 +199,7 @@ def cmd_expert_train(args) -> None:
                 args.seed,
                 hard=args.hard,
                 check_episodes=args.check_episodes,
+                extended=args.extended_features,
             ),
         )
     expert = train_staged(
@@ -415,6 +416,11 @@ def build_parser() -> argparse.ArgumentParser:
         "weights fail on",
     )
     xt.add_argument("--check-episodes", type=int, default=64)
+    xt.add_argument(
+        "--extended-features",
+        action="store_true",
+        help="add string direction, slack and rates (widens --init weights)",
+    )
     xt.add_argument("--out", default=None, help="default: the package's weights")
     xt.set_defaults(func=cmd_expert_train)
     xe = xs.add_parser("eval", help="success and r_sum on held-out episodes")

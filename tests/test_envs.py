@@ -143,3 +143,20 @@ def test_timestamp_jitter_keeps_streams_ordered():
     assert gaps.std() > 0.05 * h and np.all(np.abs(gaps - h) <= 0.6 * h + 1e-12)
     with pytest.raises(ValueError, match=r"jitter must be in \[0, 0.5\)"):
         envs.make("bic", jitter=0.5)
+
+
+def test_bic_environments_share_one_renderer_and_still_draw_their_own_state():
+    a, b = envs.make("bic"), envs.make("bic")
+    a.reset(seed=0)
+    b.reset(seed=1)
+    size = a.config.image_size
+    for env in (a, b):
+        own = mujoco.Renderer(env.model, size, size)
+        flags = own.scene.flags
+        for flag in ("mjRND_SHADOW", "mjRND_REFLECTION", "mjRND_SKYBOX"):
+            flags[getattr(mujoco.mjtRndFlag, flag)] = False
+        own.update_scene(env.data, camera="fixed")
+        want = own.render()
+        own.close()
+        np.testing.assert_array_equal(env.render(), want)
+    assert np.any(a.render() != b.render())

@@ -1,10 +1,12 @@
+import json
+
 import numpy as np
 import pytest
 
 from infuser import envs
 from infuser.evaluate import expert_rollouts, summarise
 from infuser.experts import load_expert
-from infuser.experts.mlp_expert import MLPShape, forward
+from infuser.experts.mlp_expert import MLPExpert, MLPShape, forward
 
 
 def test_shipped_bic_expert_catches_the_ball():
@@ -37,3 +39,75 @@ def test_mlp_forward_matches_a_direct_computation():
 def test_missing_expert_is_a_clear_error(tmp_path):
     with pytest.raises(ValueError, match="infuser expert train --env vbic"):
         load_expert("vbic", tmp_path)
+
+
+def _catches(expert, seed: int) -> bool:
+    env = envs.make("bic", render=False)
+    _, info = env.reset(seed=seed)
+    while True:
+        _, r, term, trunc, info = env.step(expert(info))
+        if r > 0:
+            return True
+        if term or trunc:
+            return False
+
+
+def test_hard_starts_are_exactly_the_ones_the_weights_fail_on():
+    from infuser.experts.es import _failing_seeds
+
+    expert = load_expert("bic")
+    # Slightly damaged weights fail on a good share of starts, not on all of them.
+    theta = expert.theta + np.random.default_rng(0).normal(0, 0.05, expert.theta.shape)
+    damaged = MLPExpert("bic", expert.shape, theta)
+    rng = np.random.default_rng(1)
+    hard = _failing_seeds("bic", expert.shape, theta, 24, rng, [])
+    seeds = [int(s) for s in np.random.default_rng(1).integers(0, 20_000_000, 24)]
+    assert hard == [s for s in seeds if not _catches(damaged, s)]
+
+
+def test_es_warm_start_never_ends_worse_and_saves_loadable_weights(tmp_path):
+    from infuser.experts.es import train_expert
+
+    start = load_expert("bic")
+    expert = train_expert(
+        "bic",
+        iterations=2,
+        population=4,
+        episodes=1,
+        hard=1,
+        scan_every=1,
+        scan_episodes=8,
+        check_every=1,
+        check_episodes=8,
+        sigma=0.5,
+        lr=0.5,
+        init=start.theta,
+        out=tmp_path,
+        log=lambda *_: None,
+    )
+    loaded = load_expert("bic", tmp_path)
+    np.testing.assert_array_equal(loaded.theta, expert.theta)
+    meta = json.loads((tmp_path / "bic_expert.json").read_text())
+    # Huge steps ruin the weights; the held-out check keeps the starting ones.
+    caught = sum(_catches(expert, 10**9 + i) for i in range(8)) / 8
+    assert meta["held_out_success"] == caught
+    assert caught >= sum(_catches(start, 10**9 + i) for i in range(8)) / 8
+
+
+def test_widened_weights_compute_the_same_actions_on_extended_features():
+    from infuser.experts.mlp_expert import EXTRA_FEATURES, features, widen
+
+    expert = load_expert("vbic")
+    wide = widen(expert.shape, expert.theta, expert.shape.inputs + EXTRA_FEATURES)
+    shape = MLPShape(inputs=expert.shape.inputs + EXTRA_FEATURES)
+    widened = MLPExpert("vbic", shape, wide)
+    assert widened.extended and not expert.extended
+    env = envs.make("vbic", render=False)
+    _, info = env.reset(seed=5)
+    for _ in range(20):
+        x = features(info["privileged"], True, True)
+        assert x.shape == (shape.inputs,) and np.all(np.isfinite(x))
+        np.testing.assert_allclose(widened(info), expert(info), atol=1e-12)
+        _, _, term, trunc, info = env.step(expert(info))
+        if term or trunc:
+            break

@@ -108,6 +108,31 @@ def _template_model() -> mujoco.MjModel:
     return model
 
 
+def _make_renderer(model: mujoco.MjModel, size: int) -> mujoco.Renderer:
+    try:
+        renderer = mujoco.Renderer(model, size, size)
+    except mujoco.FatalError as e:
+        raise RuntimeError(
+            f"Could not create a MuJoCo renderer ({e}). Headless rendering "
+            "needs MUJOCO_GL=egl set before mujoco is first imported, or "
+            "pass render=False."
+        ) from e
+    flags = renderer.scene.flags
+    for flag in ("mjRND_SHADOW", "mjRND_REFLECTION", "mjRND_SKYBOX"):
+        flags[getattr(mujoco.mjtRndFlag, flag)] = False
+    return renderer
+
+
+@functools.cache
+def _shared_renderer(size: int) -> mujoco.Renderer:
+    """One renderer per process and image size for the environments that share the
+    template model (BiC). Making one (a GL context, the model's textures) takes
+    about 0.2 s, more than an episode's frames, and evaluation makes many
+    environments. vBiC's own models draw the string differently (its range is part
+    of what is drawn), so each vBiC environment keeps its own."""
+    return _make_renderer(_template_model(), size)
+
+
 class BallInCupEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 50}
 
@@ -117,6 +142,7 @@ class BallInCupEnv(gym.Env):
         # reads the model and shares one (a copy carries ~10 MB of textures).
         template = _template_model()
         self.model = copy.deepcopy(template) if config.variable else template
+        self._renderer: mujoco.Renderer | None = None
         self.data = mujoco.MjData(self.model)
         m = self.model
         self._ball = m.body("ball").id
@@ -137,7 +163,6 @@ class BallInCupEnv(gym.Env):
         s = config.image_size
         self.observation_space = observation_space(s, config.N, self.sensor_dim)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
-        self._renderer: mujoco.Renderer | None = None
         self._rng = np.random.default_rng()
         self._step = 0
         self._in_cup = 0
@@ -182,21 +207,15 @@ class BallInCupEnv(gym.Env):
     def _render(self) -> np.ndarray:
         if not self.config.render:
             return self._image
-        if self._renderer is None:
-            s = self.config.image_size
-            try:
-                self._renderer = mujoco.Renderer(self.model, s, s)
-            except mujoco.FatalError as e:
-                raise RuntimeError(
-                    f"Could not create a MuJoCo renderer ({e}). Headless rendering "
-                    "needs MUJOCO_GL=egl set before mujoco is first imported, or "
-                    "pass render=False."
-                ) from e
-            flags = self._renderer.scene.flags
-            for flag in ("mjRND_SHADOW", "mjRND_REFLECTION", "mjRND_SKYBOX"):
-                flags[getattr(mujoco.mjtRndFlag, flag)] = False
-        self._renderer.update_scene(self.data, camera="fixed")
-        return self._renderer.render().copy()
+        size = self.config.image_size
+        if not self.config.variable:
+            renderer = _shared_renderer(size)
+        else:
+            if self._renderer is None:
+                self._renderer = _make_renderer(self.model, size)
+            renderer = self._renderer
+        renderer.update_scene(self.data, camera="fixed")
+        return renderer.render().copy()
 
     def _timestamps(self, k0: int) -> np.ndarray:
         """Timestamps of physics steps k0+1..k0+N (2 ms apart), jittered if asked."""
@@ -284,6 +303,7 @@ class BallInCupEnv(gym.Env):
         return self._render()
 
     def close(self):
+        # BiC's renderer is shared by the process and stays open.
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None

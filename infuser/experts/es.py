@@ -11,7 +11,16 @@ from pathlib import Path
 import numpy as np
 
 from .. import envs
-from .mlp_expert import WEIGHTS_DIR, MLPExpert, MLPShape, features, forward
+from .mlp_expert import (
+    EXTRA_FEATURES,
+    WEIGHTS_DIR,
+    MLPExpert,
+    MLPShape,
+    base_inputs,
+    features,
+    forward,
+    widen,
+)
 
 
 def evaluate_population(
@@ -47,6 +56,7 @@ def _lockstep(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     total = len(seeds)
     variable = env_name == "vbic"
+    extended = shape.inputs == base_inputs(variable) + EXTRA_FEATURES
     while len(pool) < total:
         pool.append(envs.make(env_name, render=False))
     active = pool[:total]
@@ -57,7 +67,9 @@ def _lockstep(
     alive = np.ones(total, bool)
     while alive.any():
         idx = np.flatnonzero(alive)
-        x = np.stack([features(infos[i]["privileged"], variable) for i in idx])
+        x = np.stack(
+            [features(infos[i]["privileged"], variable, extended) for i in idx]
+        )
         acts = forward(shape, theta[idx], x)
         for j, i in enumerate(idx):
             _, r, term, trunc, info = active[i].step(acts[j])
@@ -115,6 +127,7 @@ def train_expert(
     check_episodes: int = 64,
     shaping: float = 10.0,
     hard: int = 0,
+    extended: bool = False,
     scan_every: int = 20,
     scan_episodes: int = 1000,
     init: np.ndarray | None = None,
@@ -122,9 +135,12 @@ def train_expert(
     log=print,
 ) -> MLPExpert:
     variable = env_name == "vbic"
-    shape = MLPShape(inputs=10 if variable else 8)
+    base = base_inputs(variable)
+    shape = MLPShape(inputs=base + (EXTRA_FEATURES if extended else 0))
     rng = np.random.default_rng(seed)
     theta = rng.normal(0, 1, shape.size) / np.sqrt(shape.inputs) * 0.5
+    if init is not None and extended and init.shape == (MLPShape(base).size,):
+        init = widen(MLPShape(base), init, shape.inputs)
     if init is not None:
         if init.shape != theta.shape:
             raise ValueError(f"init has shape {init.shape}, expected {theta.shape}.")
@@ -153,6 +169,7 @@ def train_expert(
         "lr": lr,
         "shaping": shaping,
         "hard": hard,
+        "extended_features": extended,
         "seed": seed,
         "check_episodes": check_episodes,
     }
@@ -227,6 +244,7 @@ class Stage:
     seed: int
     hard: int = 0
     check_episodes: int = 64
+    extended: bool = False
 
 
 # The schedules the shipped weights were trained with: broad exploration first, then
@@ -284,6 +302,7 @@ def train_staged(
             seed=st.seed,
             hard=st.hard,
             check_episodes=st.check_episodes,
+            extended=st.extended,
             init=theta,
             out=out,
             log=log,

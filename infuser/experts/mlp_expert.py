@@ -19,7 +19,21 @@ WEIGHTS_DIR = Path(__file__).parent / "weights"
 _NOMINAL_MASS = 0.0654498469497874
 
 
-def features(priv: dict[str, Any], variable: bool) -> np.ndarray:
+# The string runs from the ball to a site 0.108 m below the cup body's origin.
+_ANCHOR = np.array([0.0, -0.108])
+EXTRA_FEATURES = 5
+
+
+def base_inputs(variable: bool) -> int:
+    return 10 if variable else 8
+
+
+def features(
+    priv: dict[str, Any], variable: bool, extended: bool = False
+) -> np.ndarray:
+    """Without `extended`: positions and velocities (and vBiC's parameters). With it,
+    also the string's direction, slack and angular and radial rates, which a swing
+    is planned in and which a small MLP finds hard to compute from positions."""
     cup, ball = priv["cup_pos"], priv["ball_pos"] - np.array([0.0, 0.6])
     f = [
         cup / 0.3,
@@ -37,6 +51,21 @@ def features(priv: dict[str, Any], variable: bool) -> np.ndarray:
             )
             * 3.0
         )
+    if extended:
+        r = ball - cup - _ANCHOR
+        v = priv["ball_vel"] - priv["cup_vel"]
+        d = max(float(np.hypot(*r)), 1e-6)
+        ang = (r[0] * v[1] - r[1] * v[0]) / d**2
+        f += [
+            r / d,
+            np.array(
+                [
+                    5.0 * (d / priv["string_length"] - 1.0),
+                    ang / 10.0,
+                    float(r @ v) / d / 3.0,
+                ]
+            ),
+        ]
     return np.concatenate(f).astype(np.float64)
 
 
@@ -63,6 +92,14 @@ def unflatten(shape: MLPShape, theta: np.ndarray) -> list[np.ndarray]:
     return out
 
 
+def widen(shape: MLPShape, theta: np.ndarray, inputs: int) -> np.ndarray:
+    """The same function on more inputs: zero first-layer weights for the new ones."""
+    w1 = theta[: shape.inputs * shape.hidden].reshape(shape.inputs, shape.hidden)
+    extra = np.zeros((inputs - shape.inputs, shape.hidden))
+    rest = theta[shape.inputs * shape.hidden :]
+    return np.concatenate([w1.reshape(-1), extra.reshape(-1), rest])
+
+
 def forward(shape: MLPShape, theta: np.ndarray, x: np.ndarray) -> np.ndarray:
     """Batched: theta [P, size], x [P, inputs] -> actions [P, outputs] in [-1, 1]."""
     w1, b1, w2, b2, w3, b3 = unflatten(shape, theta)
@@ -81,8 +118,12 @@ class MLPExpert:
     def variable(self) -> bool:
         return self.env == "vbic"
 
+    @property
+    def extended(self) -> bool:
+        return self.shape.inputs == base_inputs(self.variable) + EXTRA_FEATURES
+
     def __call__(self, info: dict[str, Any]) -> np.ndarray:
-        x = features(info["privileged"], self.variable)[None]
+        x = features(info["privileged"], self.variable, self.extended)[None]
         return forward(self.shape, self.theta[None], x)[0].astype(np.float32)
 
     def save(self, path: Path, meta: dict[str, Any]) -> None:

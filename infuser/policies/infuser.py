@@ -9,7 +9,7 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float, PRNGKeyArray
+from jaxtyping import Array, PRNGKeyArray
 
 from ..config import PolicyConfig
 from ..nn import ImageEncoder, mlp
@@ -42,21 +42,16 @@ class InFuser(AbstractPolicy):
         )
         self.decode = decoder(cfg, cfg.action.out_dim, key=k4)
 
-    def field_matrix(
-        self, z_s: Float[Array, " e"], z: Float[Array, " d"]
-    ) -> Float[Array, "d n1"]:
-        """The full CDE matrix f_o(z_s, z), including the [I_n 0] block."""
-        cfg = self.config
-        n = cfg.sensor_dim
-        top = self.field(jnp.concatenate([z_s, z])).reshape(cfg.fusion_out, n + 1)
-        eye = jnp.concatenate([jnp.eye(n, dtype=z.dtype), jnp.zeros((n, 1))], axis=1)
-        return jnp.concatenate([top, eye], axis=0)
-
     def initial_state(self, z_s, x0):
         return self.fusion(z_s, x0)
 
     def drift(self, z_s, state, X, dX):
-        return self.field_matrix(z_s, state) @ dX
+        # f_o(z_s, z) @ dX with the [I_n 0] block applied as a copy of dxhat
+        # rather than a product: every solver stage pays for it.
+        cfg = self.config
+        top = self.field(jnp.concatenate([z_s, state]))
+        top = top.reshape(cfg.fusion_out, cfg.sensor_dim + 1)
+        return jnp.concatenate([top @ dX, dX[: cfg.sensor_dim]])
 
     def readout(self, z_s, state, X):
         return self.decode(state)
