@@ -415,6 +415,11 @@ def reference_check() -> None:
 def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--quick", action="store_true", help="few repetitions, a smoke run")
+    p.add_argument(
+        "--only",
+        default="check,online,train,env",
+        help="comma-separated sections to run (default: all of check,online,train,env)",
+    )
     p.add_argument(ONE_CORE, action="store_true", help="(internal) online rows")
     p.add_argument("--train", default=None, help="(internal) one training row")
     args = p.parse_args()
@@ -433,15 +438,22 @@ def main() -> None:
 
         versions += f", torch {torch.__version__}, torchcde {torchcde.__version__}"
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, {versions}")
+    only = set(args.only.split(","))
+    unknown = only - {"check", "online", "train", "env"}
+    if unknown:
+        p.error(f"unknown sections {sorted(unknown)}; have check,online,train,env")
     if not ref:
         print("(no reference columns: pip install -e '.[reference]' to add them)")
-    else:
+    elif "check" in only:
         reference_check()
     sys.stdout.flush()
-    cmd = [sys.executable, "-m", "benchmarks.run", ONE_CORE]
-    subprocess.run(cmd + (["--quick"] if args.quick else []), check=True)
-    training_report(4 if args.quick else 20)
-    env_report(500 if args.quick else 3000, 4 if args.quick else 16)
+    if "online" in only:
+        cmd = [sys.executable, "-m", "benchmarks.run", ONE_CORE]
+        subprocess.run(cmd + (["--quick"] if args.quick else []), check=True)
+    if "train" in only:
+        training_report(4 if args.quick else 20)
+    if "env" in only:
+        env_report(500 if args.quick else 3000, 4 if args.quick else 16)
 
 
 if __name__ == "__main__":
