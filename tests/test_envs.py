@@ -7,6 +7,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 from infuser import envs
+from infuser.envs.ball_in_cup import _make_renderer
 
 NAMES = envs.names()
 
@@ -151,10 +152,7 @@ def test_bic_environments_share_one_renderer_and_still_draw_their_own_state():
     b.reset(seed=1)
     size = a.config.image_size
     for env in (a, b):
-        own = mujoco.Renderer(env.model, size, size)
-        flags = own.scene.flags
-        for flag in ("mjRND_SHADOW", "mjRND_REFLECTION", "mjRND_SKYBOX"):
-            flags[getattr(mujoco.mjtRndFlag, flag)] = False
+        own = _make_renderer(env.model, size)
         own.update_scene(env.data, camera="fixed")
         want = own.render()
         own.close()

@@ -151,15 +151,28 @@ def train_expert(
     # Progress is judged on a fixed held-out set: each iteration's own seeds are
     # too few to tell a better policy from easier episodes.
     check_seeds = [10**9 + i for i in range(check_episodes)]
+
     # Best by held-out success, then return: at a few percent failures the return
     # trades a missed catch against a few slower ones, and the catch comes first.
-    best = ((-np.inf, -np.inf), theta.copy())
-    if init is not None:
-        # A warm start must not end worse than it began.
+    def check(theta: np.ndarray) -> tuple[float, float]:
         _, ret, caught = evaluate_population(
             env_name, shape, theta[None], check_seeds, pool
         )
-        best = ((float(caught.mean()), float(ret.mean())), theta.copy())
+        return float(caught.mean()), float(ret.mean())
+
+    def save(score: tuple[float, float], theta: np.ndarray, **extra) -> MLPExpert:
+        expert = MLPExpert(env_name, shape, theta)
+        success, ret = score
+        expert.save(
+            out / f"{env_name}_expert",
+            {**meta, **extra, "held_out_success": success, "held_out_return": ret},
+        )
+        return expert
+
+    best = ((-np.inf, -np.inf), theta.copy())
+    if init is not None:
+        # A warm start must not end worse than it began.
+        best = (check(theta), theta.copy())
     meta = {
         "trainer": "antithetic ES, centred ranks, Adam",
         "iterations": iterations,
@@ -199,37 +212,17 @@ def train_expert(
         step = lr * (m / (1 - 0.9**it)) / (np.sqrt(v / (1 - 0.999**it)) + 1e-8)
         theta = theta + step - 0.0005 * lr * theta
         if it % check_every == 0 or it == iterations:
-            _, ret, caught = evaluate_population(
-                env_name, shape, theta[None], check_seeds, pool
-            )
-            mean_ret, success = float(ret.mean()), float(caught.mean())
+            success, mean_ret = check(theta)
             if (success, mean_ret) > best[0]:
                 best = ((success, mean_ret), theta.copy())
                 # Saved as it improves, so an interrupted run keeps its best.
-                MLPExpert(env_name, shape, best[1]).save(
-                    out / f"{env_name}_expert",
-                    {
-                        **meta,
-                        "iteration": it,
-                        "held_out_success": success,
-                        "held_out_return": mean_ret,
-                    },
-                )
+                save(best[0], best[1], iteration=it)
             history.append({"iteration": it, "return": mean_ret, "success": success})
             log(
                 f"{env_name} it {it}: held-out return {mean_ret:.2f}, "
                 f"success {success:.2f}, {time.perf_counter() - t0:.0f}s"
             )
-    expert = MLPExpert(env_name, shape, best[1])
-    expert.save(
-        out / f"{env_name}_expert",
-        {
-            **meta,
-            "seconds": time.perf_counter() - t0,
-            "held_out_success": best[0][0],
-            "held_out_return": best[0][1],
-        },
-    )
+    expert = save(best[0], best[1], seconds=time.perf_counter() - t0)
     (out / f"{env_name}_expert_history.json").write_text(json.dumps(history) + "\n")
     return expert
 
