@@ -102,7 +102,9 @@ def cmd_train(args) -> dict[str, Any]:
 
 
 def cmd_collect(args) -> dict[str, Any]:
-    cfg = dataclasses.replace(envs.default_config(args.env), T=args.T)
+    cfg = envs.default_config(args.env)
+    if args.T is not None:
+        cfg = dataclasses.replace(cfg, T=args.T)
     stats = collect_to_store(
         args.env, cfg, args.episodes, args.out, seed=args.seed, workers=args.workers
     )
@@ -112,11 +114,6 @@ def cmd_collect(args) -> dict[str, Any]:
         f"expert success {stats['success']}"
     )
     return stats
-
-
-def _success_threshold(env: str) -> float:
-    # A catch is reward 1 in Ball-in-Cup; the oscillator counts ending within 0.05.
-    return 0.5 if env in ("bic", "vbic") else -0.05
 
 
 def cmd_eval(args) -> dict[str, Any]:
@@ -133,7 +130,7 @@ def cmd_eval(args) -> dict[str, Any]:
         return envs.make(args.env, **dataclasses.asdict(env_cfg))
 
     seeds = [10_000_000 + args.seed * 100_000 + i for i in range(args.rollouts)]
-    cut = _success_threshold(args.env)
+    cut = envs.success_threshold(args.env)
     result: dict[str, Any] = {
         "env": args.env,
         "T": args.T,
@@ -226,7 +223,7 @@ def cmd_expert_eval(args) -> dict[str, Any]:
     seeds = [20_000_000 + i for i in range(args.episodes)]
     t = time.perf_counter()
     rolls = expert_rollouts(make_env, expert, seeds)
-    stats = summarise(rolls, _success_threshold(args.env))
+    stats = summarise(rolls, envs.success_threshold(args.env))
     steps = sum(r.steps for r in rolls)
     stats["mean_steps"] = steps / len(rolls)
     stats["control_steps_per_s"] = steps / (time.perf_counter() - t)
@@ -368,7 +365,13 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--env", required=True, choices=envs.names())
     c.add_argument("--episodes", type=int, default=1000)
     c.add_argument("--out", required=True)
-    c.add_argument("--T", type=int, default=2, help="image period of the data (T0)")
+    c.add_argument(
+        "--T",
+        type=int,
+        default=None,
+        help="image period of the data (T0; default: the environment's, 2 for "
+        "Ball-in-Cup, 10 for Cloth-Covering)",
+    )
     c.add_argument("--seed", type=int, default=0)
     c.add_argument("--workers", type=int, default=2)
     c.set_defaults(func=cmd_collect)

@@ -17,7 +17,7 @@ def run(env, seed, steps=12):
     traj = [obs]
     rng = np.random.default_rng(seed)
     for _ in range(steps):
-        obs, r, term, trunc, _ = env.step(rng.uniform(-1, 1, 2))
+        obs, r, term, trunc, _ = env.step(rng.uniform(-1, 1, env.action_space.shape))
         traj.append(obs)
         if term or trunc:
             break
@@ -59,7 +59,7 @@ def test_rates(name):
     times = list(obs["x_t"])
     new_at = []
     for k in range(1, 10):
-        obs, *_ = env.step(np.zeros(2))
+        obs, *_ = env.step(np.zeros(env.action_space.shape))
         times.extend(obs["x_t"])
         if obs["image_new"]:
             new_at.append(k)
@@ -137,7 +137,7 @@ def test_timestamp_jitter_keeps_streams_ordered():
     h = env.config.control_dt / env.config.N
     times = []
     for _ in range(20):
-        obs, *_ = env.step(np.zeros(2))
+        obs, *_ = env.step(np.zeros(env.action_space.shape))
         times.extend(obs["x_t"])
     gaps = np.diff(times)
     assert np.all(gaps > 0)

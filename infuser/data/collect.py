@@ -31,6 +31,10 @@ def make_expert(name: str, env: Any) -> Callable[[dict[str, Any]], np.ndarray]:
     """The privileged expert of a registered environment."""
     if name == "oscillator":
         return env.expert
+    if name == "cc":
+        from ..experts.cloth_expert import ClothExpert
+
+        return ClothExpert()
     from ..experts import load_expert
 
     return load_expert(name)
@@ -102,7 +106,7 @@ def _collect_one(args: tuple[str, int, int]) -> dict[str, Any]:
         "index": index,
         "steps": ep.num_steps,
         "return": float(rewards.sum()),
-        "success": bool((rewards > 0).any()),
+        "success": bool(rewards.max() > envs.success_threshold(_worker["name"])),
     }
 
 

@@ -8,13 +8,19 @@ from typing import Any
 
 from .ball_in_cup import BallInCupConfig as BallInCupConfig
 from .ball_in_cup import BallInCupEnv as BallInCupEnv
+from .cloth import ClothConfig as ClothConfig
+from .cloth import ClothEnv as ClothEnv
 from .oscillator import OscillatorConfig as OscillatorConfig
 from .oscillator import OscillatorEnv as OscillatorEnv
 
-_REGISTRY: dict[str, tuple[Callable[..., Any], Any]] = {
-    "oscillator": (OscillatorEnv, OscillatorConfig()),
-    "bic": (BallInCupEnv, BallInCupConfig()),
-    "vbic": (BallInCupEnv, BallInCupConfig(variable=True, max_steps=120)),
+# name -> (class, default config, the r_max above which an episode succeeded: a
+# catch is reward 1 in Ball-in-Cup, the cloth must cover at least 95% of the block,
+# and the oscillator must end within 0.05 of its goal).
+_REGISTRY: dict[str, tuple[Callable[..., Any], Any, float]] = {
+    "oscillator": (OscillatorEnv, OscillatorConfig(), -0.05),
+    "bic": (BallInCupEnv, BallInCupConfig(), 0.5),
+    "vbic": (BallInCupEnv, BallInCupConfig(variable=True, max_steps=120), 0.5),
+    "cc": (ClothEnv, ClothConfig(), 0.95 - 1e-9),
 }
 
 
@@ -24,6 +30,11 @@ def names() -> tuple[str, ...]:
 
 def default_config(name: str) -> Any:
     return _lookup(name)[1]
+
+
+def success_threshold(name: str) -> float:
+    """An episode succeeded when its r_max exceeds this."""
+    return _lookup(name)[2]
 
 
 def _lookup(name: str):
@@ -37,5 +48,5 @@ def _lookup(name: str):
 
 def make(name: str, **overrides: Any) -> Any:
     """Build a registered environment; `overrides` replace config fields."""
-    cls, config = _lookup(name)
+    cls, config, _ = _lookup(name)
     return cls(dataclasses.replace(config, **overrides))

@@ -1,0 +1,108 @@
+"""Cloth-Covering: the coverage reward against cloth placements whose answer is
+known, the grasp constraint, the inverse kinematics and the scripted expert."""
+
+import numpy as np
+import pytest
+
+from infuser import envs
+from infuser.envs.cloth import BLOCK_HALF, CLOTH_COUNT, CLOTH_SPACING
+from infuser.experts.cloth_expert import ClothExpert
+
+
+def place_cloth(env, centre_xy, z):
+    """Lay the cloth flat with its centre vertex at (centre_xy, z)."""
+    rest = env._verts_rest
+    target = rest - rest[len(rest) // 2] + np.array([*centre_xy, z])
+    for k in range(3):
+        env.data.qpos[env._vert_q + k] = target[:, k] - rest[:, k]
+    import mujoco
+
+    mujoco.mj_forward(env.model, env.data)
+    np.testing.assert_allclose(env.cloth_vertices(), target, atol=1e-9)
+
+
+@pytest.fixture(scope="module")
+def env():
+    return envs.make("cc", render=False)
+
+
+def test_coverage_follows_where_the_cloth_lies(env):
+    _, info = env.reset(seed=5)
+    block = info["privileged"]["block_pos"]
+    top = block[2] + BLOCK_HALF[2] + 0.01
+    assert info["privileged"]["coverage"] == 0.0  # the cloth starts clear
+    assert env._block_pixels >= 50
+    place_cloth(env, block[:2], top)
+    assert env.coverage() == 1.0
+    # The cloth's edge on the block's centre line (along y): half the top face.
+    half = (CLOTH_COUNT - 1) * CLOTH_SPACING / 2
+    place_cloth(env, block[:2] + [0.0, half], top)
+    assert env.coverage() == pytest.approx(0.5, abs=0.1)
+    place_cloth(env, block[:2] + [0.0, 2 * half + 0.1], top)
+    assert env.coverage() == 0.0
+
+
+def drive(env, info, goal, close, steps):
+    for _ in range(steps):
+        p = info["privileged"]
+        move = np.clip((goal - p["target"]) / 0.02, -1, 1)
+        grip = [-1.0, 1.0] if close else [1.0, -1.0]
+        *_, info = env.step(np.r_[move, grip])
+    return info
+
+
+def test_ik_reaches_the_target_with_the_hand_pointing_down(env):
+    _, info = env.reset(seed=1)
+    goal = np.array([0.5, 0.1, 0.12])
+    info = drive(env, info, goal, False, 40)
+    np.testing.assert_allclose(info["privileged"]["grip_pos"], goal, atol=5e-3)
+    z = env.data.site_xmat[env._ik.site].reshape(3, 3)[:, 2]
+    assert z @ [0, 0, -1] > 0.99
+
+
+def test_grasp_binds_the_vertices_inside_the_hand_and_release_frees_them(env):
+    _, info = env.reset(seed=2)
+    centre = info["privileged"]["cloth_centre"]
+    info = drive(env, info, centre + [0, 0, 0.012], False, 40)
+    info = drive(env, info, centre + [0, 0, 0.012], True, 1)
+    # Across the hand (5.8 cm) reach the centre and its four grid neighbours (5 cm
+    # away), not the diagonal ones (7.1 cm).
+    assert info["privileged"]["grasped"] == 5
+    held = env.data.eq_active[env._grasp_eq].astype(bool)
+    rel0 = env.cloth_vertices()[held] - info["privileged"]["grip_pos"]
+    info = drive(env, info, centre + [0, 0, 0.2], True, 15)
+    rel1 = env.cloth_vertices()[held] - info["privileged"]["grip_pos"]
+    assert info["privileged"]["grip_pos"][2] > 0.15
+    # Held where they were in the hand (which may roll about its axis).
+    dist = np.linalg.norm
+    np.testing.assert_allclose(dist(rel1, axis=1), dist(rel0, axis=1), atol=5e-3)
+    z_held = env.cloth_vertices()[held][:, 2].mean()
+    info = drive(env, info, info["privileged"]["target"], False, 10)
+    assert info["privileged"]["grasped"] == 0
+    assert env.cloth_vertices()[held][:, 2].mean() < z_held - 0.05
+
+
+def test_actions_of_the_wrong_shape_or_not_finite_are_refused(env):
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=r"shape \(5,\)"):
+        env.step(np.zeros(2))
+    with pytest.raises(ValueError, match="finite"):
+        env.step(np.array([0, 0, np.nan, 0, 0]))
+
+
+def test_scripted_expert_covers_the_block():
+    env = envs.make("cc", render=False)
+    expert = ClothExpert()
+    r_max, r_sum = [], []
+    for seed in range(10):
+        _, info = env.reset(seed=40_000_000 + seed)
+        rs = []
+        while True:
+            _, r, term, trunc, info = env.step(expert(info))
+            rs.append(r)
+            if term or trunc:
+                break
+        r_max.append(max(rs))
+        r_sum.append(sum(rs))
+    assert np.mean(np.array(r_max) >= 0.95) >= 0.9
+    assert np.mean(r_sum) >= 37
