@@ -12,12 +12,12 @@
   and the hand's downward axis) turns the target into joint targets for position
   servos on the six arm joints.
 - Grasping: closing the gripper binds the cloth vertices inside the hand (within
-  5.8 cm of the grip point across, 3 cm along) to the hand with equality constraints switched on at run time; opening
-  releases them. A physical pinch of a flex between three mesh fingers needs a far
-  smaller time step and many more contacts than the 100 control steps/s this task
-  must run at, and the task is about where the cloth goes, not about the pinch. The
-  arm has no contacts for the same reason; nothing in the task brings it near the
-  table.
+  5.8 cm of the grip point across, 3 cm along) to the hand with equality
+  constraints switched on at run time; opening releases them. A physical pinch of
+  a flex between three mesh fingers needs a far smaller time step and many more
+  contacts than the 100 control steps/s this task must run at, and the task is
+  about where the cloth goes, not about the pinch. The arm has no contacts for the
+  same reason; nothing in the task brings it near the table.
 - High-rate sample (n = 28) at every physics step: sin and cos of the six arm joint
   angles, the three finger angles, the nine joint velocities, the grip point's
   position and the gripper status (1 closed, 0 open).
@@ -26,7 +26,8 @@
   renders, so only the cloth covers; the total comes from a render with the cloth
   hidden as well (once per episode: the block does not move).
 - Images: RGB from a fixed camera facing the arm across the table, every T control
-  steps (T0 = 10), dropped with probability p_drop. Privileged state lives in `info`, never in the observation.
+  steps (T0 = 10), dropped with probability p_drop. Privileged state lives in
+  `info`, never in the observation.
 """
 
 from __future__ import annotations
