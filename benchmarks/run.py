@@ -405,6 +405,61 @@ def env_report(steps: int, rollouts: int) -> None:
     )
 
 
+def cloth_report(episodes: int) -> None:
+    """Cloth-Covering driven by its scripted expert on one core, and where a control
+    step's time goes."""
+    import mujoco
+
+    from infuser import envs
+    from infuser.experts.cloth_expert import ClothExpert
+
+    print("\n4c. Cloth-Covering, scripted expert, one core (control steps/s)")
+    for render in (True, False):
+        env = envs.make("cc", render=render)
+        expert = ClothExpert()
+        steps = 0
+        t0 = time.perf_counter()
+        for s in range(episodes):
+            _, info = env.reset(seed=s)
+            while True:
+                *_, term, trunc, info = env.step(expert(info))
+                steps += 1
+                if term or trunc:
+                    break
+        rate = steps / (time.perf_counter() - t0)
+        label = "with images (T=10), reward" if render else "no images, reward"
+        print(f"   cc    {label:26s} {rate:8.0f}", flush=True)
+    # One expert episode again, timing its parts separately on the same states.
+    env = envs.make("cc", render=True)
+    expert = ClothExpert()
+    _, info = env.reset(seed=0)
+    m, d = env.model, env.data
+    physics = reward = image = 0.0
+    for _ in range(env.config.max_steps):
+        saved = mujoco.MjData(m)
+        mujoco.mj_copyData(saved, m, d)
+        t0 = time.perf_counter()
+        for _ in range(env.config.N):
+            mujoco.mj_step2(m, d)
+            mujoco.mj_step1(m, d)
+        t1 = time.perf_counter()
+        env.coverage()
+        t2 = time.perf_counter()
+        env._render()
+        t3 = time.perf_counter()
+        physics, reward, image = physics + t1 - t0, reward + t2 - t1, image + t3 - t2
+        mujoco.mj_copyData(d, m, saved)
+        *_, info = env.step(expert(info))
+    k = env.config.max_steps
+    print(
+        f"   per control step: physics ({env.config.N} x 2 ms) "
+        f"{physics / k * 1e3:.2f} ms, segmentation reward "
+        f"{reward / k * 1e3:.2f} ms, one image {image / k * 1e3:.2f} ms "
+        f"(every T = {env.config.T} steps)",
+        flush=True,
+    )
+
+
 def reference_check() -> None:
     from benchmarks.reference.check import main as check
 
@@ -417,10 +472,12 @@ def main() -> None:
     p.add_argument("--quick", action="store_true", help="few repetitions, a smoke run")
     p.add_argument(
         "--only",
-        default="check,online,train,env",
-        help="comma-separated sections to run (default: all of check,online,train,env)",
+        default="check,online,train,env,cc",
+        help="comma-separated sections to run (default: all of "
+        "check,online,train,env,cc)",
     )
     p.add_argument(ONE_CORE, action="store_true", help="(internal) online rows")
+    p.add_argument("--cc", action="store_true", help="(internal) with --one-core")
     p.add_argument("--train", default=None, help="(internal) one training row")
     args = p.parse_args()
     if args.train:
@@ -428,7 +485,10 @@ def main() -> None:
         return
     reps = 300 if args.quick else 3000
     if args.one_core:
-        online_report(reps)
+        if args.cc:
+            cloth_report(4 if args.quick else 20)
+        else:
+            online_report(reps)
         return
     ref = _have_reference()
     versions = f"jax {jax.__version__}"
@@ -439,9 +499,9 @@ def main() -> None:
         versions += f", torch {torch.__version__}, torchcde {torchcde.__version__}"
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, {versions}")
     only = set(args.only.split(","))
-    unknown = only - {"check", "online", "train", "env"}
+    unknown = only - {"check", "online", "train", "env", "cc"}
     if unknown:
-        p.error(f"unknown sections {sorted(unknown)}; have check,online,train,env")
+        p.error(f"unknown sections {sorted(unknown)}; have check,online,train,env,cc")
     if not ref:
         print("(no reference columns: pip install -e '.[reference]' to add them)")
     elif "check" in only:
@@ -454,6 +514,9 @@ def main() -> None:
         training_report(4 if args.quick else 20)
     if "env" in only:
         env_report(500 if args.quick else 3000, 4 if args.quick else 16)
+    if "cc" in only:
+        cmd = [sys.executable, "-m", "benchmarks.run", ONE_CORE, "--cc"]
+        subprocess.run(cmd + (["--quick"] if args.quick else []), check=True)
 
 
 if __name__ == "__main__":

@@ -18,6 +18,7 @@ from .checkpoint import CheckpointError, write_json_atomic
 from .config import MODELS, ActionSpec, preset
 from .data import DatasetError, collect_episodes, collect_to_store, load_episodes
 from .data.collect import make_expert
+from .data.dataset import metadata
 from .evaluate import expert_rollouts, policy_rollouts, summarise
 from .train import CHECKPOINT, TrainConfig, load_policy, member, train
 from .video import write_video
@@ -55,15 +56,25 @@ def _episodes(args):
 
 def _policy_config(args, eps):
     ep = eps[0]
+    dims = np.asarray(ep.actions.values).reshape(ep.num_steps, -1).shape[1]
+    spec = ActionSpec(dims)
+    if args.data:
+        # Collected stores say which dims are binary; older ones were all continuous.
+        stored = metadata(args.data).get("action")
+        if stored is not None:
+            spec = ActionSpec(**stored)
+        if spec.dim != dims:
+            raise SystemExit(
+                f"Dataset {args.data} says actions have {spec.dim} dims, its "
+                f"episodes have {dims}."
+            )
     return preset(
         args.preset,
         model=args.model,
         image_shape=tuple(ep.images.values.shape[1:]),
         sensor_dim=ep.sensor_values().shape[1],
         samples_per_step=ep.samples_per_step,
-        action=ActionSpec(
-            np.asarray(ep.actions.values).reshape(ep.num_steps, -1).shape[1]
-        ),
+        action=spec,
         interpolation=args.interpolation,
     )
 
@@ -207,6 +218,35 @@ def cmd_expert_train(args) -> None:
         log=console.print,
     )
     console.print(f"saved the {expert.env} expert")
+
+
+def cmd_expert_frames(args) -> None:
+    """The expert's episode at its start, the first step it holds the cloth (or the
+    middle step, where nothing is grasped) and its end."""
+    from .video import write_frames
+
+    env = envs.make(args.env, T=1, image_size=args.size)
+    expert = make_expert(args.env, env)
+    obs, info = env.reset(seed=args.seed)
+    frames = [("start", obs["image"])]
+    rewards: list[float] = []
+    middle = None
+    while True:
+        obs, r, term, trunc, info = env.step(expert(info))
+        rewards.append(r)
+        k = info["step"]
+        held = info["privileged"].get("grasped", 0) > 0
+        if middle is None and (held or k == env.config.max_steps // 2):
+            middle = (f"{'grasp' if held else 'middle'}, step {k}", obs["image"])
+        if term or trunc:
+            break
+    assert middle is not None
+    frames += [middle, (f"end, step {k}, reward {rewards[-1]:.2f}", obs["image"])]
+    path = write_frames(args.out, frames)
+    console.print(
+        f"{args.env} seed {args.seed}: r_max {max(rewards):.3f}, "
+        f"r_sum {sum(rewards):.2f}; wrote {path}"
+    )
 
 
 def cmd_expert_eval(args) -> dict[str, Any]:
@@ -430,6 +470,12 @@ def build_parser() -> argparse.ArgumentParser:
     xe.add_argument("--env", required=True, choices=envs.names())
     xe.add_argument("--episodes", type=int, default=500)
     xe.set_defaults(func=cmd_expert_eval)
+    xf = xs.add_parser("frames", help="a PNG of one expert episode's key frames")
+    xf.add_argument("--env", required=True, choices=envs.names())
+    xf.add_argument("--seed", type=int, default=0)
+    xf.add_argument("--size", type=int, default=256, help="image side in pixels")
+    xf.add_argument("--out", required=True)
+    xf.set_defaults(func=cmd_expert_frames)
 
     d = sub.add_parser("demo", help="collect, train and evaluate end to end")
     d.add_argument("--out", default="runs/demo")

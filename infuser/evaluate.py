@@ -122,7 +122,7 @@ def policy_rollouts(
             carry, raw = with_images(carry, images, jnp.asarray(new), *args)
         else:
             carry, raw = without_images(carry, *args)
-        act = policy.norm.action(raw, spec)
+        act = envs_[0].action_spec.for_env(policy.norm.action(raw, spec))
         for b in np.flatnonzero(alive):
             if b < len(frames):
                 frames[b].append(

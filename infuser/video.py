@@ -61,3 +61,18 @@ def write_video(
     plt.close(fig)
     imageio.mimsave(path, frames, duration=control_dt * 1000 * 2, loop=0)
     return path
+
+
+def write_frames(path: str | Path, frames: list[tuple[str, np.ndarray]]) -> Path:
+    """One PNG of titled frames side by side."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig, axes = plt.subplots(1, len(frames), figsize=(3 * len(frames), 3.3))
+    for ax, (title, image) in zip(np.atleast_1d(axes), frames, strict=True):
+        ax.imshow(image)
+        ax.set_title(title, fontsize=9)
+        ax.axis("off")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path

@@ -57,7 +57,7 @@ def expert_episode(
     while True:
         a = np.asarray(expert(info), np.float32)
         u_t.append(env.time)
-        us.append(a)
+        us.append(env.action_spec.stored(a))
         obs, r, terminated, truncated, info = env.step(a)
         rewards.append(r)
         priv.append(info["privileged"])
@@ -123,7 +123,10 @@ def collect_to_store(
     """Collect episodes 0..count-1 into the dataset at `out`, skipping those already
     complete; returns counts and throughput."""
     cfg = dataclasses.asdict(config)
-    dataset.create_or_open(out, {"env": name, "env_config": cfg, "seed": seed})
+    spec = dataclasses.asdict(envs.action_spec(name))
+    dataset.create_or_open(
+        out, {"env": name, "env_config": cfg, "seed": seed, "action": spec}
+    )
     have = set(dataset.complete_indices(out))
     todo = [(str(out), i, seed) for i in range(count) if i not in have]
     results: list[dict[str, Any]] = []

@@ -32,6 +32,11 @@ def default_config(name: str) -> Any:
     return _lookup(name)[1]
 
 
+def action_spec(name: str) -> Any:
+    """How the environment's actions split into continuous and binary dims."""
+    return _lookup(name)[0].action_spec
+
+
 def success_threshold(name: str) -> float:
     """An episode succeeded when its r_max exceeds this."""
     return _lookup(name)[2]

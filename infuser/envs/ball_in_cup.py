@@ -30,6 +30,7 @@ import gymnasium as gym  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
+from ..config import ActionSpec  # noqa: E402
 from .multirate import observation, observation_space  # noqa: E402
 
 NOMINAL_STRING = 0.3
@@ -135,6 +136,7 @@ def _shared_renderer(size: int) -> mujoco.Renderer:
 
 class BallInCupEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 50}
+    action_spec = ActionSpec(continuous=2)
 
     def __init__(self, config: BallInCupConfig = BallInCupConfig()):
         self.config = config

@@ -45,6 +45,7 @@ import gymnasium as gym  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
+from ..config import ActionSpec  # noqa: E402
 from .multirate import observation, observation_space  # noqa: E402
 
 PHYSICS_DT = 0.002
@@ -63,6 +64,9 @@ FINGER_OPEN, FINGER_CLOSED = 0.2, 1.1
 SENSOR_DIM = 28
 # Geom groups: the arm in 1 so the reward renders can hide it; the block in 2.
 ARM_GROUP, BLOCK_GROUP = 1, 2
+# As a plain int: comparing an array with the enum itself goes element by element
+# through Python (2.7 ms for a 64x64 frame).
+_GEOM = int(mujoco.mjtObj.mjOBJ_GEOM)
 
 _SCENE = f"""
 <mujoco model="cloth_covering">
@@ -75,7 +79,7 @@ _SCENE = f"""
     <light pos="0.4 0 1.5" dir="0 0 -1" directional="true"/>
     <geom name="table" type="plane" size="1 1 0.05" rgba="0.55 0.45 0.35 1"/>
     <camera name="top" pos="0.465 0 0.9" xyaxes="0 -1 0 1 0 0" fovy="40"/>
-    <camera name="front" pos="1.05 0 0.65" xyaxes="0 1 0 -0.77 0 0.64" fovy="50"/>
+    <camera name="front" pos="1.15 0 0.8" xyaxes="0 1 0 -0.77 0 0.64" fovy="58"/>
     <body name="block" mocap="true" pos="0.45 0.15 {BLOCK_HALF[2]}">
       <geom name="block" type="box" size="{" ".join(map(str, BLOCK_HALF))}"
             rgba="0.85 0.15 0.1 1" group="{BLOCK_GROUP}"/>
@@ -98,7 +102,7 @@ class ClothConfig:
     T: int = 10
     p_drop: float = 0.0
     image_size: int = 64
-    reward_size: int = 64
+    reward_size: int = 128  # the segmentation renders: ~300 block pixels
     N: int = 20
     max_steps: int = 120
     jitter: float = 0.0  # timestamp jitter, as a fraction of the sample spacing
@@ -251,6 +255,8 @@ def _shared_renderer(size: int, segmentation: bool) -> mujoco.Renderer:
 
 class ClothEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 25}
+    # Move x, y, z, then the gripper (stored as 0/1, taken as open/close logits).
+    action_spec = ActionSpec(continuous=3, binary=1)
 
     def __init__(self, config: ClothConfig = ClothConfig()):
         self.config = config
@@ -342,9 +348,7 @@ class ClothEnv(gym.Env):
         renderer = _shared_renderer(self.config.reward_size, True)
         renderer.update_scene(self.data, camera="top", scene_option=option)
         seg = renderer.render()
-        return (seg[..., 0] == self._block_geom) & (
-            seg[..., 1] == mujoco.mjtObj.mjOBJ_GEOM
-        )
+        return (seg[..., 0] == self._block_geom) & (seg[..., 1] == _GEOM)
 
     def coverage(self) -> float:
         visible = int(self._segment(self._seg_option).sum())

@@ -14,6 +14,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from ..config import ActionSpec
 from .multirate import observation, observation_space
 
 
@@ -58,6 +59,7 @@ class OscillatorEnv(gym.Env):
     Privileged state goes in `info["privileged"]`."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
+    action_spec = ActionSpec(continuous=2)
     sensor_dim = 4
     action_dim = 2
 
