@@ -106,3 +106,39 @@ def test_scripted_expert_covers_the_block():
         r_sum.append(sum(rs))
     assert np.mean(np.array(r_max) >= 0.95) >= 0.9
     assert np.mean(r_sum) >= 37
+
+
+def test_action_spec_stores_the_gripper_as_0_1_and_gives_it_back_as_logits():
+    spec = envs.action_spec("cc")
+    env_actions = np.array([[0.1, -0.2, 0.3, 2.0, -1.0], [0.0, 0.5, -1.0, -0.3, 0.4]])
+    stored = spec.stored(env_actions)
+    np.testing.assert_array_equal(stored[:, 3], [0.0, 1.0])
+    np.testing.assert_array_equal(stored[:, :3], env_actions[:, :3])
+    back = spec.for_env(stored)
+    np.testing.assert_array_equal(back[:, 3:], [[1.0, -1.0], [-1.0, 1.0]])
+    np.testing.assert_array_equal(spec.stored(back), stored)
+    with pytest.raises(ValueError, match="5 dims"):
+        spec.stored(np.zeros((2, 4)))
+
+
+def test_collected_cloth_store_records_the_binary_gripper(tmp_path):
+    from types import SimpleNamespace
+
+    from infuser.cli import _policy_config
+    from infuser.data import collect_to_store, load_episodes
+    from infuser.data.dataset import metadata
+
+    out = tmp_path / "cc"
+    cfg = envs.default_config("cc")
+    stats = collect_to_store("cc", cfg, 1, out, workers=1, progress=False)
+    assert stats["success"] == 1.0
+    assert metadata(out)["action"] == {"continuous": 3, "binary": 1}
+    (ep,) = load_episodes(out)
+    u = np.asarray(ep.actions.values)
+    assert u.shape == (cfg.max_steps, 4)
+    assert set(np.unique(u[:, 3])) == {0.0, 1.0}  # the hand closes and opens again
+    assert ep.images.values.shape[0] == cfg.max_steps // cfg.T  # the last is unseen
+    args = SimpleNamespace(
+        data=str(out), preset="cpu", model="sb", interpolation="cubic"
+    )
+    assert _policy_config(args, [ep]).action == envs.action_spec("cc")
