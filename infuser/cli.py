@@ -365,6 +365,52 @@ def cmd_demo(args) -> None:
     console.print(f"demo finished; outputs in {out}")
 
 
+def _grid(args):
+    from .experiment import Grid, get_preset, parse_models
+
+    try:
+        exp = get_preset(args.preset)
+        models = parse_models(args.models)
+        grid = Grid(
+            args.root,
+            args.env,
+            exp,
+            seeds=args.seeds,
+            log=console.print,
+            workers=args.workers,
+        )
+    except (ValueError, DatasetError) as e:
+        raise SystemExit(str(e)) from None
+    return grid, models
+
+
+def cmd_experiment_throttled(args) -> None:
+    grid, models = _grid(args)
+    Ts = [int(t) for t in args.T.split(",")] if args.T else list(grid.proto.Ts)
+    grid.throttled(models, Ts)
+    console.print(f"throttled grid complete under {grid.dir}")
+
+
+def cmd_experiment_dropped(args) -> None:
+    grid, models = _grid(args)
+    modes = tuple(m.strip() for m in args.modes.split(","))
+    bad = [m for m in modes if m not in ("stale", "continue")]
+    if bad:
+        raise SystemExit(f"Unknown drop modes {bad}; expected stale and/or continue.")
+    grid.dropped(models, modes)
+    console.print(f"dropped grid complete under {grid.dir}")
+
+
+def cmd_experiment_report(args) -> None:
+    import sys
+
+    from .report import build_report
+
+    command = "infuser " + " ".join(sys.argv[1:]) if sys.argv[1:] else "report"
+    path = build_report(args.root, args.out, command=command, gifs=args.gifs)
+    console.print(f"wrote {path}")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="infuser", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -470,6 +516,34 @@ def build_parser() -> argparse.ArgumentParser:
     xe.add_argument("--env", required=True, choices=envs.names())
     xe.add_argument("--episodes", type=int, default=500)
     xe.set_defaults(func=cmd_expert_eval)
+
+    ex = sub.add_parser(
+        "experiment", help="the paper's Throttled-BC / Dropped-BC grids and report"
+    )
+    es = ex.add_subparsers(dest="experiment_command", required=True)
+    for name, func, text in (
+        ("throttled", cmd_experiment_throttled, "train at T0, fine-tune at each T"),
+        ("dropped", cmd_experiment_dropped, "fine-tune at p_drop 0.1, sweep p_drop"),
+    ):
+        g = es.add_parser(name, help=text)
+        g.add_argument("--env", required=True, choices=envs.names())
+        g.add_argument("--models", default="infuser,sb,masb,ndp")
+        g.add_argument("--seeds", type=int, default=3)
+        g.add_argument("--preset", default="cpu", help="cpu, paper or smoke")
+        g.add_argument("--root", default="runs/experiments")
+        g.add_argument("--workers", type=int, default=2, help="collection workers")
+        if name == "throttled":
+            g.add_argument(
+                "--T", default=None, help="comma-separated (default: the paper's)"
+            )
+        else:
+            g.add_argument("--modes", default="stale,continue")
+        g.set_defaults(func=func)
+    er = es.add_parser("report", help="tables, figures and GIFs from the run dirs")
+    er.add_argument("--root", default="runs/experiments")
+    er.add_argument("--out", default="results/experiments")
+    er.add_argument("--gifs", type=int, default=2, help="rollouts per GIF (0: none)")
+    er.set_defaults(func=cmd_experiment_report)
     xf = xs.add_parser("frames", help="a PNG of one expert episode's key frames")
     xf.add_argument("--env", required=True, choices=envs.names())
     xf.add_argument("--seed", type=int, default=0)

@@ -72,6 +72,13 @@ class EncoderConfig:
     width: int = 16
     embed: int = 32
     stem_stride: int = 2
+    # Average-pool the input image by this factor first: a cheap lower resolution
+    # that, unlike rendering smaller, keeps a 3-pixel ball visible as a blob.
+    pool: int = 1
+
+    def __post_init__(self) -> None:
+        if min(self.width, self.embed, self.stem_stride, self.pool) < 1:
+            raise ValueError(f"EncoderConfig fields must be >= 1, got {self}.")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -12,6 +12,7 @@ import dataclasses
 from collections.abc import Callable
 from typing import Any
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -30,51 +31,38 @@ class Rollout:
         return dataclasses.asdict(self)
 
 
-def _batched_fns(policy: AbstractPolicy):
-    """Jitted lockstep functions over a batch of environments: one policy call per
-    control step, restarting the envs that begin an interval and stepping the
-    rest."""
+def _restart_or_step(policy, carry, z_s, restart, tau, x):
+    """One policy call for a batch of environments: restart the ones that begin an
+    interval, step the rest."""
+    fresh, u0 = jax.vmap(lambda z, x0: online_restart(policy, z, x0))(z_s, x[:, -1])
+    moved, u = jax.vmap(lambda c, t, xs: online_step(policy, c, t, xs))(carry, tau, x)
 
-    def restart_or_step(carry, z_s, restart, tau, x):
-        fresh, u0 = jax.vmap(lambda z, x0: online_restart(policy, z, x0))(z_s, x[:, -1])
-        moved, u = jax.vmap(lambda c, t, xs: online_step(policy, c, t, xs))(
-            carry, tau, x
-        )
+    # Restarted envs take the fresh branch; their stepped branch (samples stamped
+    # before the new interval) is discarded, never read.
+    def pick(a, b):
+        return jnp.where(restart.reshape(-1, *([1] * (a.ndim - 1))), a, b)
 
-        # Restarted envs take the fresh branch; their stepped branch (samples
-        # stamped before the new interval) is discarded, never read.
-        def pick(a, b):
-            return jnp.where(restart.reshape(-1, *([1] * (a.ndim - 1))), a, b)
-
-        return jax.tree_util.tree_map(pick, fresh, moved), pick(u0, u)
-
-    @jax.jit
-    def with_images(carry, images, new, restart, tau, x):
-        z_new = jax.vmap(lambda im: embed(policy, im))(images)
-        z_s = jnp.where(new[:, None], z_new, carry.z_s)
-        return restart_or_step(carry, z_s, restart, tau, x)
-
-    @jax.jit
-    def without_images(carry, restart, tau, x):
-        return restart_or_step(carry, carry.z_s, restart, tau, x)
-
-    return with_images, without_images
+    return jax.tree_util.tree_map(pick, fresh, moved), pick(u0, u)
 
 
-# A few policies' compiled lockstep functions, so repeated evaluations of the same
-# policy (small batches, one environment at a time) do not recompile. The entry
-# holds the policy itself, so its id cannot be reused while cached.
-_COMPILED: dict[int, tuple[AbstractPolicy, Any]] = {}
+# The policy is an argument, not a closure: every checkpoint of the same
+# architecture shares one compiled function, so evaluating during training, or
+# one environment at a time, never recompiles.
+@eqx.filter_jit
+def _with_images(policy, carry, images, new, restart, tau, x):
+    z_new = jax.vmap(lambda im: embed(policy, im))(images)
+    z_s = jnp.where(new[:, None], z_new, carry.z_s)
+    return _restart_or_step(policy, carry, z_s, restart, tau, x)
 
 
-def _compiled(policy: AbstractPolicy):
-    hit = _COMPILED.get(id(policy))
-    if hit is None or hit[0] is not policy:
-        if len(_COMPILED) >= 4:
-            _COMPILED.pop(next(iter(_COMPILED)))
-        hit = (policy, _batched_fns(policy))
-        _COMPILED[id(policy)] = hit
-    return hit[1]
+@eqx.filter_jit
+def _without_images(policy, carry, restart, tau, x):
+    return _restart_or_step(policy, carry, carry.z_s, restart, tau, x)
+
+
+@eqx.filter_jit
+def _start(policy, images, x0):
+    return jax.vmap(lambda im, x: online_start(policy, im, x))(images, x0)
 
 
 def policy_rollouts(
@@ -91,7 +79,6 @@ def policy_rollouts(
     Returns the rollouts and, for the first `record` of them, per-step frames."""
     if drop_mode not in ("stale", "continue"):
         raise ValueError(f"drop_mode must be 'stale' or 'continue', got {drop_mode!r}.")
-    with_images, without_images = _compiled(policy)
     spec = policy.config.action
     envs_ = [make_env() for _ in seeds]
     B = len(envs_)
@@ -106,7 +93,7 @@ def policy_rollouts(
     # A carry of the right structure to start from; every env restarts at step 0.
     img0 = jnp.asarray(np.stack([o["image"] for o in obs]))
     x0 = jnp.asarray(np.stack([o["x"][-1] for o in obs]))
-    carry, _ = jax.vmap(lambda im, x: online_start(policy, im, x))(img0, x0)
+    carry, _ = _start(policy, img0, x0)
     k = 0
     while alive.any():
         t = k * dt
@@ -119,9 +106,9 @@ def policy_rollouts(
         args = (jnp.asarray(restart), jnp.asarray(tau, jnp.float32), jnp.asarray(x))
         if new.any():
             images = jnp.asarray(np.stack([o["image"] for o in obs]))
-            carry, raw = with_images(carry, images, jnp.asarray(new), *args)
+            carry, raw = _with_images(policy, carry, images, jnp.asarray(new), *args)
         else:
-            carry, raw = without_images(carry, *args)
+            carry, raw = _without_images(policy, carry, *args)
         act = envs_[0].action_spec.for_env(policy.norm.action(raw, spec))
         for b in np.flatnonzero(alive):
             if b < len(frames):

@@ -41,6 +41,7 @@ class ImageEncoder(eqx.Module):
     stem: eqx.nn.Conv2d
     blocks: tuple[_Block, ...]
     head: eqx.nn.Linear
+    pool: int = eqx.field(static=True)
 
     def __init__(self, channels: int, cfg: EncoderConfig, *, key: PRNGKeyArray):
         keys = jax.random.split(key, 6)
@@ -57,8 +58,14 @@ class ImageEncoder(eqx.Module):
             cin = cout
         self.blocks = tuple(blocks)
         self.head = eqx.nn.Linear(cin, cfg.embed, key=keys[5])
+        self.pool = cfg.pool
 
     def __call__(self, image: Float[Array, "H W C"]) -> Float[Array, " e"]:
+        if self.pool > 1:
+            H, W, C = image.shape
+            p = self.pool
+            image = image[: H - H % p, : W - W % p]
+            image = image.reshape(H // p, p, W // p, p, C).mean(axis=(1, 3))
         h = jax.nn.relu(self.stem(jnp.transpose(image, (2, 0, 1))))
         for block in self.blocks:
             h = block(h)

@@ -1,0 +1,446 @@
+"""The paper's protocols as a resumable grid: Throttled-BC and Dropped-BC.
+
+- Throttled-BC: each model trains at T0 on the expert dataset, then fine-tunes,
+  warm-started from its T0 weights, at every larger T on the same episodes re-paired.
+  Every `eval_every` training steps each seed runs `eval_rollouts` closed-loop
+  rollouts; a run's figure is the mean of its last `window` evaluations (the same
+  training steps for every model), then mean and sigma across seeds.
+- Dropped-BC: the T0 models fine-tune at p_drop = 0.1, then each seed is evaluated
+  over `drop_rollouts` rollouts at every p_drop in `drop_grid`, for both drop modes
+  ("stale": the interval restarts when an image was due, as the paper; "continue":
+  the interval runs on until an image arrives).
+
+Layout under `root/{env}-{preset}/`: `data/` (the expert dataset),
+`throttled/{model}/T{T}/` and `dropped/{model}/finetune/` (training run directories,
+each with `evals.jsonl` and, once complete, `result.json`), and
+`dropped/{model}/{mode}_p{p}.json`. A re-run skips whatever has its result file and
+resumes whatever was interrupted (training from its checkpoint, evaluations from
+the last step recorded).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import platform
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from . import envs
+from .checkpoint import write_json_atomic
+from .config import MODELS, ActionSpec, PolicyConfig, preset
+from .data import collect_to_store, load_episodes
+from .data.dataset import metadata
+from .evaluate import policy_rollouts, summarise
+from .streams import Episode
+from .train import CHECKPOINT, TrainConfig, load_policy, member, train
+
+DROP_MODES = ("stale", "continue")
+
+
+@dataclasses.dataclass(frozen=True)
+class ExperimentPreset:
+    """How big a grid runs. `paper` is the published scale (for a GPU); `cpu` is
+    sized for a 2-core machine; `smoke` is for tests."""
+
+    name: str
+    episodes: int
+    policy: str  # the policy-width preset: "cpu" or "paper"
+    pool: int  # average-pool input images by this factor (1: full resolution)
+    steps_t0: int
+    steps_finetune: int
+    eval_every: int
+    eval_rollouts: int
+    window: int  # evaluations averaged at the end of each run
+    drop_rollouts: int
+    drop_grid: tuple[float, ...] = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5)
+    encoder_width: int | None = None
+    width: int | None = None  # fusion and decoder widths
+
+    def __post_init__(self) -> None:
+        if self.window < 1 or self.steps_t0 < self.eval_every * self.window:
+            raise ValueError(
+                f"Preset {self.name}: the window ({self.window} evaluations every "
+                f"{self.eval_every} steps) must fit in {self.steps_t0} T0 steps."
+            )
+        if self.steps_finetune < self.eval_every * self.window:
+            raise ValueError(
+                f"Preset {self.name}: the window must fit in the "
+                f"{self.steps_finetune} fine-tuning steps."
+            )
+
+
+PRESETS = {
+    "paper": ExperimentPreset(
+        "paper",
+        episodes=1000,
+        policy="paper",
+        pool=1,
+        steps_t0=20_000,
+        steps_finetune=10_000,
+        eval_every=1000,
+        eval_rollouts=15,
+        window=5,
+        drop_rollouts=100,
+    ),
+    # Reduced from `paper`: 200 episodes, widths of the cpu policy preset, images
+    # pooled 64 -> 32, 1000 T0 steps and 500 fine-tuning steps, so the BiC
+    # Throttled grid (4 models x 4 T x 3 seeds) takes about 5 hours on 2 cores.
+    "cpu": ExperimentPreset(
+        "cpu",
+        episodes=200,
+        policy="cpu",
+        pool=2,
+        steps_t0=1000,
+        steps_finetune=500,
+        eval_every=250,
+        eval_rollouts=15,
+        window=2,
+        drop_rollouts=100,
+    ),
+    "smoke": ExperimentPreset(
+        "smoke",
+        episodes=6,
+        policy="cpu",
+        pool=1,
+        steps_t0=4,
+        steps_finetune=2,
+        eval_every=2,
+        eval_rollouts=2,
+        window=1,
+        drop_rollouts=2,
+        drop_grid=(0.0, 0.5),
+        encoder_width=4,
+        width=8,
+    ),
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvProtocol:
+    """Per-environment settings from the paper's appendix."""
+
+    Ts: tuple[int, ...]
+    batch_size: int
+    lr_t0: float
+    constant_lr_t0: bool
+    lr_finetune: float
+
+
+PROTOCOLS = {
+    "bic": EnvProtocol((2, 4, 6, 8), 128, 1e-3, True, 1e-4),
+    "vbic": EnvProtocol((2, 4, 6, 8), 128, 5e-4, False, 1e-4),
+    "cc": EnvProtocol((10, 20, 30), 64, 1e-4, False, 5e-5),
+    "oscillator": EnvProtocol((2, 4), 32, 1e-3, False, 1e-4),
+}
+
+# Evaluation episodes, apart from training data (collect seeds) and expert checks.
+_EVAL_SEED = 30_000_000
+
+
+def protocol(env: str) -> EnvProtocol:
+    try:
+        return PROTOCOLS[env]
+    except KeyError:
+        raise ValueError(
+            f"No experiment protocol for {env!r}; have {', '.join(sorted(PROTOCOLS))}."
+        ) from None
+
+
+def get_preset(name: str) -> ExperimentPreset:
+    try:
+        return PRESETS[name]
+    except KeyError:
+        raise ValueError(
+            f"Unknown experiment preset {name!r}; have {', '.join(PRESETS)}."
+        ) from None
+
+
+def grid_dir(root: str | Path, env: str, preset_name: str) -> Path:
+    return Path(root) / f"{env}-{preset_name}"
+
+
+class Grid:
+    """One environment at one preset: its dataset, policies and run directories."""
+
+    def __init__(
+        self,
+        root: str | Path,
+        env: str,
+        exp: ExperimentPreset,
+        *,
+        seeds: int = 3,
+        log: Callable[[str], None] = print,
+        workers: int = 2,
+    ):
+        for check in (protocol, envs.default_config):
+            check(env)
+        self.env, self.exp, self.seeds, self.log = env, exp, seeds, log
+        self.proto = protocol(env)
+        self.dir = grid_dir(root, env, exp.name)
+        self.data = self.dir / "data"
+        cfg = envs.default_config(env)
+        T0 = self.proto.Ts[0]
+        if cfg.T != T0:
+            cfg = dataclasses.replace(cfg, T=T0)
+        stats = collect_to_store(
+            env, cfg, exp.episodes, self.data, seed=0, workers=workers, progress=False
+        )
+        if stats["new_episodes"]:
+            log(
+                f"{env}: collected {stats['new_episodes']} expert episodes "
+                f"({stats['steps_per_s']:.0f} control steps/s)"
+            )
+        self.meta = metadata(self.data)
+        self._episodes: list[Episode] | None = None
+
+    @property
+    def episodes(self) -> list[Episode]:
+        if self._episodes is None:
+            self._episodes = load_episodes(self.data)
+        return self._episodes
+
+    def policy_config(self, model: str) -> PolicyConfig:
+        ep = self.episodes[0]
+        pc = preset(
+            self.exp.policy,
+            model=model,
+            image_shape=tuple(ep.images.values.shape[1:]),
+            sensor_dim=ep.sensor_values().shape[1],
+            samples_per_step=ep.samples_per_step,
+            action=ActionSpec(**self.meta["action"]),
+        )
+        e = self.exp
+        encoder = dataclasses.replace(
+            pc.encoder, pool=e.pool, width=e.encoder_width or pc.encoder.width
+        )
+        pc = dataclasses.replace(pc, encoder=encoder)
+        if e.width is not None:
+            pc = dataclasses.replace(
+                pc, fusion_width=e.width, fusion_out=e.width, decoder_width=e.width
+            )
+        return pc
+
+    def make_env(self, T: int, p_drop: float = 0.0):
+        cfg = {**self.meta["env_config"], "T": T, "p_drop": p_drop}
+        return lambda: envs.make(self.env, **cfg)
+
+    def evaluate(
+        self, ckpt: Path, T: int, rollouts: int, p_drop=0.0, drop_mode="stale"
+    ) -> list[dict[str, float]]:
+        """r_max, r_sum and success of each seed over the same rollouts."""
+        ensemble, _ = load_policy(ckpt)
+        seeds = [_EVAL_SEED + i for i in range(rollouts)]
+        cut = envs.success_threshold(self.env)
+        out = []
+        for i in range(self.seeds):
+            rolls, _ = policy_rollouts(
+                self.make_env(T, p_drop),
+                member(ensemble, i),
+                seeds,
+                image_period=T,
+                drop_mode=drop_mode,
+            )
+            out.append(summarise(rolls, cut))
+        return out
+
+    # -- one training run with evaluations along the way ------------------------
+
+    def _tracked_run(
+        self,
+        run_dir: Path,
+        model: str,
+        T: int,
+        steps: int,
+        lr: float,
+        constant_lr: bool,
+        init_from: Path | None,
+        p_drop: float = 0.0,
+        track: bool = True,
+    ) -> dict[str, Any]:
+        result_path = run_dir / "result.json"
+        if result_path.exists():
+            return json.loads(result_path.read_text())
+        if init_from is not None and not init_from.exists():
+            raise RuntimeError(f"{run_dir} warm-starts from {init_from}, missing.")
+        run_dir.mkdir(parents=True, exist_ok=True)
+        e = self.exp
+        tc = TrainConfig(
+            T=T,
+            batch_size=self.proto.batch_size,
+            min_lr=lr,
+            constant_lr=constant_lr,
+            max_steps=steps,
+            eval_every=min(e.eval_every, 100),
+            checkpoint_every=e.eval_every,
+            seeds=self.seeds,
+            p_drop=p_drop,
+        )
+        pc = self.policy_config(model)
+        evals_path = run_dir / "evals.jsonl"
+        evals = _read_jsonl(evals_path)
+        done_steps = {r["step"] for r in evals}
+        targets = list(range(e.eval_every, steps + 1, e.eval_every)) if track else []
+        if not targets or targets[-1] != steps:
+            targets.append(steps)
+        t0 = time.perf_counter()
+        for target in targets:
+            if target in done_steps:
+                continue
+            train(
+                run_dir,
+                pc,
+                dataclasses.replace(tc, max_steps=target),
+                self.episodes,
+                resume=True,
+                init_from=init_from,
+                progress=False,
+            )
+            if not track:
+                continue
+            members = self.evaluate(run_dir / CHECKPOINT, T, e.eval_rollouts)
+            row = {"step": target, "members": members}
+            with evals_path.open("a") as f:
+                f.write(json.dumps(row) + "\n")
+            evals.append(row)
+            self.log(
+                f"  {run_dir.relative_to(self.dir)} step {target}: r_max "
+                + " ".join(f"{m['r_max_mean']:.3f}" for m in members)
+                + "  r_sum "
+                + " ".join(f"{m['r_sum_mean']:.2f}" for m in members)
+            )
+        result: dict[str, Any] = {
+            "model": model,
+            "T": T,
+            "steps": steps,
+            "p_drop": p_drop,
+            "seconds_this_session": time.perf_counter() - t0,
+        }
+        if track:
+            evals = sorted(evals, key=lambda r: r["step"])
+            window = evals[-e.window :]
+            per_seed = {
+                k: [
+                    float(np.mean([r["members"][i][f"{k}_mean"] for r in window]))
+                    for i in range(self.seeds)
+                ]
+                for k in ("r_max", "r_sum")
+            }
+            result.update(
+                window_steps=[r["step"] for r in window],
+                per_seed=per_seed,
+                **{
+                    f"{k}_{s}": float(getattr(np, s)(v))
+                    for k, v in per_seed.items()
+                    for s in ("mean", "std")
+                },
+            )
+        write_json_atomic(result_path, result)
+        return result
+
+    # -- the protocols ---------------------------------------------------------
+
+    def t0_dir(self, model: str) -> Path:
+        return self.dir / "throttled" / model / f"T{self.proto.Ts[0]}"
+
+    def throttled(self, models: list[str], Ts: list[int]) -> None:
+        T0 = self.proto.Ts[0]
+        if min(Ts) < T0:
+            raise ValueError(f"T must be >= T0 = {T0} for {self.env}, got {Ts}.")
+        # Every model at T0 first: the larger T warm-start from those weights.
+        for T in sorted(set(Ts) | {T0}):
+            for model in models:
+                self.log(f"{self.env} throttled {model} T={T}")
+                if T == T0:
+                    self._tracked_run(
+                        self.t0_dir(model),
+                        model,
+                        T0,
+                        self.exp.steps_t0,
+                        self.proto.lr_t0,
+                        self.proto.constant_lr_t0,
+                        None,
+                    )
+                else:
+                    self._tracked_run(
+                        self.dir / "throttled" / model / f"T{T}",
+                        model,
+                        T,
+                        self.exp.steps_finetune,
+                        self.proto.lr_finetune,
+                        False,
+                        self.t0_dir(model) / CHECKPOINT,
+                    )
+
+    def dropped(self, models: list[str], modes: tuple[str, ...] = DROP_MODES) -> None:
+        T0 = self.proto.Ts[0]
+        self.throttled(models, [T0])
+        for model in models:
+            self.log(f"{self.env} dropped {model}: fine-tune at p_drop 0.1")
+            ft = self.dir / "dropped" / model / "finetune"
+            self._tracked_run(
+                ft,
+                model,
+                T0,
+                self.exp.steps_finetune,
+                self.proto.lr_finetune,
+                False,
+                self.t0_dir(model) / CHECKPOINT,
+                p_drop=0.1,
+                track=False,
+            )
+            for mode in modes:
+                for p in self.exp.drop_grid:
+                    path = self.dir / "dropped" / model / f"{mode}_p{p:.1f}.json"
+                    if path.exists():
+                        continue
+                    members = self.evaluate(
+                        ft / CHECKPOINT, T0, self.exp.drop_rollouts, p, mode
+                    )
+                    write_json_atomic(
+                        path,
+                        {"model": model, "mode": mode, "p_drop": p, "members": members},
+                    )
+                    self.log(
+                        f"  {model} {mode} p_drop {p:.1f}: r_max "
+                        + " ".join(f"{m['r_max_mean']:.3f}" for m in members)
+                    )
+
+
+def _read_jsonl(path: Path) -> list[dict[str, Any]]:
+    """Rows of a JSON-lines file; a torn last line (an interrupted write) is
+    dropped, and so redone."""
+    if not path.exists():
+        return []
+    rows = []
+    lines = path.read_text().splitlines()
+    for k, line in enumerate(lines):
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            if k != len(lines) - 1:
+                raise RuntimeError(f"{path} line {k + 1} is corrupt.") from None
+            path.write_text("".join(x + "\n" for x in lines[:k]))
+    return rows
+
+
+def parse_models(text: str) -> list[str]:
+    models = [m.strip() for m in text.split(",") if m.strip()]
+    bad = [m for m in models if m not in MODELS]
+    if bad or not models:
+        raise ValueError(f"Unknown models {bad}; expected some of {', '.join(MODELS)}.")
+    return models
+
+
+def machine() -> str:
+    return f"{platform.machine()}, {platform.system()}, {_cores()} cores"
+
+
+def _cores() -> int:
+    import os
+
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1

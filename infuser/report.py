@@ -1,0 +1,385 @@
+"""The experiment report: Markdown tables in the layout of the paper's Table
+"all-stats" beside the paper's own numbers, Throttled-BC and Dropped-BC plots,
+test-loss curves and a few rollout GIFs, all built from the grid's run
+directories."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from .experiment import DROP_MODES, MODELS, PROTOCOLS, machine  # noqa: E402
+
+NAMES = {"infuser": "InFuser", "sb": "SB", "masb": "MA-SB", "ndp": "NDP"}
+
+# The paper's Table "all-stats": (mean, sigma) over 3 seeds, per T.
+PAPER: dict[str, dict[str, dict[str, list[tuple[float, float]]]]] = {
+    "cc": {
+        "r_max": {
+            "infuser": [(0.989, 0.005), (0.987, 0.002), (0.984, 0.002)],
+            "ndp": [(0.989, 0.004), (0.984, 0.008), (0.923, 0.017)],
+            "sb": [(0.984, 0.003), (0.99, 0.002), (0.99, 0.001)],
+            "masb": [(0.99, 0.004), (0.99, 0.002), (0.987, 0.001)],
+        },
+        "r_sum": {
+            "infuser": [(37.06, 0.86), (37.16, 0.23), (37.35, 0.67)],
+            "ndp": [(36.85, 0.58), (36.46, 0.58), (33.83, 0.86)],
+            "sb": [(36.34, 0.30), (37.25, 0.16), (37.28, 0.03)],
+            "masb": [(36.97, 0.36), (37.13, 0.34), (37.16, 0.11)],
+        },
+    },
+    "bic": {
+        "r_max": {
+            "infuser": [(0.975, 0.02), (0.878, 0.02), (0.745, 0.007), (0.601, 0.033)],
+            "ndp": [(0.976, 0.004), (0.748, 0.01), (0.533, 0.027), (0.378, 0.052)],
+            "sb": [(0.948, 0.006), (0.769, 0.01), (0.56, 0.085), (0.495, 0.018)],
+            "masb": [(0.943, 0.002), (0.714, 0.03), (0.6, 0.019), (0.516, 0.023)],
+        },
+        "r_sum": {
+            "infuser": [(3.30, 0.25), (2.35, 0.19), (1.14, 0.035), (-0.02, 0.28)],
+            "ndp": [(3.30, 0.05), (1.21, 0.11), (-0.4, 0.2), (-1.65, 0.395)],
+            "sb": [(3.09, 0.07), (1.46, 0.11), (-0.27, 0.71), (-0.77, 0.13)],
+            "masb": [(2.81, 0.07), (1.00, 0.24), (0.0, 0.15), (-0.63, 0.232)],
+        },
+    },
+    "vbic": {
+        "r_max": {
+            "infuser": [(0.973, 0.008), (0.861, 0.002), (0.717, 0.012), (0.617, 0.007)],
+            "ndp": [(0.973, 0.005), (0.817, 0.01), (0.585, 0.004), (0.394, 0.019)],
+            "sb": [(0.86, 0.013), (0.410, 0.011), (0.349, 0.002), (0.313, 0.013)],
+            "masb": [(0.920, 0.008), (0.566, 0.009), (0.411, 0.007), (0.357, 0.009)],
+        },
+        "r_sum": {
+            "infuser": [(3.30, 0.1), (1.85, 0.03), (0.452, 0.1), (-0.55, 0.05)],
+            "ndp": [(3.16, 0.06), (1.20, 0.02), (-0.856, 0.02), (-2.35, 0.15)],
+            "sb": [(1.69, 0.15), (-2.16, 0.08), (-2.65, 0.04), (-2.98, 0.11)],
+            "masb": [(2.51, 0.09), (-0.90, 0.07), (-2.06, 0.08), (-2.65, 0.07)],
+        },
+    },
+}
+
+METRICS = {"r_max": "r_max", "r_sum": "r_Σ"}
+
+
+def _load(path: Path) -> dict[str, Any] | None:
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def _cell(res: dict[str, Any] | None, key: str) -> str:
+    if res is None:
+        return "–"
+    return f"{res[f'{key}_mean']:.3f} ± {res[f'{key}_std']:.3f}"
+
+
+def throttled_results(grid: Path, env: str) -> dict[str, dict[int, dict[str, Any]]]:
+    out: dict[str, dict[int, dict[str, Any]]] = {}
+    for model in MODELS:
+        for T in PROTOCOLS[env].Ts:
+            res = _load(grid / "throttled" / model / f"T{T}" / "result.json")
+            if res is not None:
+                out.setdefault(model, {})[T] = res
+    return out
+
+
+def dropped_results(grid: Path) -> dict[str, dict[str, list[dict[str, Any]]]]:
+    out: dict[str, dict[str, list[dict[str, Any]]]] = {}
+    for model in MODELS:
+        for mode in DROP_MODES:
+            rows = [
+                json.loads(p.read_text())
+                for p in sorted((grid / "dropped" / model).glob(f"{mode}_p*.json"))
+            ]
+            if rows:
+                out.setdefault(model, {})[mode] = sorted(
+                    rows, key=lambda r: r["p_drop"]
+                )
+    return out
+
+
+def _claim(env: str, res: dict[str, dict[int, dict[str, Any]]]) -> list[str]:
+    """Whether InFuser beats every baseline by more than one sigma at T > T0:
+    its mean above each baseline's mean by more than the larger of the two sigmas."""
+    Ts = PROTOCOLS[env].Ts
+    lines = []
+    for key in ("r_max", "r_sum"):
+        for T in Ts[1:]:
+            ours = res.get("infuser", {}).get(T)
+            others = {m: res.get(m, {}).get(T) for m in MODELS if m != "infuser"}
+            if ours is None or any(v is None for v in others.values()):
+                lines.append(f"- {METRICS[key]}, T = {T}: not all four models ran.")
+                continue
+            beats = []
+            for m, r in others.items():
+                assert r is not None
+                gap = ours[f"{key}_mean"] - r[f"{key}_mean"]
+                sigma = max(ours[f"{key}_std"], r[f"{key}_std"])
+                beats.append((m, gap > sigma, gap, sigma))
+            verdict = "yes" if all(b for _, b, _, _ in beats) else "no"
+            detail = ", ".join(
+                f"{NAMES[m]} {g:+.3f} (σ {s:.3f})" for m, _, g, s in beats
+            )
+            lines.append(
+                f"- {METRICS[key]}, T = {T}: **{verdict}** (InFuser minus {detail})"
+            )
+    return lines
+
+
+def _throttled_tables(env: str, res) -> list[str]:
+    Ts = PROTOCOLS[env].Ts
+    out = []
+    for key, label in METRICS.items():
+        head = " | ".join(f"T={T} ours | T={T} paper" for T in Ts)
+        out += [
+            f"**{label}**",
+            "",
+            f"| model | {head} |",
+            "|---" * (1 + 2 * len(Ts)) + "|",
+        ]
+        for m in MODELS:
+            cells = []
+            for k, T in enumerate(Ts):
+                cells.append(_cell(res.get(m, {}).get(T), key))
+                mu, sd = PAPER[env][key][m][k] if env in PAPER else (np.nan, np.nan)
+                cells.append(f"{mu:.3f} ± {sd:.3f}" if np.isfinite(mu) else "–")
+            out.append(f"| {NAMES[m]} | " + " | ".join(cells) + " |")
+        out.append("")
+    return out
+
+
+def _plot_throttled(env: str, res, path: Path) -> None:
+    Ts = PROTOCOLS[env].Ts
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.4))
+    for ax, (key, label) in zip(axes, METRICS.items(), strict=True):
+        for i, m in enumerate(MODELS):
+            colour = f"C{i}"
+            have = [T for T in Ts if T in res.get(m, {})]
+            if have:
+                mu = np.array([res[m][T][f"{key}_mean"] for T in have])
+                sd = np.array([res[m][T][f"{key}_std"] for T in have])
+                ax.errorbar(
+                    have,
+                    mu,
+                    sd,
+                    color=colour,
+                    marker="o",
+                    capsize=3,
+                    label=f"{NAMES[m]} (ours)",
+                )
+            if env in PAPER:
+                pm = np.array([v[0] for v in PAPER[env][key][m]])
+                ax.plot(
+                    Ts,
+                    pm,
+                    color=colour,
+                    ls="--",
+                    alpha=0.5,
+                    label=f"{NAMES[m]} (paper)",
+                )
+        ax.set_xlabel("T (control steps per image)")
+        ax.set_ylabel(label)
+        ax.set_xticks(Ts)
+    axes[0].legend(fontsize=6, ncol=2)
+    fig.suptitle(f"Throttled-BC, {env}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _plot_dropped(env: str, res, path: Path) -> None:
+    fig, axes = plt.subplots(2, 2, figsize=(9, 6), squeeze=False)
+    for r, mode in enumerate(DROP_MODES):
+        for c, (key, label) in enumerate(METRICS.items()):
+            ax = axes[r][c]
+            for i, m in enumerate(MODELS):
+                rows = res.get(m, {}).get(mode)
+                if not rows:
+                    continue
+                p = np.array([row["p_drop"] for row in rows])
+                vals = np.array(
+                    [[mm[f"{key}_mean"] for mm in row["members"]] for row in rows]
+                )
+                mu, sd = vals.mean(1), vals.std(1)
+                ax.plot(p, mu, marker="o", color=f"C{i}", label=NAMES[m])
+                ax.fill_between(p, mu - sd, mu + sd, color=f"C{i}", alpha=0.2)
+            ax.set_xlabel("p_drop")
+            ax.set_ylabel(label)
+            ax.set_title(f"drop mode {mode}", fontsize=9)
+    axes[0][0].legend(fontsize=7)
+    fig.suptitle(f"Dropped-BC, {env}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _plot_loss(env: str, grid: Path, path: Path) -> bool:
+    Ts = PROTOCOLS[env].Ts
+    fig, axes = plt.subplots(1, len(Ts), figsize=(3.2 * len(Ts), 3), squeeze=False)
+    drew = False
+    for ax, T in zip(axes[0], Ts, strict=True):
+        for i, m in enumerate(MODELS):
+            rows = _metrics(grid / "throttled" / m / f"T{T}" / "metrics.jsonl")
+            rows = [r for r in rows if r.get("test_loss")]
+            if not rows:
+                continue
+            steps = [r["step"] for r in rows]
+            loss = np.array([r["test_loss"] for r in rows])
+            ax.plot(steps, loss.mean(1), color=f"C{i}", label=NAMES[m])
+            drew = True
+        ax.set_title(f"T = {T}", fontsize=9)
+        ax.set_xlabel("training step")
+        ax.set_yscale("log")
+    axes[0][0].set_ylabel("test loss (mean over seeds)")
+    axes[0][0].legend(fontsize=7)
+    fig.suptitle(f"Throttled-BC test loss, {env}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return drew
+
+
+def _metrics(path: Path) -> list[dict[str, Any]]:
+    if not path.exists():
+        return []
+    return [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
+
+
+def _gif(env: str, grid: Path, path: Path, rollouts: int) -> str | None:
+    """Rollouts of InFuser at the largest T it finished."""
+    from .data.dataset import metadata
+    from .envs import make
+    from .evaluate import policy_rollouts
+    from .train import CHECKPOINT, load_policy, member
+    from .video import write_video
+
+    for T in reversed(PROTOCOLS[env].Ts):
+        ckpt = grid / "throttled" / "infuser" / f"T{T}" / CHECKPOINT
+        if (ckpt.parent / "result.json").exists():
+            cfg = {**metadata(grid / "data")["env_config"], "T": T}
+            ensemble, _ = load_policy(ckpt)
+            _, frames = policy_rollouts(
+                lambda cfg=cfg: make(env, **cfg),
+                member(ensemble, 0),
+                [123 + i for i in range(rollouts)],
+                image_period=T,
+                record=rollouts,
+            )
+            write_video(path, frames, make(env, **cfg).config.control_dt)
+            return f"InFuser (seed 0) at T = {T}"
+    return None
+
+
+def build_report(
+    root: str | Path, out: str | Path, *, command: str, gifs: int = 2
+) -> Path:
+    """Write `out/report.md` and its figures from every grid found under `root`;
+    copy each run's evaluation JSON next to it."""
+    root, out = Path(root), Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    lines = [
+        "# Throttled-BC and Dropped-BC",
+        "",
+        f"- command: `{command}`",
+        f"- built: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}",
+        f"- machine: {machine()}",
+        "",
+        "Each cell is mean ± σ across seeds of each seed's mean over the last "
+        "evaluations of its run (see the preset); the paper's numbers sit beside "
+        "ours. – marks a run that has not finished.",
+        "",
+    ]
+    grids = sorted(p for p in root.iterdir() if p.is_dir() and "-" in p.name)
+    for grid in grids:
+        env, preset_name = grid.name.split("-", 1)
+        if env not in PROTOCOLS:
+            continue
+        lines += [f"## {env}, preset `{preset_name}`", ""]
+        res = throttled_results(grid, env)
+        lines += ["### Throttled-BC", ""]
+        lines += _throttled_tables(env, res)
+        fig = out / f"throttled_{env}_{preset_name}.png"
+        _plot_throttled(env, res, fig)
+        lines += [f"![Throttled-BC {env}]({fig.name})", ""]
+        loss_fig = out / f"loss_{env}_{preset_name}.png"
+        if _plot_loss(env, grid, loss_fig):
+            lines += [f"![test loss {env}]({loss_fig.name})", ""]
+        if env in ("bic", "vbic"):
+            lines += ["InFuser ahead of every baseline by more than one σ?", ""]
+            lines += _claim(env, res) + [""]
+        if env == "cc":
+            near = [
+                f"{NAMES[m]} T={T}: {r['r_max_mean']:.3f}"
+                for m, byT in res.items()
+                for T, r in byT.items()
+            ]
+            ok = all(
+                r["r_max_mean"] >= 0.95 for byT in res.values() for r in byT.values()
+            )
+            verdict = "yes" if ok and near else "no"
+            lines += [
+                f"All models near r_max ≈ 0.99 (≥ 0.95): **{verdict}** "
+                f"({', '.join(near) or 'no runs'})",
+                "",
+            ]
+        drop = dropped_results(grid)
+        lines += ["### Dropped-BC", ""]
+        if drop:
+            fig = out / f"dropped_{env}_{preset_name}.png"
+            _plot_dropped(env, drop, fig)
+            lines += [f"![Dropped-BC {env}]({fig.name})", ""]
+            lines += _dropped_table(drop)
+        else:
+            lines += ["No Dropped-BC runs yet.", ""]
+        if gifs:
+            gif = out / f"rollouts_{env}_{preset_name}.gif"
+            what = _gif(env, grid, gif, gifs)
+            if what:
+                lines += [f"Rollouts: {what}: ![rollouts]({gif.name})", ""]
+        _copy_evaluations(grid, out / "runs" / grid.name)
+    path = out / "report.md"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def _dropped_table(drop) -> list[str]:
+    out = []
+    for mode in DROP_MODES:
+        rows = {m: d[mode] for m, d in drop.items() if mode in d}
+        if not rows:
+            continue
+        ps = sorted({r["p_drop"] for v in rows.values() for r in v})
+        out += [
+            f"r_max, drop mode `{mode}`",
+            "",
+            "| model | " + " | ".join(f"p={p:.1f}" for p in ps) + " |",
+            "|---" * (1 + len(ps)) + "|",
+        ]
+        for m, v in rows.items():
+            by_p = {r["p_drop"]: r for r in v}
+            cells = []
+            for p in ps:
+                if p in by_p:
+                    vals = [mm["r_max_mean"] for mm in by_p[p]["members"]]
+                    cells.append(f"{np.mean(vals):.3f} ± {np.std(vals):.3f}")
+                else:
+                    cells.append("–")
+            out.append(f"| {NAMES[m]} | " + " | ".join(cells) + " |")
+        out.append("")
+    return out
+
+
+def _copy_evaluations(grid: Path, dest: Path) -> None:
+    """The per-run evaluation JSON (not checkpoints or datasets)."""
+    for p in grid.rglob("*.json*"):
+        rel = p.relative_to(grid)
+        if rel.parts[0] != "data" and p.suffix in (".json", ".jsonl"):
+            target = dest / rel
+            target.parent.mkdir(parents=True, exist_ok=True)
+            target.write_text(p.read_text())

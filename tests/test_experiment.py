@@ -1,0 +1,77 @@
+"""The experiment grid end to end at the smoke preset: both protocols, the report,
+and resuming an interrupted run."""
+
+import json
+
+import pytest
+
+from infuser.experiment import Grid, get_preset, parse_models
+from infuser.report import build_report
+
+
+@pytest.fixture(scope="module")
+def grid(tmp_path_factory):
+    root = tmp_path_factory.mktemp("exp")
+    g = Grid(root, "oscillator", get_preset("smoke"), seeds=2, log=lambda s: None)
+    g.throttled(["infuser", "sb"], [2, 4])
+    g.dropped(["infuser", "sb"])
+    return g
+
+
+def test_each_run_has_its_evaluations_and_result(grid):
+    for model in ("infuser", "sb"):
+        for T, steps in ((2, 4), (4, 2)):
+            run = grid.dir / "throttled" / model / f"T{T}"
+            evals = [
+                json.loads(x) for x in (run / "evals.jsonl").read_text().splitlines()
+            ]
+            assert [e["step"] for e in evals] == list(range(2, steps + 1, 2))
+            res = json.loads((run / "result.json").read_text())
+            assert res["window_steps"] == [steps]  # the window is the last evaluation
+            assert len(res["per_seed"]["r_max"]) == 2
+        for mode in ("stale", "continue"):
+            for p in (0.0, 0.5):
+                row = json.loads(
+                    (grid.dir / "dropped" / model / f"{mode}_p{p:.1f}.json").read_text()
+                )
+                assert len(row["members"]) == 2 and row["p_drop"] == p
+
+
+def test_a_rerun_skips_complete_runs_and_finishes_an_interrupted_one(grid):
+    run = grid.dir / "throttled" / "sb" / "T2"
+    evals = run / "evals.jsonl"
+    first = evals.read_text().splitlines()[0]
+    (run / "result.json").unlink()
+    # Interrupted while writing the second evaluation.
+    evals.write_text(first + "\n" + '{"step": 4, "memb')
+    untouched = (grid.dir / "throttled" / "infuser" / "T2" / "evals.jsonl").read_text()
+    grid.throttled(["infuser", "sb"], [2, 4])
+    rows = evals.read_text().splitlines()
+    assert rows[0] == first and [json.loads(r)["step"] for r in rows] == [2, 4]
+    assert (run / "result.json").exists()
+    assert (
+        grid.dir / "throttled" / "infuser" / "T2" / "evals.jsonl"
+    ).read_text() == untouched
+
+
+def test_report_has_every_table_and_figure(grid, tmp_path):
+    path = build_report(grid.dir.parent, tmp_path, command="test", gifs=1)
+    text = path.read_text()
+    for heading in ("### Throttled-BC", "**r_max**", "**r_Σ**", "### Dropped-BC"):
+        assert heading in text
+    assert "| InFuser | " in text and "| SB | " in text
+    assert "drop mode `stale`" in text and "drop mode `continue`" in text
+    for name in ("throttled", "loss", "dropped"):
+        png = tmp_path / f"{name}_oscillator_smoke.png"
+        assert png.stat().st_size > 1000 and png.name in text
+    assert (tmp_path / "rollouts_oscillator_smoke.gif").exists()
+    copied = tmp_path / "runs" / "oscillator-smoke" / "throttled" / "sb" / "T4"
+    assert (copied / "result.json").exists() and (copied / "evals.jsonl").exists()
+    assert not any((tmp_path / "runs").rglob("*.ckpt"))
+
+
+def test_bad_names_are_refused():
+    with pytest.raises(ValueError, match="Unknown models"):
+        parse_models("infuser,lstm")
+    with pytest.raises(ValueError, match="Unknown experiment preset"):
+        get_preset("huge")
