@@ -263,9 +263,13 @@ def _gif(env: str, grid: Path, path: Path, rollouts: int) -> str | None:
         ckpt = grid / "throttled" / "infuser" / f"T{T}" / CHECKPOINT
         if (ckpt.parent / "result.json").exists():
             cfg = {**metadata(grid / "data")["env_config"], "T": T}
+
+            def make_env(cfg: dict[str, Any] = cfg) -> Any:
+                return make(env, **cfg)
+
             ensemble, _ = load_policy(ckpt)
             _, frames = policy_rollouts(
-                lambda cfg=cfg: make(env, **cfg),
+                make_env,
                 member(ensemble, 0),
                 [123 + i for i in range(rollouts)],
                 image_period=T,
