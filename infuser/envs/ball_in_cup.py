@@ -32,6 +32,7 @@ import numpy as np  # noqa: E402
 
 from ..config import ActionSpec  # noqa: E402
 from .multirate import observation, observation_space  # noqa: E402
+from .rendering import make_renderer  # noqa: E402
 
 NOMINAL_STRING = 0.3
 IN_CUP_TO_FINISH = 5
@@ -110,18 +111,7 @@ def _template_model() -> mujoco.MjModel:
 
 
 def _make_renderer(model: mujoco.MjModel, size: int) -> mujoco.Renderer:
-    try:
-        renderer = mujoco.Renderer(model, size, size)
-    except mujoco.FatalError as e:
-        raise RuntimeError(
-            f"Could not create a MuJoCo renderer ({e}). Headless rendering "
-            "needs MUJOCO_GL=egl set before mujoco is first imported, or "
-            "pass render=False."
-        ) from e
-    flags = renderer.scene.flags
-    for flag in ("mjRND_SHADOW", "mjRND_REFLECTION", "mjRND_SKYBOX"):
-        flags[getattr(mujoco.mjtRndFlag, flag)] = False
-    return renderer
+    return make_renderer(model, size, ", or pass render=False")
 
 
 @functools.cache

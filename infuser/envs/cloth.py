@@ -47,6 +47,7 @@ import numpy as np  # noqa: E402
 
 from ..config import ActionSpec  # noqa: E402
 from .multirate import observation, observation_space  # noqa: E402
+from .rendering import make_renderer  # noqa: E402
 
 PHYSICS_DT = 0.002
 STEP_LENGTH = 0.02  # metres of target motion per unit action per control step
@@ -229,28 +230,14 @@ class _IK:
         return J.T @ np.linalg.solve(J @ J.T + self._damp, e)
 
 
-def _make_renderer(model: mujoco.MjModel, size: int, segmentation: bool):
-    try:
-        renderer = mujoco.Renderer(model, size, size)
-    except mujoco.FatalError as e:
-        raise RuntimeError(
-            f"Could not create a MuJoCo renderer ({e}). Headless rendering "
-            "needs MUJOCO_GL=egl set before mujoco is first imported, or "
-            "pass render=False."
-        ) from e
-    flags = renderer.scene.flags
-    for flag in ("mjRND_SHADOW", "mjRND_REFLECTION", "mjRND_SKYBOX"):
-        flags[getattr(mujoco.mjtRndFlag, flag)] = False
-    if segmentation:
-        renderer.enable_segmentation_rendering()
-    return renderer
-
-
 @functools.cache
 def _shared_renderer(size: int, segmentation: bool) -> mujoco.Renderer:
     """One renderer per process, kind and size: every CC environment draws the same
     geometry (only data differs), and a renderer takes a GL context to make."""
-    return _make_renderer(_template_model(), size, segmentation)
+    renderer = make_renderer(_template_model(), size)
+    if segmentation:
+        renderer.enable_segmentation_rendering()
+    return renderer
 
 
 class ClothEnv(gym.Env):
