@@ -177,10 +177,8 @@ class Grid:
         log: Callable[[str], None] = print,
         workers: int = 2,
     ):
-        for check in (protocol, envs.default_config):
-            check(env)
-        self.env, self.exp, self.seeds, self.log = env, exp, seeds, log
         self.proto = protocol(env)
+        self.env, self.exp, self.seeds, self.log = env, exp, seeds, log
         self.dir = grid_dir(root, env, exp.name)
         self.data = self.dir / "data"
         cfg = envs.default_config(env)
@@ -318,7 +316,8 @@ class Grid:
             "T": T,
             "steps": steps,
             "p_drop": p_drop,
-            "seconds_this_session": time.perf_counter() - t0,
+            # Wall time of the invocation that finished the run.
+            "seconds": time.perf_counter() - t0,
         }
         if track:
             evals = sorted(evals, key=lambda r: r["step"])
