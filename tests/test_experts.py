@@ -95,9 +95,11 @@ def test_es_warm_start_never_ends_worse_and_saves_loadable_weights(tmp_path):
 
 
 def test_widened_weights_compute_the_same_actions_on_extended_features():
-    from infuser.experts.mlp_expert import EXTRA_FEATURES, features, widen
+    from infuser.experts.mlp_expert import EXTRA_FEATURES, base_inputs, features, widen
 
-    expert = load_expert("vbic")
+    base = MLPShape(inputs=base_inputs(True))
+    theta = np.random.default_rng(0).normal(0, 0.5, base.size)
+    expert = MLPExpert("vbic", base, theta)
     wide = widen(expert.shape, expert.theta, expert.shape.inputs + EXTRA_FEATURES)
     shape = MLPShape(inputs=expert.shape.inputs + EXTRA_FEATURES)
     widened = MLPExpert("vbic", shape, wide)
