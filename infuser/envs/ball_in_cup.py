@@ -31,7 +31,7 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
 from ..config import ActionSpec  # noqa: E402
-from .multirate import observation, observation_space  # noqa: E402
+from .multirate import observation, observation_space, sample_times  # noqa: E402
 from .rendering import make_renderer  # noqa: E402
 
 NOMINAL_STRING = 0.3
@@ -210,15 +210,10 @@ class BallInCupEnv(gym.Env):
         return renderer.render().copy()
 
     def _timestamps(self, k0: int) -> np.ndarray:
-        """Timestamps of physics steps k0+1..k0+N (2 ms apart), jittered if asked."""
-        h = self.config.control_dt / self.config.N
-        t = (k0 + 1 + np.arange(self.config.N)) * h
-        if self.config.jitter:
-            end = t[-1]
-            t = t + self._rng.uniform(-1, 1, t.shape) * self.config.jitter * h
-            # The step's last sample is what its action sees: never stamp it later.
-            t[-1] = min(t[-1], end)
-        return t
+        c = self.config
+        return sample_times(
+            k0, c.N, self.config.control_dt / self.config.N, c.jitter, self._rng
+        )
 
     # -- gymnasium API ---------------------------------------------------------
 

@@ -46,7 +46,7 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
 from ..config import ActionSpec  # noqa: E402
-from .multirate import observation, observation_space  # noqa: E402
+from .multirate import observation, observation_space, sample_times  # noqa: E402
 from .rendering import make_renderer  # noqa: E402
 
 PHYSICS_DT = 0.002
@@ -362,13 +362,8 @@ class ClothEnv(gym.Env):
         return renderer.render().copy()
 
     def _timestamps(self, k0: int) -> np.ndarray:
-        h = PHYSICS_DT
-        t = (k0 + 1 + np.arange(self.config.N)) * h
-        if self.config.jitter:
-            end = t[-1]
-            t = t + self._rng.uniform(-1, 1, t.shape) * self.config.jitter * h
-            t[-1] = min(t[-1], end)
-        return t
+        c = self.config
+        return sample_times(k0, c.N, PHYSICS_DT, c.jitter, self._rng)
 
     # -- gymnasium API ---------------------------------------------------------
 

@@ -38,3 +38,17 @@ def observation(
         "x": np.asarray(xs, np.float32),
         "x_t": np.asarray(ts, np.float64),
     }
+
+
+def sample_times(
+    k0: int, N: int, h: float, jitter: float, rng: np.random.Generator
+) -> np.ndarray:
+    """Timestamps of physics steps k0+1..k0+N (h apart), jittered by up to
+    `jitter * h` if asked."""
+    t = (k0 + 1 + np.arange(N)) * h
+    if jitter:
+        end = t[-1]
+        t = t + rng.uniform(-1, 1, t.shape) * jitter * h
+        # The step's last sample is what its action sees: never stamp it later.
+        t[-1] = min(t[-1], end)
+    return t
