@@ -386,8 +386,11 @@ def _grid(args):
 
 def cmd_experiment_throttled(args) -> None:
     grid, models = _grid(args)
-    Ts = [int(t) for t in args.T.split(",")] if args.T else list(grid.proto.Ts)
-    grid.throttled(models, Ts)
+    try:
+        Ts = [int(t) for t in args.T.split(",")] if args.T else list(grid.proto.Ts)
+        grid.throttled(models, Ts)
+    except ValueError as e:
+        raise SystemExit(f"--T {args.T}: {e}") from None
     console.print(f"throttled grid complete under {grid.dir}")
 
 
