@@ -16,7 +16,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from .experiment import DROP_MODES, MODELS, PROTOCOLS, machine  # noqa: E402
+from .experiment import DROP_MODES, MODELS, PRESETS, PROTOCOLS, machine  # noqa: E402
 
 NAMES = {"infuser": "InFuser", "sb": "SB", "masb": "MA-SB", "ndp": "NDP"}
 
@@ -305,6 +305,16 @@ def build_report(
         if env not in PROTOCOLS:
             continue
         lines += [f"## {env}, preset `{preset_name}`", ""]
+        if preset_name in PRESETS:
+            e = PRESETS[preset_name]
+            lines += [
+                f"Scale: {e.episodes} expert episodes, {e.steps_t0} steps at T0 and "
+                f"{e.steps_finetune} per fine-tune, evaluations every "
+                f"{e.eval_every} steps over {e.eval_rollouts} rollouts, the last "
+                f"{e.window} averaged; images pooled {e.pool}x; widths of the "
+                f"`{e.policy}` policy preset.",
+                "",
+            ]
         res = throttled_results(grid, env)
         lines += ["### Throttled-BC", ""]
         lines += _throttled_tables(env, res)
