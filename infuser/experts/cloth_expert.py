@@ -30,6 +30,7 @@ class ClothExpert:
 
     def __init__(self, config: ClothExpertConfig = ClothExpertConfig()):
         self.config = config
+        self._plan: list[tuple[np.ndarray, np.ndarray, int]] = []
         self._phase = 0
         self._wait = 0
 
@@ -53,6 +54,7 @@ class ClothExpert:
             (above_block, OPEN, 0),
         ]
 
+    # The waypoints above and at the block, while the cloth hangs from the hand.
     _over_block = (4, 5)
 
     def _goal(self, p: dict[str, Any]) -> tuple[np.ndarray, np.ndarray, int]:
