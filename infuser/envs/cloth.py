@@ -46,7 +46,12 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
 from ..config import ActionSpec  # noqa: E402
-from .multirate import observation, observation_space, sample_times  # noqa: E402
+from .multirate import (  # noqa: E402
+    check_config,
+    observation,
+    observation_space,
+    sample_times,
+)
 from .rendering import make_renderer  # noqa: E402
 
 PHYSICS_DT = 0.002
@@ -110,21 +115,13 @@ class ClothConfig:
     render: bool = True
 
     def __post_init__(self) -> None:
-        if self.T < 1 or self.image_size < 8 or self.max_steps < 1:
-            raise ValueError(
-                "ClothConfig needs T >= 1, image_size >= 8, max_steps >= 1; got "
-                f"T={self.T}, image_size={self.image_size}, max_steps={self.max_steps}."
-            )
+        check_config(self)
         if self.reward_size < 16:
             raise ValueError(f"reward_size must be >= 16, got {self.reward_size}.")
         if not 2 <= self.N <= 100:
             raise ValueError(
                 f"N (physics steps per control step) must be in [2, 100], got {self.N}."
             )
-        if not 0.0 <= self.p_drop < 1.0:
-            raise ValueError(f"p_drop must be in [0, 1), got {self.p_drop}.")
-        if not 0.0 <= self.jitter < 0.5:
-            raise ValueError(f"jitter must be in [0, 0.5), got {self.jitter}.")
 
     @property
     def control_dt(self) -> float:

@@ -52,3 +52,17 @@ def sample_times(
         # The step's last sample is what its action sees: never stamp it later.
         t[-1] = min(t[-1], end)
     return t
+
+
+def check_config(config) -> None:
+    """The fields every multi-rate environment config shares, checked alike."""
+    c, name = config, type(config).__name__
+    if c.T < 1 or c.image_size < 8 or c.max_steps < 1:
+        raise ValueError(
+            f"{name} needs T >= 1, image_size >= 8, max_steps >= 1; got "
+            f"T={c.T}, image_size={c.image_size}, max_steps={c.max_steps}."
+        )
+    if not 0.0 <= c.p_drop < 1.0:
+        raise ValueError(f"p_drop must be in [0, 1), got {c.p_drop}.")
+    if not 0.0 <= c.jitter < 0.5:
+        raise ValueError(f"jitter must be in [0, 0.5), got {c.jitter}.")
