@@ -532,7 +532,7 @@ def build_parser() -> argparse.ArgumentParser:
         g.add_argument("--env", required=True, choices=envs.names())
         g.add_argument("--models", default="infuser,sb,masb,ndp")
         g.add_argument("--seeds", type=int, default=3)
-        g.add_argument("--preset", default="cpu", help="cpu, paper or smoke")
+        g.add_argument("--preset", default="cpu", help="cpu, cpu-long, paper or smoke")
         g.add_argument("--root", default="runs/experiments")
         g.add_argument("--workers", type=int, default=2, help="collection workers")
         if name == "throttled":

@@ -102,6 +102,20 @@ PRESETS = {
         window=2,
         drop_rollouts=100,
     ),
+    # `cpu` trained four times longer: the ablation that measures how much of the
+    # gap to the paper's numbers is training length.
+    "cpu-long": ExperimentPreset(
+        "cpu-long",
+        episodes=200,
+        policy="cpu",
+        pool=2,
+        steps_t0=4000,
+        steps_finetune=2000,
+        eval_every=500,
+        eval_rollouts=15,
+        window=2,
+        drop_rollouts=100,
+    ),
     "smoke": ExperimentPreset(
         "smoke",
         episodes=6,

@@ -245,6 +245,79 @@ def _plot_loss(env: str, grid: Path, path: Path) -> bool:
     return drew
 
 
+def _plot_learning(env: str, grid: Path, steps_t0: int, path: Path) -> bool:
+    """Closed-loop r_max along training: the T0 run, then each fine-tune placed
+    after the T0 steps it starts from, so training length is on the x axis."""
+    Ts = PROTOCOLS[env].Ts
+    fig, axes = plt.subplots(
+        1, len(Ts), figsize=(3.2 * len(Ts), 3), squeeze=False, sharey=True
+    )
+    drew = False
+    for ax, T in zip(axes[0], Ts, strict=True):
+        offset = 0 if T == Ts[0] else steps_t0
+        for i, m in enumerate(MODELS):
+            rows = _metrics(grid / "throttled" / m / f"T{T}" / "evals.jsonl")
+            if not rows:
+                continue
+            rows = sorted(rows, key=lambda r: r["step"])
+            steps = np.array([r["step"] + offset for r in rows])
+            vals = np.array([[mm["r_max_mean"] for mm in r["members"]] for r in rows])
+            mu, sd = vals.mean(1), vals.std(1)
+            ax.plot(steps, mu, marker=".", color=f"C{i}", label=NAMES[m])
+            ax.fill_between(steps, mu - sd, mu + sd, color=f"C{i}", alpha=0.15)
+            drew = True
+        ax.set_title(f"T = {T}", fontsize=9)
+        ax.set_xlabel("training steps (T0 + fine-tune)")
+    axes[0][0].set_ylabel("r_max (mean ± σ over seeds)")
+    axes[0][0].legend(fontsize=7)
+    fig.suptitle(f"Throttled-BC closed-loop r_max along training, {env}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return drew
+
+
+def _diagnostics(env: str, grid: Path, res) -> list[str]:
+    """Measured hints at what limits the T0 runs: whether the test loss is still
+    falling (training length), the train/test gap (data size), and how much of the
+    across-seed sigma one window of rollouts explains on its own."""
+    T0 = PROTOCOLS[env].Ts[0]
+    out = [
+        f"| model (T = {T0}) | test loss at end | change over last quarter | "
+        "train − test loss | r_max σ across seeds | sampling σ of one seed's window |",
+        "|---|---|---|---|---|---|",
+    ]
+    any_row = False
+    for m in MODELS:
+        rows = _metrics(grid / "throttled" / m / f"T{T0}" / "metrics.jsonl")
+        rows = [r for r in rows if r.get("test_loss") and r.get("train_loss")]
+        r0 = res.get(m, {}).get(T0)
+        if not rows or r0 is None:
+            continue
+        last = rows[-1]
+        q = min(rows, key=lambda r: abs(r["step"] - 0.75 * last["step"]))
+        test_end, test_q = np.mean(last["test_loss"]), np.mean(q["test_loss"])
+        gap = np.mean(last["train_loss"]) - test_end
+        evals = sorted(
+            _metrics(grid / "throttled" / m / f"T{T0}" / "evals.jsonl"),
+            key=lambda r: r["step"],
+        )
+        window = [r for r in evals if r["step"] in r0["window_steps"]]
+        # Sampling sigma of a window mean: each evaluation's spread over its
+        # rollouts, divided down by the number of rollouts averaged.
+        var = [
+            mm["r_max_std"] ** 2 / mm["rollouts"] for r in window for mm in r["members"]
+        ]
+        sampling = float(np.sqrt(np.mean(var) / len(window))) if var else np.nan
+        out.append(
+            f"| {NAMES[m]} | {test_end:.4f} | {100 * (test_end / test_q - 1):+.0f}% "
+            f"(from step {q['step']}) | {gap:+.4f} | {r0['r_max_std']:.3f} | "
+            f"{sampling:.3f} |"
+        )
+        any_row = True
+    return out + [""] if any_row else []
+
+
 def _metrics(path: Path) -> list[dict[str, Any]]:
     if not path.exists():
         return []
@@ -324,6 +397,13 @@ def build_report(
         loss_fig = out / f"loss_{env}_{preset_name}.png"
         if _plot_loss(env, grid, loss_fig):
             lines += [f"![test loss {env}]({loss_fig.name})", ""]
+        if preset_name in PRESETS:
+            learn_fig = out / f"learning_{env}_{preset_name}.png"
+            if _plot_learning(env, grid, PRESETS[preset_name].steps_t0, learn_fig):
+                lines += [f"![r_max along training {env}]({learn_fig.name})", ""]
+        diag = _diagnostics(env, grid, res)
+        if diag:
+            lines += ["What limits the T0 runs, measured:", ""] + diag
         if env in ("bic", "vbic"):
             lines += ["InFuser ahead of every baseline by more than one σ?", ""]
             lines += _claim(env, res) + [""]

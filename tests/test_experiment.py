@@ -61,7 +61,8 @@ def test_report_has_every_table_and_figure(grid, tmp_path):
         assert heading in text
     assert "| InFuser | " in text and "| SB | " in text
     assert "drop mode `stale`" in text and "drop mode `continue`" in text
-    for name in ("throttled", "loss", "dropped"):
+    assert "What limits the T0 runs, measured:" in text
+    for name in ("throttled", "loss", "learning", "dropped"):
         png = tmp_path / f"{name}_oscillator_smoke.png"
         assert png.stat().st_size > 1000 and png.name in text
     assert (tmp_path / "rollouts_oscillator_smoke.gif").exists()
