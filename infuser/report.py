@@ -237,7 +237,8 @@ def _plot_loss(env: str, grid: Path, path: Path) -> bool:
         ax.set_xlabel("training step")
         ax.set_yscale("log")
     axes[0][0].set_ylabel("test loss (mean over seeds)")
-    axes[0][0].legend(fontsize=7)
+    if drew:
+        axes[0][0].legend(fontsize=7)
     fig.suptitle(f"Throttled-BC test loss, {env}")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -269,7 +270,8 @@ def _plot_learning(env: str, grid: Path, steps_t0: int, path: Path) -> bool:
         ax.set_title(f"T = {T}", fontsize=9)
         ax.set_xlabel("training steps (T0 + fine-tune)")
     axes[0][0].set_ylabel("r_max (mean ± σ over seeds)")
-    axes[0][0].legend(fontsize=7)
+    if drew:
+        axes[0][0].legend(fontsize=7)
     fig.suptitle(f"Throttled-BC closed-loop r_max along training, {env}")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -416,12 +418,14 @@ def build_report(
             ok = all(
                 r["r_max_mean"] >= 0.95 for byT in res.values() for r in byT.values()
             )
-            verdict = "yes" if ok and near else "no"
-            lines += [
-                f"All models near r_max ≈ 0.99 (≥ 0.95): **{verdict}** "
-                f"({', '.join(near) or 'no runs'})",
-                "",
-            ]
+            if near:
+                lines += [
+                    f"All models near r_max ≈ 0.99 (≥ 0.95): "
+                    f"**{'yes' if ok else 'no'}** ({', '.join(near)})",
+                    "",
+                ]
+            else:
+                lines += ["All models near r_max ≈ 0.99: no runs yet.", ""]
         drop = dropped_results(grid)
         lines += ["### Dropped-BC", ""]
         if drop:
