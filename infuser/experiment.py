@@ -102,8 +102,9 @@ PRESETS = {
         window=2,
         drop_rollouts=100,
     ),
-    # `cpu` trained four times longer: the ablation that measures how much of the
-    # gap to the paper's numbers is training length.
+    # `cpu` trained four times longer, averaged over the last 1000 steps: the
+    # ablation that measures how much of the gap to the paper is training length.
+    # Its evaluations up to step 1000 land where `cpu`'s do, on the same data.
     "cpu-long": ExperimentPreset(
         "cpu-long",
         episodes=200,
@@ -111,9 +112,9 @@ PRESETS = {
         pool=2,
         steps_t0=4000,
         steps_finetune=2000,
-        eval_every=500,
+        eval_every=250,
         eval_rollouts=15,
-        window=2,
+        window=4,
         drop_rollouts=100,
     ),
     "smoke": ExperimentPreset(
