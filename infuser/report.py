@@ -154,6 +154,13 @@ def _throttled_tables(env: str, res) -> list[str]:
     return out
 
 
+def _save(fig: Any, title: str, path: Path) -> None:
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def _plot_throttled(env: str, res, path: Path) -> None:
     Ts = PROTOCOLS[env].Ts
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.4))
@@ -187,10 +194,7 @@ def _plot_throttled(env: str, res, path: Path) -> None:
         ax.set_ylabel(label)
         ax.set_xticks(Ts)
     axes[0].legend(fontsize=6, ncol=2)
-    fig.suptitle(f"Throttled-BC, {env}")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(fig, f"Throttled-BC, {env}", path)
 
 
 def _plot_dropped(env: str, res, path: Path) -> None:
@@ -213,10 +217,7 @@ def _plot_dropped(env: str, res, path: Path) -> None:
             ax.set_ylabel(label)
             ax.set_title(f"drop mode {mode}", fontsize=9)
     axes[0][0].legend(fontsize=7)
-    fig.suptitle(f"Dropped-BC, {env}")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(fig, f"Dropped-BC, {env}", path)
 
 
 def _plot_loss(env: str, grid: Path, path: Path) -> bool:
@@ -239,10 +240,7 @@ def _plot_loss(env: str, grid: Path, path: Path) -> bool:
     axes[0][0].set_ylabel("test loss (mean over seeds)")
     if drew:
         axes[0][0].legend(fontsize=7)
-    fig.suptitle(f"Throttled-BC test loss, {env}")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(fig, f"Throttled-BC test loss, {env}", path)
     return drew
 
 
@@ -272,10 +270,7 @@ def _plot_learning(env: str, grid: Path, steps_t0: int, path: Path) -> bool:
     axes[0][0].set_ylabel("r_max (mean ± σ over seeds)")
     if drew:
         axes[0][0].legend(fontsize=7)
-    fig.suptitle(f"Throttled-BC closed-loop r_max along training, {env}")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(fig, f"Throttled-BC closed-loop r_max along training, {env}", path)
     return drew
 
 
