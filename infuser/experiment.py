@@ -24,7 +24,7 @@ import dataclasses
 import json
 import platform
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -60,6 +60,14 @@ class ExperimentPreset:
     drop_grid: tuple[float, ...] = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5)
     encoder_width: int | None = None
     width: int | None = None  # fusion and decoder widths
+    # Per environment, the environment config and EnvProtocol fields this preset
+    # changes from their defaults.
+    env_overrides: Mapping[str, Mapping[str, Any]] = dataclasses.field(
+        default_factory=dict
+    )
+    protocol_overrides: Mapping[str, Mapping[str, Any]] = dataclasses.field(
+        default_factory=dict
+    )
 
     def __post_init__(self) -> None:
         if self.window < 1 or self.steps_t0 < self.eval_every * self.window:
@@ -90,6 +98,10 @@ PRESETS = {
     # Reduced from `paper`: 200 episodes, widths of the cpu policy preset, images
     # pooled 64 -> 32, 1000 T0 steps and 500 fine-tuning steps, so the BiC
     # Throttled grid (4 models x 4 T x 3 seeds) takes about 5 hours on 2 cores.
+    # CC's high-rate stream is thinned from 500 to 100 Hz (its T0 window held 180
+    # samples of 28 channels and trained at 0.36 steps/s), and its T0 learning rate
+    # raised to BiC's constant 1e-3: at the paper's 1e-4, 500 steps had not learnt
+    # to close the gripper.
     "cpu": ExperimentPreset(
         "cpu",
         episodes=200,
@@ -101,6 +113,8 @@ PRESETS = {
         eval_rollouts=15,
         window=2,
         drop_rollouts=100,
+        env_overrides={"cc": {"sensor_every": 5}},
+        protocol_overrides={"cc": {"lr_t0": 1e-3, "constant_lr_t0": True}},
     ),
     # `cpu` trained four times longer, averaged over the last 1000 steps: the
     # ablation that measures how much of the gap to the paper is training length.
@@ -116,6 +130,8 @@ PRESETS = {
         eval_rollouts=15,
         window=4,
         drop_rollouts=100,
+        env_overrides={"cc": {"sensor_every": 5}},
+        protocol_overrides={"cc": {"lr_t0": 1e-3, "constant_lr_t0": True}},
     ),
     "smoke": ExperimentPreset(
         "smoke",
@@ -192,11 +208,15 @@ class Grid:
         log: Callable[[str], None] = print,
         workers: int = 2,
     ):
-        self.proto = protocol(env)
+        self.proto = dataclasses.replace(
+            protocol(env), **exp.protocol_overrides.get(env, {})
+        )
         self.env, self.exp, self.seeds, self.log = env, exp, seeds, log
         self.dir = grid_dir(root, env, exp.name)
         self.data = self.dir / "data"
-        cfg = envs.default_config(env)
+        cfg = dataclasses.replace(
+            envs.default_config(env), **exp.env_overrides.get(env, {})
+        )
         T0 = self.proto.Ts[0]
         if cfg.T != T0:
             cfg = dataclasses.replace(cfg, T=T0)

@@ -90,6 +90,26 @@ def test_actions_of_the_wrong_shape_or_not_finite_are_refused(env):
         env.step(np.array([0, 0, np.nan, 0, 0]))
 
 
+def test_sensor_every_keeps_every_kth_sample_of_the_full_rate_stream():
+    full = envs.make("cc", render=False)
+    thin = envs.make("cc", render=False, sensor_every=5)
+    assert thin.observation_space["x"].shape == (4, 28)
+    of, _ = full.reset(seed=3)
+    ot, _ = thin.reset(seed=3)
+    np.testing.assert_allclose(ot["x_t"], [-0.03, -0.02, -0.01, 0.0], atol=1e-12)
+    rng = np.random.default_rng(0)
+    for step in range(3):
+        a = rng.uniform(-1, 1, 5)
+        of, *_ = full.step(a)
+        ot, *_ = thin.step(a)
+        # Physics is the same; only which physics steps are sampled differs.
+        np.testing.assert_array_equal(ot["x"], of["x"][4::5])
+        np.testing.assert_allclose(ot["x_t"], of["x_t"][4::5], atol=1e-12)
+        np.testing.assert_allclose(ot["x_t"][-1], (step + 1) * 0.04, atol=1e-12)
+    with pytest.raises(ValueError, match="divisor of N=20"):
+        envs.make("cc", render=False, sensor_every=3)
+
+
 def test_scripted_expert_covers_the_block():
     env = envs.make("cc", render=False)
     expert = ClothExpert()

@@ -1,6 +1,7 @@
 """The experiment grid end to end at the smoke preset: both protocols, the report,
 and resuming an interrupted run."""
 
+import dataclasses
 import json
 
 import pytest
@@ -76,3 +77,18 @@ def test_bad_names_are_refused():
         parse_models("infuser,lstm")
     with pytest.raises(ValueError, match="Unknown experiment preset"):
         get_preset("huge")
+
+
+def test_a_preset_changes_the_environment_and_protocol_fields_it_names(tmp_path):
+    exp = dataclasses.replace(
+        get_preset("smoke"),
+        env_overrides={"oscillator": {"N": 4}, "cc": {"N": 5}},
+        protocol_overrides={"oscillator": {"lr_t0": 3e-3}},
+    )
+    g = Grid(tmp_path, "oscillator", exp, seeds=1, log=lambda s: None)
+    assert g.meta["env_config"]["N"] == 4
+    assert all(ep.samples_per_step == 4 for ep in g.episodes)
+    g.throttled(["sb"], [2])
+    run = json.loads((g.dir / "throttled" / "sb" / "T2" / "config.json").read_text())
+    assert run["train"]["min_lr"] == 3e-3
+    assert run["policy"]["samples_per_step"] == 4

@@ -18,9 +18,9 @@
   contacts than the 100 control steps/s this task must run at, and the task is
   about where the cloth goes, not about the pinch. The arm has no contacts for the
   same reason; nothing in the task brings it near the table.
-- High-rate sample (n = 28) at every physics step: sin and cos of the six arm joint
-  angles, the three finger angles, the nine joint velocities, the grip point's
-  position and the gripper status (1 closed, 0 open).
+- High-rate sample (n = 28) at every physics step (or every `sensor_every`-th):
+  sin and cos of the six arm joint angles, the three finger angles, the nine joint
+  velocities, the grip point's position and the gripper status (1 closed, 0 open).
 - Reward: the fraction of the block covered, 1 - visible / total block pixels, from
   segmentation renders of a fixed camera above the table. The arm is hidden in both
   renders, so only the cloth covers; the total comes from a render with the cloth
@@ -110,6 +110,9 @@ class ClothConfig:
     image_size: int = 64
     reward_size: int = 128  # the segmentation renders: ~300 block pixels
     N: int = 20
+    # Take a high-rate sample every `sensor_every` physics steps: 1 is the full
+    # 500 Hz; 5 gives 100 Hz, five times fewer CDE steps per window to train.
+    sensor_every: int = 1
     max_steps: int = 120
     jitter: float = 0.0  # timestamp jitter, as a fraction of the sample spacing
     render: bool = True
@@ -122,10 +125,19 @@ class ClothConfig:
             raise ValueError(
                 f"N (physics steps per control step) must be in [2, 100], got {self.N}."
             )
+        if self.sensor_every < 1 or self.N % self.sensor_every:
+            raise ValueError(
+                f"sensor_every must be a positive divisor of N={self.N}, "
+                f"got {self.sensor_every}."
+            )
 
     @property
     def control_dt(self) -> float:
         return self.N * PHYSICS_DT
+
+    @property
+    def samples_per_step(self) -> int:
+        return self.N // self.sensor_every
 
 
 def _kinova_dir() -> Path:
@@ -266,7 +278,9 @@ class ClothEnv(gym.Env):
         self.sensor_dim = SENSOR_DIM
         self.action_dim = 5
         s = config.image_size
-        self.observation_space = observation_space(s, config.N, SENSOR_DIM)
+        self.observation_space = observation_space(
+            s, config.samples_per_step, SENSOR_DIM
+        )
         self.action_space = gym.spaces.Box(-1.0, 1.0, (5,), np.float32)
         self._rng = np.random.default_rng()
         self._step = 0
@@ -360,7 +374,8 @@ class ClothEnv(gym.Env):
 
     def _timestamps(self, k0: int) -> np.ndarray:
         c = self.config
-        return sample_times(k0, c.N, PHYSICS_DT, c.jitter, self._rng)
+        h = c.sensor_every * PHYSICS_DT
+        return sample_times(k0, c.samples_per_step, h, c.jitter, self._rng)
 
     # -- gymnasium API ---------------------------------------------------------
 
@@ -391,12 +406,13 @@ class ClothEnv(gym.Env):
         if self._block_pixels == 0:
             raise RuntimeError("The block is outside the reward camera's view.")
         self._coverage = self.coverage()
-        xs = np.empty((self.config.N, SENSOR_DIM), np.float32)
+        M, h = self.config.samples_per_step, self.config.sensor_every * PHYSICS_DT
+        xs = np.empty((M, SENSOR_DIM), np.float32)
         self._sample(xs[0])
         xs[1:] = xs[0]
         self._image = self._render()
         self._image_t = 0.0
-        ts = (np.arange(self.config.N) - (self.config.N - 1)) * PHYSICS_DT
+        ts = (np.arange(M) - (M - 1)) * h
         return self._obs(True, xs, ts), self._info()
 
     def _obs(self, new: bool, xs: np.ndarray, ts: np.ndarray) -> dict[str, Any]:
@@ -425,13 +441,15 @@ class ClothEnv(gym.Env):
         self._closed = close
         d.ctrl[self._finger_ctrl] = FINGER_CLOSED if close else FINGER_OPEN
         d.ctrl[self._arm_ctrl] = d.qpos[self._ik.qadr] + self._ik.step(d, self._target)
-        N = self.config.N
-        xs = np.empty((N, SENSOR_DIM), np.float32)
-        ts = self._timestamps(self._step * N)
-        for k in range(N):
+        c = self.config
+        M = c.samples_per_step
+        xs = np.empty((M, SENSOR_DIM), np.float32)
+        ts = self._timestamps(self._step * M)
+        for k in range(c.N):
             mujoco.mj_step2(m, d)
             mujoco.mj_step1(m, d)
-            self._sample(xs[k])
+            if (k + 1) % c.sensor_every == 0:
+                self._sample(xs[(k + 1) // c.sensor_every - 1])
         self._step += 1
         # The reward is a render too: render=False turns off only the images.
         self._coverage = self.coverage()
