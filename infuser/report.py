@@ -6,6 +6,7 @@ directories."""
 from __future__ import annotations
 
 import json
+import shutil
 import time
 from pathlib import Path
 from typing import Any
@@ -469,7 +470,9 @@ def _dropped_table(drop) -> list[str]:
 
 
 def _copy_evaluations(grid: Path, dest: Path) -> None:
-    """The per-run evaluation JSON (not checkpoints or datasets)."""
+    """The per-run evaluation JSON (not checkpoints or datasets). `dest` mirrors the
+    grid: a run removed from the grid leaves no stale copy behind."""
+    shutil.rmtree(dest, ignore_errors=True)
     for p in grid.rglob("*.json*"):
         rel = p.relative_to(grid)
         if rel.parts[0] != "data" and p.suffix in (".json", ".jsonl"):
