@@ -81,6 +81,13 @@ def policy_rollouts(
         raise ValueError(f"drop_mode must be 'stale' or 'continue', got {drop_mode!r}.")
     spec = policy.config.action
     envs_ = [make_env() for _ in seeds]
+    got = envs_[0].observation_space["x"].shape[0]
+    if got != policy.config.samples_per_step:
+        raise ValueError(
+            f"The policy was trained on {policy.config.samples_per_step} high-rate "
+            f"samples per control step; this environment sends {got}. Build the "
+            f"environment with the config its training data was collected with."
+        )
     B = len(envs_)
     obs = [env.reset(seed=s)[0] for env, s in zip(envs_, seeds, strict=True)]
     dt = envs_[0].config.control_dt

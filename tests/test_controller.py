@@ -176,3 +176,20 @@ def test_batched_evaluation_matches_the_controller(drop_mode, getkey):
             obs, r, *_ = env.step(frame[k]["action"])
             total += r
         assert total == pytest.approx(roll.reward_sum)
+
+
+def test_evaluation_refuses_an_environment_at_another_sample_rate(getkey):
+    from infuser import envs
+    from infuser.config import ActionSpec
+    from infuser.evaluate import policy_rollouts
+
+    policy = tiny_policy(
+        "sb",
+        getkey(),
+        image_shape=(16, 16, 3),
+        sensor_dim=4,
+        samples_per_step=5,
+        action=ActionSpec(2),
+    )
+    with pytest.raises(ValueError, match="trained on 5 .* this environment sends 10"):
+        policy_rollouts(lambda: envs.make("oscillator"), policy, [0], image_period=2)
