@@ -82,6 +82,13 @@ class ExperimentPreset:
             )
 
 
+# CC's high-rate stream is thinned from 500 to 100 Hz (its T0 window held 180
+# samples of 28 channels and trained at 0.36 steps/s), and its T0 learning rate
+# raised to BiC's constant 1e-3: at the paper's 1e-4, 500 steps had not learnt to
+# close the gripper.
+_CPU_ENV = {"cc": {"sensor_every": 5}}
+_CPU_PROTOCOL = {"cc": {"lr_t0": 1e-3, "constant_lr_t0": True}}
+
 PRESETS = {
     "paper": ExperimentPreset(
         "paper",
@@ -98,10 +105,7 @@ PRESETS = {
     # Reduced from `paper`: 200 episodes, widths of the cpu policy preset, images
     # pooled 64 -> 32, 1000 T0 steps and 500 fine-tuning steps, so the BiC
     # Throttled grid (4 models x 4 T x 3 seeds) takes about 5 hours on 2 cores.
-    # CC's high-rate stream is thinned from 500 to 100 Hz (its T0 window held 180
-    # samples of 28 channels and trained at 0.36 steps/s), and its T0 learning rate
-    # raised to BiC's constant 1e-3: at the paper's 1e-4, 500 steps had not learnt
-    # to close the gripper.
+    # CC also changes, see _CPU_ENV.
     "cpu": ExperimentPreset(
         "cpu",
         episodes=200,
@@ -113,8 +117,8 @@ PRESETS = {
         eval_rollouts=15,
         window=2,
         drop_rollouts=100,
-        env_overrides={"cc": {"sensor_every": 5}},
-        protocol_overrides={"cc": {"lr_t0": 1e-3, "constant_lr_t0": True}},
+        env_overrides=_CPU_ENV,
+        protocol_overrides=_CPU_PROTOCOL,
     ),
     # `cpu` trained four times longer, averaged over the last 1000 steps: the
     # ablation that measures how much of the gap to the paper is training length.
@@ -130,8 +134,8 @@ PRESETS = {
         eval_rollouts=15,
         window=4,
         drop_rollouts=100,
-        env_overrides={"cc": {"sensor_every": 5}},
-        protocol_overrides={"cc": {"lr_t0": 1e-3, "constant_lr_t0": True}},
+        env_overrides=_CPU_ENV,
+        protocol_overrides=_CPU_PROTOCOL,
     ),
     "smoke": ExperimentPreset(
         "smoke",

@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import shutil
 import time
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -383,7 +384,9 @@ def build_report(
                 f"{e.steps_finetune} per fine-tune, evaluations every "
                 f"{e.eval_every} steps over {e.eval_rollouts} rollouts, the last "
                 f"{e.window} averaged; images pooled {e.pool}x; widths of the "
-                f"`{e.policy}` policy preset.",
+                f"`{e.policy}` policy preset."
+                + _overrides(e.env_overrides.get(env), "environment config")
+                + _overrides(e.protocol_overrides.get(env), "protocol"),
                 "",
             ]
         res = throttled_results(grid, env)
@@ -467,6 +470,16 @@ def _dropped_table(drop) -> list[str]:
             out.append(f"| {NAMES[m]} | " + " | ".join(cells) + " |")
         out.append("")
     return out
+
+
+def _overrides(fields: Mapping[str, Any] | None, what: str) -> str:
+    if not fields:
+        return ""
+    return (
+        f" Changed from the default {what}: "
+        + ", ".join(f"`{k}={v}`" for k, v in fields.items())
+        + "."
+    )
 
 
 def _copy_evaluations(grid: Path, dest: Path) -> None:
