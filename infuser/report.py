@@ -18,6 +18,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from .checkpoint import write_json_atomic  # noqa: E402
 from .experiment import DROP_MODES, MODELS, PRESETS, PROTOCOLS, machine  # noqa: E402
 
 NAMES = {"infuser": "InFuser", "sb": "SB", "masb": "MA-SB", "ndp": "NDP"}
@@ -334,6 +335,9 @@ def _gif(env: str, grid: Path, path: Path, rollouts: int) -> str | None:
     for T in reversed(PROTOCOLS[env].Ts):
         ckpt = grid / "throttled" / "infuser" / f"T{T}" / CHECKPOINT
         if (ckpt.parent / "result.json").exists():
+            if not ckpt.exists():
+                # Results restored from the committed JSON keep no checkpoint.
+                return None
             cfg = {**metadata(grid / "data")["env_config"], "T": T}
 
             def make_env(cfg: dict[str, Any] = cfg) -> Any:
@@ -371,6 +375,9 @@ def build_report(
         "ours. – marks a run that has not finished.",
         "",
     ]
+    # A grid whose checkpoints are gone keeps the GIF an earlier build recorded.
+    captions_path = out / "rollouts.json"
+    captions: dict[str, str] = _load(captions_path) or {}
     grids = sorted(p for p in root.iterdir() if p.is_dir() and "-" in p.name)
     for grid in grids:
         env, preset_name = grid.name.split("-", 1)
@@ -438,8 +445,12 @@ def build_report(
             gif = out / f"rollouts_{env}_{preset_name}.gif"
             what = _gif(env, grid, gif, gifs)
             if what:
-                lines += [f"Rollouts: {what}: ![rollouts]({gif.name})", ""]
+                captions[gif.name] = f"{what}, recorded {time.strftime('%Y-%m-%d')}"
+            if gif.exists() and gif.name in captions:
+                caption = captions[gif.name]
+                lines += [f"Rollouts: {caption}: ![rollouts]({gif.name})", ""]
         _copy_evaluations(grid, out / "runs" / grid.name)
+    write_json_atomic(captions_path, captions)
     path = out / "report.md"
     path.write_text("\n".join(lines) + "\n")
     return path

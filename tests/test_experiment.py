@@ -3,6 +3,7 @@ and resuming an interrupted run."""
 
 import dataclasses
 import json
+import shutil
 
 import pytest
 
@@ -70,6 +71,28 @@ def test_report_has_every_table_and_figure(grid, tmp_path):
     copied = tmp_path / "runs" / "oscillator-smoke" / "throttled" / "sb" / "T4"
     assert (copied / "result.json").exists() and (copied / "evals.jsonl").exists()
     assert not any((tmp_path / "runs").rglob("*.ckpt"))
+
+
+def test_a_report_rebuilt_from_the_committed_json_alone_keeps_every_table(
+    grid, tmp_path
+):
+    """The committed per-run JSON, without checkpoints or data, rebuilds the same
+    tables, and the GIF an earlier build recorded stays in the report."""
+    out = tmp_path / "results"
+    first = build_report(grid.dir.parent, out, command="test", gifs=1).read_text()
+    restored = tmp_path / "restored"
+    shutil.copytree(out / "runs", restored)
+    second = build_report(restored, out, command="test", gifs=1).read_text()
+
+    def tables(text):
+        return [x for x in text.splitlines() if x.startswith("| ")]
+
+    assert tables(second) == tables(first)
+    gif = "rollouts_oscillator_smoke.gif"
+    assert (out / gif).exists()
+    assert [x for x in second.splitlines() if gif in x] == [
+        x for x in first.splitlines() if gif in x
+    ]
 
 
 def test_bad_names_are_refused():
