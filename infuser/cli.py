@@ -20,6 +20,7 @@ from .data import DatasetError, collect_episodes, collect_to_store, load_episode
 from .data.collect import make_expert
 from .data.dataset import metadata
 from .evaluate import expert_rollouts, policy_rollouts, summarise
+from .experiment import PRESETS
 from .train import CHECKPOINT, TrainConfig, load_policy, member, train
 from .video import write_video
 
@@ -532,7 +533,7 @@ def build_parser() -> argparse.ArgumentParser:
         g.add_argument("--env", required=True, choices=envs.names())
         g.add_argument("--models", default="infuser,sb,masb,ndp")
         g.add_argument("--seeds", type=int, default=3)
-        g.add_argument("--preset", default="cpu", help="cpu, cpu-long, paper or smoke")
+        g.add_argument("--preset", default="cpu", help=", ".join(PRESETS))
         g.add_argument("--root", default="runs/experiments")
         g.add_argument("--workers", type=int, default=2, help="collection workers")
         if name == "throttled":

@@ -89,70 +89,72 @@ class ExperimentPreset:
 _CPU_ENV = {"cc": {"sensor_every": 5}}
 _CPU_PROTOCOL = {"cc": {"lr_t0": 1e-3, "constant_lr_t0": True}}
 
+_PAPER = ExperimentPreset(
+    "paper",
+    episodes=1000,
+    policy="paper",
+    pool=1,
+    steps_t0=20_000,
+    steps_finetune=10_000,
+    eval_every=1000,
+    eval_rollouts=15,
+    window=5,
+    drop_rollouts=100,
+)
+# Reduced from `paper`: 200 episodes, widths of the cpu policy preset, images pooled
+# 64 -> 32, 1000 T0 steps and 500 fine-tuning steps, so the BiC Throttled grid
+# (4 models x 4 T x 3 seeds) takes about 5 hours on 2 cores. CC also changes, see
+# _CPU_ENV.
+_CPU = ExperimentPreset(
+    "cpu",
+    episodes=200,
+    policy="cpu",
+    pool=2,
+    steps_t0=1000,
+    steps_finetune=500,
+    eval_every=250,
+    eval_rollouts=15,
+    window=2,
+    drop_rollouts=100,
+    env_overrides=_CPU_ENV,
+    protocol_overrides=_CPU_PROTOCOL,
+)
+# `cpu` trained four times longer, averaged over the last 1000 steps: the ablation
+# that measures how much of the gap to the paper is training length. Its
+# evaluations up to step 1000 land where `cpu`'s do, on the same data.
+_CPU_LONG = dataclasses.replace(
+    _CPU, name="cpu-long", steps_t0=4000, steps_finetune=2000, window=4
+)
+
 PRESETS = {
-    "paper": ExperimentPreset(
-        "paper",
-        episodes=1000,
-        policy="paper",
-        pool=1,
-        steps_t0=20_000,
-        steps_finetune=10_000,
-        eval_every=1000,
-        eval_rollouts=15,
-        window=5,
-        drop_rollouts=100,
-    ),
-    # Reduced from `paper`: 200 episodes, widths of the cpu policy preset, images
-    # pooled 64 -> 32, 1000 T0 steps and 500 fine-tuning steps, so the BiC
-    # Throttled grid (4 models x 4 T x 3 seeds) takes about 5 hours on 2 cores.
-    # CC also changes, see _CPU_ENV.
-    "cpu": ExperimentPreset(
-        "cpu",
-        episodes=200,
-        policy="cpu",
-        pool=2,
-        steps_t0=1000,
-        steps_finetune=500,
-        eval_every=250,
-        eval_rollouts=15,
-        window=2,
-        drop_rollouts=100,
-        env_overrides=_CPU_ENV,
-        protocol_overrides=_CPU_PROTOCOL,
-    ),
-    # `cpu` trained four times longer, averaged over the last 1000 steps: the
-    # ablation that measures how much of the gap to the paper is training length.
-    # Its evaluations up to step 1000 land where `cpu`'s do, on the same data.
-    "cpu-long": ExperimentPreset(
-        "cpu-long",
-        episodes=200,
-        policy="cpu",
-        pool=2,
-        steps_t0=4000,
-        steps_finetune=2000,
-        eval_every=250,
-        eval_rollouts=15,
-        window=4,
-        drop_rollouts=100,
-        env_overrides=_CPU_ENV,
-        protocol_overrides=_CPU_PROTOCOL,
-    ),
-    "smoke": ExperimentPreset(
-        "smoke",
-        episodes=6,
-        policy="cpu",
-        pool=1,
-        steps_t0=4,
-        steps_finetune=2,
-        eval_every=2,
-        eval_rollouts=2,
-        window=1,
-        drop_rollouts=2,
-        drop_grid=(0.0, 0.5),
-        encoder_width=4,
-        width=8,
-    ),
+    p.name: p
+    for p in (
+        _PAPER,
+        _CPU,
+        _CPU_LONG,
+        # The image-resolution ablation: `cpu` on the full 64 px images.
+        dataclasses.replace(_CPU, name="cpu-fullres", pool=1),
+        # The data-size ablation: `cpu-long` on the paper's 1000 episodes, where
+        # the 200-episode run's train and test losses had parted. The first 200
+        # episodes are `cpu`'s (collection seeds run in order).
+        dataclasses.replace(_CPU_LONG, name="cpu-long-1000ep", episodes=1000),
+    )
 }
+PRESETS["smoke"] = ExperimentPreset(
+    "smoke",
+    episodes=6,
+    policy="cpu",
+    pool=1,
+    steps_t0=4,
+    steps_finetune=2,
+    eval_every=2,
+    eval_rollouts=2,
+    window=1,
+    drop_rollouts=2,
+    drop_grid=(0.0, 0.5),
+    encoder_width=4,
+    width=8,
+)
 
 
 @dataclasses.dataclass(frozen=True)

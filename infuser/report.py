@@ -450,10 +450,46 @@ def build_report(
                 caption = captions[gif.name]
                 lines += [f"Rollouts: {caption}: ![rollouts]({gif.name})", ""]
         _copy_evaluations(grid, out / "runs" / grid.name)
+    lines += _preset_tables(grids)
     write_json_atomic(captions_path, captions)
     path = out / "report.md"
     path.write_text("\n".join(lines) + "\n")
     return path
+
+
+def _preset_tables(grids: list[Path]) -> list[str]:
+    """The ablations side by side: each environment's T0 result at every preset
+    that ran it, so one changed field (length, resolution, data) reads across."""
+    by_env: dict[str, list[Path]] = {}
+    for grid in grids:
+        env = grid.name.split("-", 1)[0]
+        if env in PROTOCOLS:
+            by_env.setdefault(env, []).append(grid)
+    out: list[str] = []
+    for env, gs in by_env.items():
+        if len(gs) < 2:
+            continue
+        T0 = PROTOCOLS[env].Ts[0]
+        if not out:
+            out += ["## Presets compared at T0", ""]
+        out += [
+            f"{env}, T = {T0}: r_max (r_Σ), mean ± σ across seeds",
+            "",
+            "| preset | " + " | ".join(NAMES[m] for m in MODELS) + " |",
+            "|---" * (1 + len(MODELS)) + "|",
+        ]
+        for grid in gs:
+            res = throttled_results(grid, env)
+            cells = []
+            for m in MODELS:
+                r = res.get(m, {}).get(T0)
+                cells.append(
+                    "–" if r is None else f"{_cell(r, 'r_max')} ({_cell(r, 'r_sum')})"
+                )
+            preset_name = grid.name.split("-", 1)[1]
+            out.append(f"| `{preset_name}` | " + " | ".join(cells) + " |")
+        out.append("")
+    return out
 
 
 def _dropped_table(drop) -> list[str]:

@@ -95,6 +95,19 @@ def test_a_report_rebuilt_from_the_committed_json_alone_keeps_every_table(
     ]
 
 
+def test_presets_of_one_environment_are_compared_at_t0(grid, tmp_path):
+    root = tmp_path / "root"
+    for name in ("oscillator-smoke", "oscillator-other"):
+        shutil.copytree(grid.dir / "throttled", root / name / "throttled")
+    text = build_report(root, tmp_path / "out", command="test", gifs=0).read_text()
+    section = text.split("## Presets compared at T0", 1)[1]
+    res = json.loads((grid.dir / "throttled" / "sb" / "T2" / "result.json").read_text())
+    cell = f"{res['r_max_mean']:.3f} ± {res['r_max_std']:.3f}"
+    rows = [x for x in section.splitlines() if x.startswith("| `")]
+    assert [r.split(" |")[0] for r in rows] == ["| `other`", "| `smoke`"]
+    assert all(cell in r.split(" | ")[2] for r in rows)  # the SB column
+
+
 def test_bad_names_are_refused():
     with pytest.raises(ValueError, match="Unknown models"):
         parse_models("infuser,lstm")
