@@ -533,9 +533,10 @@ def _copy_evaluations(grid: Path, dest: Path) -> None:
     """The per-run evaluation JSON (not checkpoints or datasets). `dest` mirrors the
     grid: a run removed from the grid leaves no stale copy behind."""
     shutil.rmtree(dest, ignore_errors=True)
-    for p in grid.rglob("*.json*"):
-        rel = p.relative_to(grid)
-        if rel.parts[0] != "data" and p.suffix in (".json", ".jsonl"):
-            target = dest / rel
-            target.parent.mkdir(parents=True, exist_ok=True)
-            target.write_text(p.read_text())
+    # Not into data/: a collection in progress there renames its temporary folders.
+    for phase in (p for p in grid.iterdir() if p.is_dir() and p.name != "data"):
+        for p in phase.rglob("*.json*"):
+            if p.suffix in (".json", ".jsonl"):
+                target = dest / p.relative_to(grid)
+                target.parent.mkdir(parents=True, exist_ok=True)
+                target.write_text(p.read_text())
