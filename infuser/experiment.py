@@ -438,9 +438,20 @@ class Grid:
                     path = self.dir / "dropped" / model / f"{mode}_p{p:.1f}.json"
                     if path.exists():
                         continue
-                    members = self.evaluate(
-                        ft / CHECKPOINT, T0, self.exp.drop_rollouts, p, mode
-                    )
+                    # With no drops the modes are one computation (same policy,
+                    # seeds and images): reuse another mode's numbers.
+                    same = [
+                        self.dir / "dropped" / model / f"{m}_p{p:.1f}.json"
+                        for m in DROP_MODES
+                        if m != mode
+                    ]
+                    done = [q for q in same if q.exists()]
+                    if p == 0.0 and done:
+                        members = json.loads(done[0].read_text())["members"]
+                    else:
+                        members = self.evaluate(
+                            ft / CHECKPOINT, T0, self.exp.drop_rollouts, p, mode
+                        )
                     write_json_atomic(
                         path,
                         {"model": model, "mode": mode, "p_drop": p, "members": members},

@@ -39,6 +39,15 @@ def test_each_run_has_its_evaluations_and_result(grid):
                 assert len(row["members"]) == 2 and row["p_drop"] == p
 
 
+def test_the_reused_no_drop_point_equals_evaluating_that_mode(grid):
+    ft = grid.dir / "dropped" / "sb" / "finetune" / "checkpoint.ckpt"
+    stored = json.loads(
+        (grid.dir / "dropped" / "sb" / "continue_p0.0.json").read_text()
+    )
+    direct = grid.evaluate(ft, 2, grid.exp.drop_rollouts, 0.0, "continue")
+    assert stored["members"] == direct
+
+
 def test_a_rerun_skips_complete_runs_and_finishes_an_interrupted_one(grid):
     run = grid.dir / "throttled" / "sb" / "T2"
     evals = run / "evals.jsonl"
@@ -71,6 +80,7 @@ def test_report_has_every_table_and_figure(grid, tmp_path):
     copied = tmp_path / "runs" / "oscillator-smoke" / "throttled" / "sb" / "T4"
     assert (copied / "result.json").exists() and (copied / "evals.jsonl").exists()
     assert not any((tmp_path / "runs").rglob("*.ckpt"))
+    assert not (tmp_path / "runs" / "oscillator-smoke" / "data").exists()
 
 
 def test_a_report_rebuilt_from_the_committed_json_alone_keeps_every_table(
