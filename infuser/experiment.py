@@ -138,23 +138,23 @@ PRESETS = {
         # the 200-episode run's train and test losses had parted. The first 200
         # episodes are `cpu`'s (collection seeds run in order).
         dataclasses.replace(_CPU_LONG, name="cpu-long-1000ep", episodes=1000),
+        ExperimentPreset(
+            "smoke",
+            episodes=6,
+            policy="cpu",
+            pool=1,
+            steps_t0=4,
+            steps_finetune=2,
+            eval_every=2,
+            eval_rollouts=2,
+            window=1,
+            drop_rollouts=2,
+            drop_grid=(0.0, 0.5),
+            encoder_width=4,
+            width=8,
+        ),
     )
 }
-PRESETS["smoke"] = ExperimentPreset(
-    "smoke",
-    episodes=6,
-    policy="cpu",
-    pool=1,
-    steps_t0=4,
-    steps_finetune=2,
-    eval_every=2,
-    eval_rollouts=2,
-    window=1,
-    drop_rollouts=2,
-    drop_grid=(0.0, 0.5),
-    encoder_width=4,
-    width=8,
-)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -440,12 +440,11 @@ class Grid:
                         continue
                     # With no drops the modes are one computation (same policy,
                     # seeds and images): reuse another mode's numbers.
-                    same = [
-                        self.dir / "dropped" / model / f"{m}_p{p:.1f}.json"
-                        for m in DROP_MODES
-                        if m != mode
+                    done = [
+                        q
+                        for q in path.parent.glob("*_p0.0.json")
+                        if q.name != path.name
                     ]
-                    done = [q for q in same if q.exists()]
                     if p == 0.0 and done:
                         members = json.loads(done[0].read_text())["members"]
                     else:
