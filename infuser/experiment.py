@@ -440,12 +440,12 @@ class Grid:
                         continue
                     # With no drops the modes are one computation (same policy,
                     # seeds and images): reuse another mode's numbers.
-                    done = [
-                        q
-                        for q in path.parent.glob("*_p0.0.json")
-                        if q.name != path.name
-                    ]
-                    if p == 0.0 and done:
+                    done = (
+                        [q for q in path.parent.glob("*_p0.0.json") if q != path]
+                        if p == 0.0
+                        else []
+                    )
+                    if done:
                         members = json.loads(done[0].read_text())["members"]
                     else:
                         members = self.evaluate(

@@ -379,6 +379,7 @@ def build_report(
     captions_path = out / "rollouts.json"
     captions: dict[str, str] = _load(captions_path) or {}
     grids = sorted(p for p in root.iterdir() if p.is_dir() and "-" in p.name)
+    by_env: dict[str, dict[str, Any]] = {}  # env -> preset -> Throttled results
     for grid in grids:
         env, preset_name = grid.name.split("-", 1)
         if env not in PROTOCOLS:
@@ -397,6 +398,7 @@ def build_report(
                 "",
             ]
         res = throttled_results(grid, env)
+        by_env.setdefault(env, {})[preset_name] = res
         lines += ["### Throttled-BC", ""]
         lines += _throttled_tables(env, res)
         fig = out / f"throttled_{env}_{preset_name}.png"
@@ -450,24 +452,19 @@ def build_report(
                 caption = captions[gif.name]
                 lines += [f"Rollouts: {caption}: ![rollouts]({gif.name})", ""]
         _copy_evaluations(grid, out / "runs" / grid.name)
-    lines += _preset_tables(grids)
+    lines += _preset_tables(by_env)
     write_json_atomic(captions_path, captions)
     path = out / "report.md"
     path.write_text("\n".join(lines) + "\n")
     return path
 
 
-def _preset_tables(grids: list[Path]) -> list[str]:
+def _preset_tables(by_env: Mapping[str, Mapping[str, Any]]) -> list[str]:
     """The ablations side by side: each environment's T0 result at every preset
     that ran it, so one changed field (length, resolution, data) reads across."""
-    by_env: dict[str, list[Path]] = {}
-    for grid in grids:
-        env = grid.name.split("-", 1)[0]
-        if env in PROTOCOLS:
-            by_env.setdefault(env, []).append(grid)
     out: list[str] = []
-    for env, gs in by_env.items():
-        if len(gs) < 2:
+    for env, by_preset in by_env.items():
+        if len(by_preset) < 2:
             continue
         T0 = PROTOCOLS[env].Ts[0]
         if not out:
@@ -478,15 +475,13 @@ def _preset_tables(grids: list[Path]) -> list[str]:
             "| preset | " + " | ".join(NAMES[m] for m in MODELS) + " |",
             "|---" * (1 + len(MODELS)) + "|",
         ]
-        for grid in gs:
-            res = throttled_results(grid, env)
+        for preset_name, res in by_preset.items():
             cells = []
             for m in MODELS:
                 r = res.get(m, {}).get(T0)
                 cells.append(
                     "–" if r is None else f"{_cell(r, 'r_max')} ({_cell(r, 'r_sum')})"
                 )
-            preset_name = grid.name.split("-", 1)[1]
             out.append(f"| `{preset_name}` | " + " | ".join(cells) + " |")
         out.append("")
     return out
