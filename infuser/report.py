@@ -289,8 +289,7 @@ def _diagnostics(env: str, grid: Path, res) -> list[str]:
     ]
     any_row = False
     for m in MODELS:
-        rows = _metrics(grid / "throttled" / m / f"T{T0}" / "metrics.jsonl")
-        rows = [r for r in rows if r.get("test_loss") and r.get("train_loss")]
+        rows = _loss_rows(grid, m, T0)
         r0 = res.get(m, {}).get(T0)
         if not rows or r0 is None:
             continue
@@ -316,6 +315,12 @@ def _diagnostics(env: str, grid: Path, res) -> list[str]:
         )
         any_row = True
     return out + [""] if any_row else []
+
+
+def _loss_rows(grid: Path, model: str, T: int) -> list[dict[str, Any]]:
+    """A run's metrics rows with a test loss (none without a test split)."""
+    rows = _metrics(grid / "throttled" / model / f"T{T}" / "metrics.jsonl")
+    return [r for r in rows if r.get("test_loss") and r.get("train_loss")]
 
 
 def _metrics(path: Path) -> list[dict[str, Any]]:
@@ -379,7 +384,8 @@ def build_report(
     captions_path = out / "rollouts.json"
     captions: dict[str, str] = _load(captions_path) or {}
     grids = sorted(p for p in root.iterdir() if p.is_dir() and "-" in p.name)
-    by_env: dict[str, dict[str, Any]] = {}  # env -> preset -> Throttled results
+    # env -> preset -> (Throttled results, grid directory)
+    by_env: dict[str, dict[str, tuple[Any, Path]]] = {}
     for grid in grids:
         env, preset_name = grid.name.split("-", 1)
         if env not in PROTOCOLS:
@@ -398,7 +404,7 @@ def build_report(
                 "",
             ]
         res = throttled_results(grid, env)
-        by_env.setdefault(env, {})[preset_name] = res
+        by_env.setdefault(env, {})[preset_name] = (res, grid)
         lines += ["### Throttled-BC", ""]
         lines += _throttled_tables(env, res)
         fig = out / f"throttled_{env}_{preset_name}.png"
@@ -459,9 +465,11 @@ def build_report(
     return path
 
 
-def _preset_tables(by_env: Mapping[str, Mapping[str, Any]]) -> list[str]:
+def _preset_tables(by_env: Mapping[str, Mapping[str, tuple[Any, Path]]]) -> list[str]:
     """The ablations side by side: each environment's T0 result at every preset
-    that ran it, so one changed field (length, resolution, data) reads across."""
+    that ran it, so one changed field (length, resolution, data) reads across.
+    The final test loss sits in a second table: it is far less noisy than a
+    window of 15-rollout evaluations."""
     out: list[str] = []
     for env, by_preset in by_env.items():
         if len(by_preset) < 2:
@@ -469,21 +477,35 @@ def _preset_tables(by_env: Mapping[str, Mapping[str, Any]]) -> list[str]:
         T0 = PROTOCOLS[env].Ts[0]
         if not out:
             out += ["## Presets compared at T0", ""]
-        out += [
-            f"{env}, T = {T0}: r_max (r_Σ), mean ± σ across seeds",
-            "",
+        header = [
             "| preset | " + " | ".join(NAMES[m] for m in MODELS) + " |",
             "|---" * (1 + len(MODELS)) + "|",
         ]
-        for preset_name, res in by_preset.items():
-            cells = []
+        scores = [f"{env}, T = {T0}: r_max (r_Σ), mean ± σ across seeds", ""]
+        losses = [
+            f"{env}, T = {T0}: test loss at the last step (train − test), mean "
+            "across seeds",
+            "",
+        ]
+        scores += header
+        losses += header
+        for preset_name, (res, grid) in by_preset.items():
+            cells, loss_cells = [], []
             for m in MODELS:
                 r = res.get(m, {}).get(T0)
                 cells.append(
                     "–" if r is None else f"{_cell(r, 'r_max')} ({_cell(r, 'r_sum')})"
                 )
-            out.append(f"| `{preset_name}` | " + " | ".join(cells) + " |")
-        out.append("")
+                rows = _loss_rows(grid, m, T0)
+                if r is None or not rows:
+                    loss_cells.append("–")
+                    continue
+                test = np.mean(rows[-1]["test_loss"])
+                gap = np.mean(rows[-1]["train_loss"]) - test
+                loss_cells.append(f"{test:.4f} ({gap:+.4f})")
+            scores.append(f"| `{preset_name}` | " + " | ".join(cells) + " |")
+            losses.append(f"| `{preset_name}` | " + " | ".join(loss_cells) + " |")
+        out += scores + [""] + losses + [""]
     return out
 
 

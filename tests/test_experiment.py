@@ -113,9 +113,17 @@ def test_presets_of_one_environment_are_compared_at_t0(grid, tmp_path):
     section = text.split("## Presets compared at T0", 1)[1]
     res = json.loads((grid.dir / "throttled" / "sb" / "T2" / "result.json").read_text())
     cell = f"{res['r_max_mean']:.3f} ± {res['r_max_std']:.3f}"
-    rows = [x for x in section.splitlines() if x.startswith("| `")]
+    scores, losses = section.split("test loss at the last step", 1)
+    rows = [x for x in scores.splitlines() if x.startswith("| `")]
     assert [r.split(" |")[0] for r in rows] == ["| `other`", "| `smoke`"]
     assert all(cell in r.split(" | ")[2] for r in rows)  # the SB column
+    metrics = (grid.dir / "throttled" / "sb" / "T2" / "metrics.jsonl").read_text()
+    last = json.loads(metrics.splitlines()[-1])
+    test = sum(last["test_loss"]) / len(last["test_loss"])
+    gap = sum(last["train_loss"]) / len(last["train_loss"]) - test
+    rows = [x for x in losses.splitlines() if x.startswith("| `")]
+    assert len(rows) == 2
+    assert all(r.split(" | ")[2] == f"{test:.4f} ({gap:+.4f})" for r in rows)
 
 
 def test_bad_names_are_refused():
