@@ -70,6 +70,8 @@ PAPER: dict[str, dict[str, dict[str, list[tuple[float, float]]]]] = {
 }
 
 METRICS = {"r_max": "r_max", "r_sum": "r_Σ"}
+# Per model, the metrics rows of its T0 run that carry a test loss.
+LossRows = Mapping[str, list[dict[str, Any]]]
 
 
 def _load(path: Path) -> dict[str, Any] | None:
@@ -277,10 +279,11 @@ def _plot_learning(env: str, grid: Path, steps_t0: int, path: Path) -> bool:
     return drew
 
 
-def _diagnostics(env: str, grid: Path, res) -> list[str]:
+def _diagnostics(env: str, grid: Path, res, losses: LossRows) -> list[str]:
     """Measured hints at what limits the T0 runs: whether the test loss is still
     falling (training length), the train/test gap (data size), and how much of the
-    across-seed sigma one window of rollouts explains on its own."""
+    across-seed sigma one window of rollouts explains on its own. `losses` holds
+    each model's T0 rows from `_loss_rows`."""
     T0 = PROTOCOLS[env].Ts[0]
     out = [
         f"| model (T = {T0}) | test loss at end | change over last quarter | "
@@ -289,14 +292,14 @@ def _diagnostics(env: str, grid: Path, res) -> list[str]:
     ]
     any_row = False
     for m in MODELS:
-        rows = _loss_rows(grid, m, T0)
+        rows = losses[m]
         r0 = res.get(m, {}).get(T0)
         if not rows or r0 is None:
             continue
         last = rows[-1]
         q = min(rows, key=lambda r: abs(r["step"] - 0.75 * last["step"]))
-        test_end, test_q = np.mean(last["test_loss"]), np.mean(q["test_loss"])
-        gap = np.mean(last["train_loss"]) - test_end
+        test_end, gap = _end_losses(last)
+        test_q = np.mean(q["test_loss"])
         evals = sorted(
             _metrics(grid / "throttled" / m / f"T{T0}" / "evals.jsonl"),
             key=lambda r: r["step"],
@@ -321,6 +324,12 @@ def _loss_rows(grid: Path, model: str, T: int) -> list[dict[str, Any]]:
     """A run's metrics rows with a test loss (none without a test split)."""
     rows = _metrics(grid / "throttled" / model / f"T{T}" / "metrics.jsonl")
     return [r for r in rows if r.get("test_loss") and r.get("train_loss")]
+
+
+def _end_losses(row: Mapping[str, Any]) -> tuple[float, float]:
+    """Test loss and train − test gap of one metrics row, mean across seeds."""
+    test = float(np.mean(row["test_loss"]))
+    return test, float(np.mean(row["train_loss"])) - test
 
 
 def _metrics(path: Path) -> list[dict[str, Any]]:
@@ -384,8 +393,8 @@ def build_report(
     captions_path = out / "rollouts.json"
     captions: dict[str, str] = _load(captions_path) or {}
     grids = sorted(p for p in root.iterdir() if p.is_dir() and "-" in p.name)
-    # env -> preset -> (Throttled results, grid directory)
-    by_env: dict[str, dict[str, tuple[Any, Path]]] = {}
+    # env -> preset -> (Throttled results, T0 loss rows per model)
+    by_env: dict[str, dict[str, tuple[Any, LossRows]]] = {}
     for grid in grids:
         env, preset_name = grid.name.split("-", 1)
         if env not in PROTOCOLS:
@@ -404,7 +413,9 @@ def build_report(
                 "",
             ]
         res = throttled_results(grid, env)
-        by_env.setdefault(env, {})[preset_name] = (res, grid)
+        T0 = PROTOCOLS[env].Ts[0]
+        losses = {m: _loss_rows(grid, m, T0) for m in MODELS}
+        by_env.setdefault(env, {})[preset_name] = (res, losses)
         lines += ["### Throttled-BC", ""]
         lines += _throttled_tables(env, res)
         fig = out / f"throttled_{env}_{preset_name}.png"
@@ -417,7 +428,7 @@ def build_report(
             learn_fig = out / f"learning_{env}_{preset_name}.png"
             if _plot_learning(env, grid, PRESETS[preset_name].steps_t0, learn_fig):
                 lines += [f"![r_max along training {env}]({learn_fig.name})", ""]
-        diag = _diagnostics(env, grid, res)
+        diag = _diagnostics(env, grid, res, losses)
         if diag:
             lines += ["What limits the T0 runs, measured:", ""] + diag
         if env in ("bic", "vbic"):
@@ -465,7 +476,9 @@ def build_report(
     return path
 
 
-def _preset_tables(by_env: Mapping[str, Mapping[str, tuple[Any, Path]]]) -> list[str]:
+def _preset_tables(
+    by_env: Mapping[str, Mapping[str, tuple[Any, LossRows]]],
+) -> list[str]:
     """The ablations side by side: each environment's T0 result at every preset
     that ran it, so one changed field (length, resolution, data) reads across.
     The final test loss sits in a second table: it is far less noisy than a
@@ -482,30 +495,28 @@ def _preset_tables(by_env: Mapping[str, Mapping[str, tuple[Any, Path]]]) -> list
             "|---" * (1 + len(MODELS)) + "|",
         ]
         scores = [f"{env}, T = {T0}: r_max (r_Σ), mean ± σ across seeds", ""]
-        losses = [
+        loss_table = [
             f"{env}, T = {T0}: test loss at the last step (train − test), mean "
             "across seeds",
             "",
         ]
         scores += header
-        losses += header
-        for preset_name, (res, grid) in by_preset.items():
+        loss_table += header
+        for preset_name, (res, losses) in by_preset.items():
             cells, loss_cells = [], []
             for m in MODELS:
                 r = res.get(m, {}).get(T0)
                 cells.append(
                     "–" if r is None else f"{_cell(r, 'r_max')} ({_cell(r, 'r_sum')})"
                 )
-                rows = _loss_rows(grid, m, T0)
-                if r is None or not rows:
+                if r is None or not losses[m]:
                     loss_cells.append("–")
                     continue
-                test = np.mean(rows[-1]["test_loss"])
-                gap = np.mean(rows[-1]["train_loss"]) - test
+                test, gap = _end_losses(losses[m][-1])
                 loss_cells.append(f"{test:.4f} ({gap:+.4f})")
             scores.append(f"| `{preset_name}` | " + " | ".join(cells) + " |")
-            losses.append(f"| `{preset_name}` | " + " | ".join(loss_cells) + " |")
-        out += scores + [""] + losses + [""]
+            loss_table.append(f"| `{preset_name}` | " + " | ".join(loss_cells) + " |")
+        out += scores + [""] + loss_table + [""]
     return out
 
 
