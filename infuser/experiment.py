@@ -31,13 +31,14 @@ from typing import Any
 import numpy as np
 
 from . import envs
+from .checkpoint import read as read_checkpoint
 from .checkpoint import write_json_atomic
 from .config import MODELS, ActionSpec, PolicyConfig, preset
 from .data import collect_to_store, load_episodes
 from .data.dataset import metadata
 from .evaluate import policy_rollouts, summarise
 from .streams import Episode
-from .train import CHECKPOINT, TrainConfig, load_policy, member, train
+from .train import CHECKPOINT, TrainConfig, load_policy, member, stop_reason, train
 
 DROP_MODES = ("stale", "continue")
 
@@ -58,6 +59,15 @@ class ExperimentPreset:
     window: int  # evaluations averaged at the end of each run
     drop_rollouts: int
     drop_grid: tuple[float, ...] = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5)
+    # Rollouts per seed of the final evaluation of each run, on fixed held-out
+    # seeds; 0: a run's figure is the mean of its last `window` evaluations.
+    final_rollouts: int = 0
+    # The stall/stop rule (TrainConfig's fields of the same names) and a wall-clock
+    # budget per training run.
+    stop_on: str = "train"
+    stall_epochs: int = 50
+    stop_epochs: int = 100
+    max_seconds: float | None = None
     encoder_width: int | None = None
     width: int | None = None  # fusion and decoder widths
     # Per environment, the environment config and EnvProtocol fields this preset
@@ -197,6 +207,29 @@ def get_preset(name: str) -> ExperimentPreset:
         ) from None
 
 
+def policy_config(
+    exp: ExperimentPreset, model: str, episode: Episode, action: ActionSpec
+) -> PolicyConfig:
+    """The policy a grid at preset `exp` trains on data shaped like `episode`."""
+    pc = preset(
+        exp.policy,
+        model=model,
+        image_shape=tuple(episode.images.values.shape[1:]),
+        sensor_dim=episode.sensor_values().shape[1],
+        samples_per_step=episode.samples_per_step,
+        action=action,
+    )
+    encoder = dataclasses.replace(
+        pc.encoder, pool=exp.pool, width=exp.encoder_width or pc.encoder.width
+    )
+    pc = dataclasses.replace(pc, encoder=encoder)
+    if exp.width is not None:
+        pc = dataclasses.replace(
+            pc, fusion_width=exp.width, fusion_out=exp.width, decoder_width=exp.width
+        )
+    return pc
+
+
 def grid_dir(root: str | Path, env: str, preset_name: str) -> Path:
     return Path(root) / f"{env}-{preset_name}"
 
@@ -244,25 +277,9 @@ class Grid:
         return self._episodes
 
     def policy_config(self, model: str) -> PolicyConfig:
-        ep = self.episodes[0]
-        pc = preset(
-            self.exp.policy,
-            model=model,
-            image_shape=tuple(ep.images.values.shape[1:]),
-            sensor_dim=ep.sensor_values().shape[1],
-            samples_per_step=ep.samples_per_step,
-            action=ActionSpec(**self.meta["action"]),
+        return policy_config(
+            self.exp, model, self.episodes[0], ActionSpec(**self.meta["action"])
         )
-        e = self.exp
-        encoder = dataclasses.replace(
-            pc.encoder, pool=e.pool, width=e.encoder_width or pc.encoder.width
-        )
-        pc = dataclasses.replace(pc, encoder=encoder)
-        if e.width is not None:
-            pc = dataclasses.replace(
-                pc, fusion_width=e.width, fusion_out=e.width, decoder_width=e.width
-            )
-        return pc
 
     def make_env(self, T: int, p_drop: float = 0.0):
         cfg = {**self.meta["env_config"], "T": T, "p_drop": p_drop}
@@ -318,6 +335,10 @@ class Grid:
             checkpoint_every=e.eval_every,
             seeds=self.seeds,
             p_drop=p_drop,
+            stop_on=e.stop_on,
+            stall_epochs=e.stall_epochs,
+            stop_epochs=e.stop_epochs,
+            max_seconds=e.max_seconds,
         )
         pc = self.policy_config(model)
         evals_path = run_dir / "evals.jsonl"
@@ -339,23 +360,21 @@ class Grid:
                 init_from=init_from,
                 progress=False,
             )
-            if not track:
-                continue
-            members = self.evaluate(run_dir / CHECKPOINT, T, e.eval_rollouts)
-            row = {"step": target, "members": members}
-            with evals_path.open("a") as f:
-                f.write(json.dumps(row) + "\n")
-            evals.append(row)
-            self.log(
-                f"  {run_dir.relative_to(self.dir)} step {target}: r_max "
-                + " ".join(f"{m['r_max_mean']:.3f}" for m in members)
-                + "  r_sum "
-                + " ".join(f"{m['r_sum_mean']:.2f}" for m in members)
-            )
+            header, _ = read_checkpoint(run_dir / CHECKPOINT)
+            stop = stop_reason(header)
+            if stop is not None:
+                target = int(header["step"])
+            if track and target not in done_steps:
+                self._record_evaluation(run_dir, T, target, evals)
+            if stop is not None:
+                break
+        header, _ = read_checkpoint(run_dir / CHECKPOINT)
         result: dict[str, Any] = {
             "model": model,
             "T": T,
             "steps": steps,
+            "steps_run": int(header["step"]),
+            "stop": stop_reason(header),
             "p_drop": p_drop,
             # Wall time of the invocation that finished the run.
             "seconds": time.perf_counter() - t0,
@@ -379,8 +398,26 @@ class Grid:
                     for s in ("mean", "std")
                 },
             )
+            if e.final_rollouts:
+                members = self.evaluate(run_dir / CHECKPOINT, T, e.final_rollouts)
+                result["final"] = final_summary(members)
         write_json_atomic(result_path, result)
         return result
+
+    def _record_evaluation(
+        self, run_dir: Path, T: int, step: int, evals: list[dict[str, Any]]
+    ) -> None:
+        members = self.evaluate(run_dir / CHECKPOINT, T, self.exp.eval_rollouts)
+        row = {"step": step, "members": members}
+        with (run_dir / "evals.jsonl").open("a") as f:
+            f.write(json.dumps(row) + "\n")
+        evals.append(row)
+        self.log(
+            f"  {run_dir.relative_to(self.dir)} step {step}: r_max "
+            + " ".join(f"{m['r_max_mean']:.3f}" for m in members)
+            + "  r_sum "
+            + " ".join(f"{m['r_sum_mean']:.2f}" for m in members)
+        )
 
     # -- the protocols ---------------------------------------------------------
 
@@ -476,6 +513,25 @@ def _read_jsonl(path: Path) -> list[dict[str, Any]]:
                 raise RuntimeError(f"{path} line {k + 1} is corrupt.") from None
             path.write_text("".join(x + "\n" for x in lines[:k]))
     return rows
+
+
+def final_summary(members: list[dict[str, float]]) -> dict[str, Any]:
+    """Per seed: r_max and r_sum over its rollouts with their standard errors;
+    across seeds: the mean, sigma, and the standard error of the mean (from the
+    seeds' own standard errors)."""
+    out: dict[str, Any] = {
+        "rollouts_per_seed": int(members[0]["rollouts"]),
+        "success": [m["success"] for m in members],
+    }
+    for k in ("r_max", "r_sum"):
+        means = np.array([m[f"{k}_mean"] for m in members])
+        se = np.array([m[f"{k}_std"] / np.sqrt(m["rollouts"]) for m in members])
+        out[f"{k}_per_seed"] = means.tolist()
+        out[f"{k}_se_per_seed"] = se.tolist()
+        out[f"{k}_mean"] = float(means.mean())
+        out[f"{k}_std"] = float(means.std())
+        out[f"{k}_se"] = float(np.sqrt(np.sum(se**2)) / len(se))
+    return out
 
 
 def parse_models(text: str) -> list[str]:

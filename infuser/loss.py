@@ -14,7 +14,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float, Scalar
 
 from .config import ActionSpec
-from .policies import AbstractPolicy, flow
+from .policies import AbstractPolicy, embed, embed_batch, flow_embedded
 
 
 def pointwise_loss(
@@ -49,6 +49,17 @@ def window_loss(
     u: Float[Array, "T m"],
 ) -> Scalar:
     """The integral BC loss of one window (stored actions in, normalised inside)."""
+    return window_loss_embedded(policy, embed(policy, image), tau, x, u)
+
+
+def window_loss_embedded(
+    policy: AbstractPolicy,
+    z_s: Float[Array, " e"],
+    tau: Float[Array, " K"],
+    x: Float[Array, "K n"],
+    u: Float[Array, "T m"],
+) -> Scalar:
+    """`window_loss` from the window image's embedding."""
     spec = policy.config.action
     target = policy.norm.u(u)
     T = u.shape[0]
@@ -56,7 +67,7 @@ def window_loss(
     def integrand(raw, t):
         return pointwise_loss(raw, linear_interpolant(target, t), spec)
 
-    outs, integral = flow(policy, image, tau, x, integrand=integrand)
+    outs, integral = flow_embedded(policy, z_s, tau, x, integrand=integrand)
     if T == 1:
         # The integral over [0, 0] is empty; its limit as an average is l at tau=0.
         return pointwise_loss(outs[0], target[0], spec)
@@ -71,8 +82,25 @@ def batch_loss(
     u: Float[Array, "B T m"],
     *,
     penalty_weight: float,
+    pooled: bool = False,
 ) -> Scalar:
-    losses = eqx.filter_vmap(window_loss, in_axes=(None, 0, 0, 0, 0))(
-        policy, image, tau, x, u
+    """Mean window loss of a batch plus the weight penalty. The images are embedded
+    in one batched encoder call; `pooled` as in `embed_batch`."""
+    z_s = embed_batch(policy, image, pooled=pooled)
+    return batch_loss_embedded(policy, z_s, tau, x, u, penalty_weight=penalty_weight)
+
+
+def batch_loss_embedded(
+    policy: AbstractPolicy,
+    z_s: Float[Array, "B e"],
+    tau: Float[Array, "B K"],
+    x: Float[Array, "B K n"],
+    u: Float[Array, "B T m"],
+    *,
+    penalty_weight: float | Array,
+) -> Scalar:
+    """`batch_loss` from the images' embeddings."""
+    losses = eqx.filter_vmap(window_loss_embedded, in_axes=(None, 0, 0, 0, 0))(
+        policy, z_s, tau, x, u
     )
     return jnp.mean(losses) + penalty_weight * policy.penalty()

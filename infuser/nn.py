@@ -2,12 +2,44 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, PRNGKeyArray
 
 from .config import EncoderConfig
+
+
+def _conv(
+    conv: eqx.nn.Conv2d, h: Float[Array, "B H W c"]
+) -> Float[Array, "B H2 W2 c2"]:
+    # NHWC activations against Equinox's OIHW weights: XLA:CPU runs batched NHWC
+    # convolutions several times faster than per-image (vmapped) NCHW ones, and
+    # the weights keep Equinox's layout, so checkpoints are unchanged.
+    assert conv.bias is not None
+    y = jax.lax.conv_general_dilated(
+        h,
+        conv.weight,
+        conv.stride,
+        conv.padding,
+        dimension_numbers=("NHWC", "OIHW", "NHWC"),
+    )
+    return y + conv.bias.reshape(1, 1, 1, -1)
+
+
+def pool_images(images: Any, factor: int) -> Any:
+    """Average-pool (..., H, W, C) images, NumPy or JAX, by `factor` into float32
+    (edges that do not fill a block are cropped). Pooling commutes with the
+    per-channel normaliser, so raw pixels may be pooled once, ahead of training."""
+    if factor == 1:
+        return images
+    *lead, H, W, C = images.shape
+    p = factor
+    images = images[..., : H - H % p, : W - W % p, :]
+    blocks = images.reshape(*lead, H // p, p, W // p, p, C)
+    return blocks.mean(axis=(-4, -2), dtype=jnp.float32)
 
 
 class _Block(eqx.Module):
@@ -25,9 +57,9 @@ class _Block(eqx.Module):
             else None
         )
 
-    def __call__(self, h: Float[Array, "c H W"]) -> Float[Array, "c2 H2 W2"]:
-        out = self.conv2(jax.nn.relu(self.conv1(h)))
-        short = h if self.skip is None else self.skip(h)
+    def __call__(self, h: Float[Array, "B H W c"]) -> Float[Array, "B H2 W2 c2"]:
+        out = _conv(self.conv2, jax.nn.relu(_conv(self.conv1, h)))
+        short = h if self.skip is None else _conv(self.skip, h)
         return jax.nn.relu(out + short)
 
 
@@ -61,15 +93,19 @@ class ImageEncoder(eqx.Module):
         self.pool = cfg.pool
 
     def __call__(self, image: Float[Array, "H W C"]) -> Float[Array, " e"]:
-        if self.pool > 1:
-            H, W, C = image.shape
-            p = self.pool
-            image = image[: H - H % p, : W - W % p]
-            image = image.reshape(H // p, p, W // p, p, C).mean(axis=(1, 3))
-        h = jax.nn.relu(self.stem(jnp.transpose(image, (2, 0, 1))))
+        return self.batch(image[None])[0]
+
+    def batch(
+        self, images: Float[Array, "B H W C"], *, pooled: bool = False
+    ) -> Float[Array, "B e"]:
+        """Embeddings of a batch of normalised images; `pooled` says they were
+        already average-pooled by `pool` (see `pool_images`)."""
+        if not pooled:
+            images = pool_images(images, self.pool)
+        h = jax.nn.relu(_conv(self.stem, images))
         for block in self.blocks:
             h = block(h)
-        return self.head(jnp.mean(h, axis=(1, 2)))
+        return jax.vmap(self.head)(jnp.mean(h, axis=(1, 2)))
 
 
 def mlp(

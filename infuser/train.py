@@ -18,23 +18,26 @@ import json
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from jaxtyping import Array, Float
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from . import checkpoint as ckpt
 from .config import PolicyConfig
-from .loss import batch_loss
+from .loss import batch_loss_embedded
+from .nn import pool_images
 from .normalise import Normaliser
-from .policies import AbstractPolicy, make_policy
+from .policies import AbstractPolicy, embed_batch, make_policy
 from .streams import Episode, Windows, make_windows
 
 CHECKPOINT = "checkpoint.ckpt"
+_Tree = TypeVar("_Tree")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -47,6 +50,11 @@ class TrainConfig:
     constant_lr: bool = False
     stall_epochs: int = 50
     stop_epochs: int = 100
+    # Which loss the stall/stop rule watches: "train" (the paper: each epoch's mean
+    # training loss) or "test" (the held-out loss, at every evaluation).
+    stop_on: str = "train"
+    # Wall-clock budget of the run in seconds (over every resumed invocation).
+    max_seconds: float | None = None
     max_steps: int = 10_000
     eval_every: int = 200
     checkpoint_every: int = 1_000
@@ -66,10 +74,41 @@ class TrainConfig:
             "0 <= p_drop < 1": 0 <= self.p_drop < 1,
             "0 <= test_fraction < 1": 0 <= self.test_fraction < 1,
             "max_steps >= 1": self.max_steps >= 1,
+            "stop_on in ('train', 'test')": self.stop_on in ("train", "test"),
+            "max_seconds > 0": self.max_seconds is None or self.max_seconds > 0,
         }
         bad = [k for k, ok in checks.items() if not ok]
         if bad:
             raise ValueError(f"TrainConfig needs {', '.join(bad)}; got {self}.")
+
+
+@dataclasses.dataclass(frozen=True)
+class _Arrays:
+    """A training set's windows as the train step takes them, images average-pooled
+    once by the encoder's factor instead of on every step."""
+
+    image: np.ndarray
+    tau: np.ndarray
+    x: np.ndarray
+    u: np.ndarray
+
+    @staticmethod
+    def of(windows: Windows, pool: int) -> _Arrays:
+        image = windows.image
+        if pool > 1:
+            image = np.concatenate(
+                [
+                    pool_images(image[lo : lo + 4096], pool)
+                    for lo in range(0, len(image), 4096)
+                ]
+            )
+        return _Arrays(image, windows.tau, windows.x, windows.u)
+
+    def batch(self, idx: np.ndarray) -> tuple[jax.Array, ...]:
+        """[members, batch] indices -> device arrays, one leading axis per member."""
+        return tuple(
+            jnp.asarray(a[idx]) for a in (self.image, self.tau, self.x, self.u)
+        )
 
 
 def split_episodes(
@@ -94,32 +133,65 @@ def make_ensemble(
     return eqx.filter_vmap(lambda k: make_policy(config, norm, key=k))(keys)
 
 
-def member(ensemble: AbstractPolicy, i: int) -> AbstractPolicy:
-    """One seed's policy out of a vmapped ensemble."""
+def member(ensemble: _Tree, i: int) -> _Tree:
+    """One seed's policy (or optimiser state) out of a vmapped ensemble."""
     return jax.tree_util.tree_map(lambda a: a[i] if eqx.is_array(a) else a, ensemble)
 
 
 _optimiser = optax.scale_by_adam()
 
 
+def ensemble_loss(
+    models: AbstractPolicy,
+    image: Array,
+    tau: Float[Array, "E B K"],
+    x: Float[Array, "E B K n"],
+    u: Float[Array, "E B T m"],
+    *,
+    penalty_weight: float | Array,
+    pooled: bool = False,
+) -> tuple[Array, Float[Array, " E"]]:
+    """The sum of every member's `batch_loss` on its own batch, and the losses.
+    Members are independent, so the gradient of the sum is each member's own."""
+    # The encoder is unrolled over members: vmapping a convolution over weight sets
+    # makes XLA:CPU run it as a grouped convolution, about 3x slower than one
+    # batched NHWC convolution per member. The rest (small matmuls) is vmapped.
+    members = tau.shape[0]
+    z_s = jnp.stack(
+        [
+            embed_batch(member(models, i), image[i], pooled=pooled)
+            for i in range(members)
+        ]
+    )
+
+    def one(model, z, t, xx, uu):
+        return batch_loss_embedded(model, z, t, xx, uu, penalty_weight=penalty_weight)
+
+    losses = eqx.filter_vmap(one)(models, z_s, tau, x, u)
+    return jnp.sum(losses), losses
+
+
 @eqx.filter_jit
 def _train_step(models, opt_state, lr, penalty_weight, image, tau, x, u):
-    def one(model, state, lr, image, tau, x, u):
-        loss, grads = eqx.filter_value_and_grad(batch_loss)(
-            model, image, tau, x, u, penalty_weight=penalty_weight
-        )
-        updates, state = _optimiser.update(grads, state)
-        updates = jax.tree_util.tree_map(lambda g: -lr * g, updates)
-        return eqx.apply_updates(model, updates), state, loss
+    """One step of every member; `image` already pooled by the encoder's factor."""
+    (_, loss), grads = eqx.filter_value_and_grad(ensemble_loss, has_aux=True)(
+        models, image, tau, x, u, penalty_weight=penalty_weight, pooled=True
+    )
 
-    return eqx.filter_vmap(one)(models, opt_state, lr, image, tau, x, u)
+    def update(model, state, lr, g):
+        updates, state = _optimiser.update(g, state)
+        updates = jax.tree_util.tree_map(lambda d: -lr * d, updates)
+        return eqx.apply_updates(model, updates), state
+
+    models, opt_state = eqx.filter_vmap(update)(models, opt_state, lr, grads)
+    return models, opt_state, loss
 
 
 @eqx.filter_jit
 def _eval_loss(models, image, tau, x, u):
-    return eqx.filter_vmap(
-        lambda m: batch_loss(m, image, tau, x, u, penalty_weight=0.0)
-    )(models)
+    members = jax.tree_util.tree_leaves(models)[0].shape[0]
+    each = [jnp.broadcast_to(a, (members, *a.shape)) for a in (image, tau, x, u)]
+    return ensemble_loss(models, *each, penalty_weight=0.0)[1]
 
 
 def evaluate_loss(
@@ -163,6 +235,7 @@ class _Schedule:
     stopped: np.ndarray
     epoch_sum: np.ndarray
     epoch_steps: int
+    seconds: float = 0.0  # training wall time over every invocation
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -179,24 +252,57 @@ class _Schedule:
             stopped=np.asarray(d["stopped"], bool),
             epoch_sum=np.asarray(d["epoch_sum"], np.float64),
             epoch_steps=int(d["epoch_steps"]),
+            seconds=float(d.get("seconds", 0.0)),
         )
 
-    def end_epoch(self, cfg: TrainConfig) -> None:
-        mean = self.epoch_sum / max(self.epoch_steps, 1)
-        improved = mean < self.best
-        self.best = np.where(improved, mean, self.best)
+    def observe(self, loss: np.ndarray, stall: int, stop: int, min_lr: float) -> None:
+        """One reading of the watched loss: a member that has not improved on its
+        best for `stall` readings has its max rate cut by 5, and stops after
+        `stop`."""
+        improved = loss < self.best
+        self.best = np.where(improved, loss, self.best)
         self.since_best = np.where(improved, 0, self.since_best + 1)
-        decay = (self.since_best > 0) & (self.since_best % cfg.stall_epochs == 0)
+        decay = (self.since_best > 0) & (self.since_best % stall == 0)
         self.max_lr = np.where(
-            decay, np.maximum(self.max_lr / 5.0, cfg.min_lr), self.max_lr
+            decay, np.maximum(self.max_lr / 5.0, min_lr), self.max_lr
         )
-        self.stopped |= self.since_best >= cfg.stop_epochs
+        self.stopped |= self.since_best >= stop
+
+    def end_epoch(self, cfg: TrainConfig) -> None:
+        if cfg.stop_on == "train":
+            mean = self.epoch_sum / max(self.epoch_steps, 1)
+            self.observe(mean, cfg.stall_epochs, cfg.stop_epochs, cfg.min_lr)
         self.epoch_sum = np.zeros_like(self.epoch_sum)
         self.epoch_steps = 0
 
 
-def _save(run_dir: Path, models, opt_state, step, schedule, policy_cfg, cfg) -> None:
+def _in_evaluations(epochs: int, steps_per_epoch: int, eval_every: int) -> int:
+    """A span of epochs as a count of held-out evaluations (at least one)."""
+    return max(1, round(epochs * steps_per_epoch / eval_every))
+
+
+def _why_stopped(cfg: TrainConfig, schedule: _Schedule, step: int) -> str | None:
+    if schedule.stopped.all():
+        return (
+            f"every member's {cfg.stop_on} loss went {cfg.stop_epochs} epochs "
+            f"without a new best (step {step})"
+        )
+    if cfg.max_seconds is not None and schedule.seconds >= cfg.max_seconds:
+        return f"wall-clock budget of {cfg.max_seconds:.0f} s spent (step {step})"
+    return None
+
+
+def stop_reason(header: dict[str, Any]) -> str | None:
+    """Why a run stopped before its step limit, from its checkpoint header; None
+    while it has not."""
+    return header.get("stop")
+
+
+def _save(
+    run_dir: Path, models, opt_state, step, schedule, policy_cfg, cfg, stop
+) -> None:
     header = {
+        "stop": stop,
         "kind": "train_state",
         "policy": policy_cfg.to_json(),
         "train": dataclasses.asdict(cfg),
@@ -264,6 +370,11 @@ def train(
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     train_eps, test_eps = split_episodes(episodes, cfg.test_fraction, cfg.seed)
+    if cfg.stop_on == "test" and not test_eps:
+        raise ValueError(
+            "stop_on='test' needs held-out episodes: set test_fraction > 0 and "
+            f"give more than one episode (got {len(episodes)})."
+        )
     base_windows = make_windows(train_eps, cfg.T)
     test_windows = make_windows(test_eps, cfg.T) if test_eps else None
     E = cfg.seeds
@@ -310,18 +421,24 @@ def train(
     n = len(base_windows)
     steps_per_epoch = max(1, n // cfg.batch_size)
     metrics = (run_dir / "metrics.jsonl").open("a")
-    window_cache: dict[int, Windows] = {}
+    pool = policy_cfg.encoder.pool
+    window_cache: dict[int, _Arrays] = {}
 
-    def epoch_windows(epoch: int) -> Windows:
-        if not cfg.p_drop:
-            return base_windows
-        if epoch not in window_cache:
+    def epoch_arrays(epoch: int) -> _Arrays:
+        key = epoch if cfg.p_drop else 0
+        if key not in window_cache:
             window_cache.clear()
-            rng = np.random.default_rng([cfg.seed, 11, epoch])
-            window_cache[epoch] = make_windows(
-                train_eps, cfg.T, p_drop=cfg.p_drop, rng=rng
-            )
-        return window_cache[epoch]
+            w = base_windows
+            if cfg.p_drop:
+                rng = np.random.default_rng([cfg.seed, 11, epoch])
+                w = make_windows(train_eps, cfg.T, p_drop=cfg.p_drop, rng=rng)
+            window_cache[key] = _Arrays.of(w, pool)
+        return window_cache[key]
+
+    def batch_at(at: int) -> tuple[jax.Array, ...]:
+        epoch, within = divmod(at, steps_per_epoch)
+        idx = _batches(n, cfg.batch_size, cfg.seed, E, epoch)[within]
+        return epoch_arrays(epoch).batch(idx)
 
     bar = Progress(
         TextColumn("[bold]{task.description}"),
@@ -344,10 +461,9 @@ def train(
             lr="-",
             rate="-",
         )
-        while step < cfg.max_steps and not schedule.stopped.all():
-            epoch, within = divmod(step, steps_per_epoch)
-            idx = _batches(n, cfg.batch_size, cfg.seed, E, epoch)[within]
-            w = epoch_windows(epoch)
+        batch = batch_at(step)
+        while _why_stopped(cfg, schedule, step) is None and step < cfg.max_steps:
+            t_step = time.perf_counter()
             lr = _lr(cfg, step, steps_per_epoch, schedule.max_lr)
             lr = np.where(schedule.stopped, 0.0, lr)
             models, opt_state, loss = _train_step(
@@ -355,22 +471,25 @@ def train(
                 opt_state,
                 jnp.asarray(lr, jnp.float32),
                 cfg.penalty_weight,
-                jnp.asarray(w.image[idx]),
-                jnp.asarray(w.tau[idx]),
-                jnp.asarray(w.x[idx]),
-                jnp.asarray(w.u[idx]),
+                *batch,
             )
+            # The step runs asynchronously: gather the next batch meanwhile.
+            if step + 1 < cfg.max_steps:
+                batch = batch_at(step + 1)
             loss = np.asarray(loss, np.float64)
             if not np.all(np.isfinite(loss)):
                 raise FloatingPointError(
                     f"Training loss became non-finite at step {step}: {loss.tolist()}."
                 )
             step += 1
+            schedule.seconds += time.perf_counter() - t_step
             schedule.epoch_sum += loss
             schedule.epoch_steps += 1
             if step % steps_per_epoch == 0:
                 schedule.end_epoch(cfg)
-            done = step >= cfg.max_steps or schedule.stopped.all()
+            done = (
+                step >= cfg.max_steps or _why_stopped(cfg, schedule, step) is not None
+            )
             if step % cfg.eval_every == 0 or done:
                 now = time.perf_counter()
                 rate = (step - s_last) / max(now - t_last, 1e-9)
@@ -380,6 +499,17 @@ def train(
                     if test_windows is not None
                     else None
                 )
+                if cfg.stop_on == "test" and test is not None:
+                    schedule.observe(
+                        np.asarray(test),
+                        _in_evaluations(
+                            cfg.stall_epochs, steps_per_epoch, cfg.eval_every
+                        ),
+                        _in_evaluations(
+                            cfg.stop_epochs, steps_per_epoch, cfg.eval_every
+                        ),
+                        cfg.min_lr,
+                    )
                 row = {
                     "step": step,
                     "epoch": step / steps_per_epoch,
@@ -391,8 +521,19 @@ def train(
                 metrics.write(json.dumps(row) + "\n")
                 metrics.flush()
                 bar.update(task, rate=f"{rate:.1f}")
+            # A held-out reading may just have stopped the run: save it now.
+            done = done or _why_stopped(cfg, schedule, step) is not None
             if step % cfg.checkpoint_every == 0 or done:
-                _save(run_dir, models, opt_state, step, schedule, policy_cfg, cfg)
+                _save(
+                    run_dir,
+                    models,
+                    opt_state,
+                    step,
+                    schedule,
+                    policy_cfg,
+                    cfg,
+                    _why_stopped(cfg, schedule, step),
+                )
             bar.update(
                 task,
                 completed=step,

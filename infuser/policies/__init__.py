@@ -10,7 +10,9 @@ from .base import AbstractPolicy as AbstractPolicy
 from .base import OnlineState as OnlineState
 from .base import advance as advance
 from .base import embed as embed
+from .base import embed_batch as embed_batch
 from .base import flow as flow
+from .base import flow_embedded as flow_embedded
 from .base import online_restart as online_restart
 from .base import online_start as online_start
 from .base import online_step as online_step

@@ -72,6 +72,15 @@ def embed(policy: AbstractPolicy, image: Array) -> Float[Array, " e"]:
     return policy.encoder(policy.norm.image(image))
 
 
+def embed_batch(
+    policy: AbstractPolicy, images: Array, *, pooled: bool = False
+) -> Float[Array, "B e"]:
+    """z_s of a batch of raw images (B x H x W x C) in one batched encoder call,
+    far cheaper on XLA:CPU than `embed` vmapped. `pooled`: the images were already
+    average-pooled by the encoder's factor (`nn.pool_images`)."""
+    return policy.encoder.batch(policy.norm.image(images), pooled=pooled)
+
+
 def _x0_state(policy: AbstractPolicy, z_s: Array, x0: Array) -> tuple[State, Array]:
     state = policy.initial_state(z_s, x0)
     X0 = jnp.concatenate([x0, jnp.zeros(1, x0.dtype)])
@@ -134,6 +143,18 @@ def flow(
 ) -> tuple[Float[Array, "T out"], Scalar]:
     """Outputs at the T action times of a window, and the integral of `integrand`
     over [0, T-1]. Raw high-rate samples in, raw outputs out."""
+    return flow_embedded(policy, embed(policy, image), tau, x, integrand=integrand)
+
+
+def flow_embedded(
+    policy: AbstractPolicy,
+    z_s: Float[Array, " e"],
+    tau: Float[Array, " K"],
+    x: Float[Array, "K n"],
+    *,
+    integrand: Integrand | None = None,
+) -> tuple[Float[Array, "T out"], Scalar]:
+    """`flow` from an image embedding (`embed`, `embed_batch`) instead of pixels."""
     cfg = policy.config
     if x.ndim != 2 or x.shape != (tau.shape[0], cfg.sensor_dim):
         raise ValueError(
@@ -153,7 +174,6 @@ def flow(
     x = eqx.error_if(
         x, ~jnp.all(jnp.isfinite(x)), "`x` must be finite (no NaN or inf)."
     )
-    z_s = embed(policy, image)
     xn = policy.norm.x(x)
     state, u0 = _x0_state(policy, z_s, xn[0])
     if tau.shape[0] == 1:

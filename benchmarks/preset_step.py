@@ -1,0 +1,163 @@
+"""The training step a grid preset actually runs, and where its time goes.
+
+`python -m benchmarks.preset_step [--env bic] [--preset cpu] [--models infuser,sb]`
+
+Trains exactly the preset's configuration: the policy widths, the image size after
+pooling, the 3-seed ensemble, the environment's batch size and the data pipeline of
+`train` (images pooled once at load, each member's batch gathered on the host while
+the previous step runs). Real expert episodes are collected for it. The breakdown
+times each part on its own, with the same shapes:
+
+- encoder: forward and backward of every member's image batch;
+- cde+decoder+loss: forward and backward of the rest of the loss from fixed
+  embeddings (the integral BC loss and its solver);
+- optimiser: Adam and the update of every member;
+- host batching: gathering one step's indices into device arrays;
+- held-out loss: one evaluation of the test windows, per `eval_every` steps.
+
+The parts overlap inside one jitted step (XLA fuses across them), so they need not
+add up to the full step.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+os.environ.setdefault("JAX_PLATFORMS", "cpu")
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import equinox as eqx  # noqa: E402
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from infuser import envs  # noqa: E402
+from infuser.data import collect_episodes  # noqa: E402
+from infuser.experiment import get_preset, policy_config, protocol  # noqa: E402
+from infuser.loss import batch_loss_embedded  # noqa: E402
+from infuser.normalise import Normaliser  # noqa: E402
+from infuser.policies import embed_batch  # noqa: E402
+from infuser.streams import make_windows  # noqa: E402
+from infuser.train import (  # noqa: E402
+    _Arrays,
+    _batches,
+    _optimiser,
+    _train_step,
+    evaluate_loss,
+    make_ensemble,
+    member,
+    split_episodes,
+)
+
+
+def _median_ms(fn, *args, repeats: int) -> float:
+    jax.block_until_ready(fn(*args))  # compile
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t)
+    return float(np.median(times) * 1e3)
+
+
+@eqx.filter_jit
+def _encoder_grad(models, image):
+    def loss(m, im):
+        return jnp.mean(embed_batch(m, im, pooled=True) ** 2)
+
+    E = image.shape[0]
+    return [eqx.filter_grad(loss)(member(models, i), image[i]) for i in range(E)]
+
+
+@eqx.filter_jit
+def _rest_grad(models, z_s, tau, x, u):
+    def loss(m, z, t, xx, uu):
+        return batch_loss_embedded(m, z, t, xx, uu, penalty_weight=1e-4)
+
+    return eqx.filter_vmap(eqx.filter_grad(loss))(models, z_s, tau, x, u)
+
+
+@eqx.filter_jit
+def _optimise(models, opt_state, grads):
+    def one(m, s, g):
+        updates, s = _optimiser.update(g, s)
+        step = jax.tree_util.tree_map(lambda d: -1e-3 * d, updates)
+        return eqx.apply_updates(m, step), s
+
+    return eqx.filter_vmap(one)(models, opt_state, grads)
+
+
+def run(env: str, preset_name: str, models: list[str], episodes: int, repeats: int):
+    exp = get_preset(preset_name)
+    proto = protocol(env)
+    cfg = envs.default_config(env)
+    cfg = type(cfg)(**{**cfg.__dict__, **exp.env_overrides.get(env, {})})
+    eps = collect_episodes(env, cfg, episodes, seed=0)
+    T = proto.Ts[0]
+    train_eps, test_eps = split_episodes(eps, 0.1, 0)
+    windows = make_windows(train_eps, T)
+    test = make_windows(test_eps, T)
+    B, E = proto.batch_size, 3
+    print(
+        f"{env}, preset {preset_name}: T0 = {T}, batch {B}, {E} seeds, "
+        f"{len(windows)} train windows, images {windows.image.shape[1:]} -> pool "
+        f"{exp.pool}; {jax.device_count()} {jax.devices()[0].platform} device(s)"
+    )
+    for model in models:
+        pc = policy_config(exp, model, eps[0], envs.action_spec(env))
+        norm = Normaliser.fit(windows, pc.action)
+        ens = make_ensemble(pc, norm, E, 0)
+        opt_state = eqx.filter_vmap(_optimiser.init)(eqx.filter(ens, eqx.is_array))
+        arrays = _Arrays.of(windows, pc.encoder.pool)
+        idx = _batches(len(windows), B, 0, E, 0)[0]
+        batch = arrays.batch(idx)
+        lr = jnp.full(E, 1e-3, jnp.float32)
+
+        full = _median_ms(
+            lambda e, s, b, lr=lr: _train_step(e, s, lr, 1e-4, *b),
+            ens,
+            opt_state,
+            batch,
+            repeats=repeats,
+        )
+        image, tau, x, u = batch
+        enc = _median_ms(_encoder_grad, ens, image, repeats=repeats)
+        z_s = jnp.stack(
+            [embed_batch(member(ens, i), image[i], pooled=True) for i in range(E)]
+        )
+        rest = _median_ms(_rest_grad, ens, z_s, tau, x, u, repeats=repeats)
+        grads = eqx.filter(ens, eqx.is_array)
+        opt = _median_ms(_optimise, ens, opt_state, grads, repeats=repeats)
+        t = time.perf_counter()
+        for _ in range(repeats):
+            jax.block_until_ready(arrays.batch(idx))
+        host = (time.perf_counter() - t) / repeats * 1e3
+        evaluate_loss(ens, test)  # compile
+        t = time.perf_counter()
+        evaluate_loss(ens, test)
+        held = (time.perf_counter() - t) * 1e3
+        per_eval = min(exp.eval_every, 100)
+        print(
+            f"  {model:8s} full step {full:7.1f} ms ({1e3 / full:5.2f} steps/s) | "
+            f"encoder fwd+bwd {enc:6.1f} | cde+decoder+loss fwd+bwd {rest:6.1f} | "
+            f"optimiser {opt:5.1f} | host batching {host:5.1f} | held-out loss "
+            f"{held:6.0f} ms per eval ({held / per_eval:4.1f} ms/step at one per "
+            f"{per_eval} steps)"
+        )
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--env", default="bic")
+    ap.add_argument("--preset", default="cpu")
+    ap.add_argument("--models", default="infuser,sb,masb,ndp")
+    ap.add_argument("--episodes", type=int, default=20)
+    ap.add_argument("--repeats", type=int, default=10)
+    a = ap.parse_args()
+    run(a.env, a.preset, a.models.split(","), a.episodes, a.repeats)
+
+
+if __name__ == "__main__":
+    main()
