@@ -22,6 +22,7 @@ add up to the full step.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import time
 
@@ -89,7 +90,14 @@ def _optimise(models, opt_state, grads):
     return eqx.filter_vmap(one)(models, opt_state, grads)
 
 
-def run(env: str, preset_name: str, models: list[str], episodes: int, repeats: int):
+def run(
+    env: str,
+    preset_name: str,
+    models: list[str],
+    episodes: int,
+    repeats: int,
+    solver: str | None = None,
+):
     exp = get_preset(preset_name)
     proto = protocol(env)
     cfg = envs.default_config(env)
@@ -105,8 +113,11 @@ def run(env: str, preset_name: str, models: list[str], episodes: int, repeats: i
         f"{len(windows)} train windows, images {windows.image.shape[1:]} -> pool "
         f"{exp.pool}; {jax.device_count()} {jax.devices()[0].platform} device(s)"
     )
+    rows = []
     for model in models:
         pc = policy_config(exp, model, eps[0], envs.action_spec(env))
+        if solver is not None:
+            pc = dataclasses.replace(pc, solver=solver)
         norm = Normaliser.fit(windows, pc.action)
         ens = make_ensemble(pc, norm, E, 0)
         opt_state = eqx.filter_vmap(_optimiser.init)(eqx.filter(ens, eqx.is_array))
@@ -139,6 +150,7 @@ def run(env: str, preset_name: str, models: list[str], episodes: int, repeats: i
         evaluate_loss(ens, test)
         held = (time.perf_counter() - t) * 1e3
         per_eval = min(exp.eval_every, 100)
+        rows.append((pc, enc))
         print(
             f"  {model:8s} full step {full:7.1f} ms ({1e3 / full:5.2f} steps/s) | "
             f"encoder fwd+bwd {enc:6.1f} | cde+decoder+loss fwd+bwd {rest:6.1f} | "
@@ -146,6 +158,27 @@ def run(env: str, preset_name: str, models: list[str], episodes: int, repeats: i
             f"{held:6.0f} ms per eval ({held / per_eval:4.1f} ms/step at one per "
             f"{per_eval} steps)"
         )
+    if rows:
+        _reference_encoder(*rows[0], E, B, int(image.shape[2]), repeats)
+
+
+def _reference_encoder(pc, ours: float, E: int, B: int, size: int, repeats: int):
+    """The same encoder work in PyTorch, beside ours (needs `.[reference]`)."""
+    try:
+        from benchmarks.reference.timing import encoder_fwd_bwd_ms
+    except ImportError:
+        print("  (no PyTorch reference: pip install -e '.[reference]' to add it)")
+        return
+    print(f"  encoder fwd+bwd, {E} seeds x {B} images at {size} px: ours {ours:.1f} ms")
+    for name, cl, bf in (
+        ("PyTorch NCHW fp32", False, False),
+        ("PyTorch channels-last fp32", True, False),
+        ("PyTorch channels-last bf16 autocast", True, True),
+    ):
+        ms = encoder_fwd_bwd_ms(
+            pc, E, B, size, channels_last=cl, bf16=bf, repeats=repeats
+        )
+        print(f"    {name:36s} {ms:6.1f} ms (ours / theirs = {ours / ms:.2f})")
 
 
 def main() -> None:
@@ -155,8 +188,9 @@ def main() -> None:
     ap.add_argument("--models", default="infuser,sb,masb,ndp")
     ap.add_argument("--episodes", type=int, default=20)
     ap.add_argument("--repeats", type=int, default=10)
+    ap.add_argument("--solver", default=None, help="instead of the preset's (rk4)")
     a = ap.parse_args()
-    run(a.env, a.preset, a.models.split(","), a.episodes, a.repeats)
+    run(a.env, a.preset, a.models.split(","), a.episodes, a.repeats, a.solver)
 
 
 if __name__ == "__main__":

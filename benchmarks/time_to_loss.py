@@ -19,6 +19,7 @@ import argparse
 import datetime
 import json
 import os
+import platform
 import subprocess
 import sys
 import tempfile
@@ -191,7 +192,7 @@ def main() -> None:
         record = {
             "command": "python -m benchmarks.time_to_loss " + " ".join(sys.argv[1:]),
             "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
-            "machine": f"{os.cpu_count()} cores",
+            "machine": f"{platform.machine()}, {os.cpu_count()} cores, no GPU used",
             "target": a.target,
             "results": results,
         }

@@ -19,6 +19,8 @@ from .config import MODELS, ActionSpec, preset
 from .data import DatasetError, collect_episodes, collect_to_store, load_episodes
 from .data.collect import make_expert
 from .data.dataset import metadata
+from .diagnose import IMAGE_SHOWS, CeilingConfig, dataset_arrays, train_ceiling
+from .diagnose import rollouts as ceiling_rollouts
 from .evaluate import expert_rollouts, policy_rollouts, summarise
 from .experiment import PRESETS
 from .train import CHECKPOINT, TrainConfig, load_policy, member, train
@@ -69,7 +71,7 @@ def _policy_config(args, eps):
                 f"Dataset {args.data} says actions have {spec.dim} dims, its "
                 f"episodes have {dims}."
             )
-    return preset(
+    pc = preset(
         args.preset,
         model=args.model,
         image_shape=tuple(ep.images.values.shape[1:]),
@@ -77,6 +79,9 @@ def _policy_config(args, eps):
         samples_per_step=ep.samples_per_step,
         action=spec,
         interpolation=args.interpolation,
+    )
+    return dataclasses.replace(
+        pc, encoder=dataclasses.replace(pc.encoder, pool=args.pool)
     )
 
 
@@ -289,6 +294,21 @@ _DEMO_TEXT = {
 }
 
 
+_DEMO_KEY = {
+    "bic": (
+        "Each rollout is one episode from a held-out seed. r_max is its best reward "
+        "(1 once the ball is in the cup), r_sum its summed reward, and success the "
+        "share of rollouts that caught the ball. The expert acts on the simulator's "
+        "full state; the policy sees only images and the high-rate sensor."
+    ),
+    "oscillator": (
+        "Each rollout is one episode from a held-out seed. The reward is minus the "
+        "distance to the goal: r_max is its best value, and success the share of "
+        "rollouts ending within 0.05 of the goal. The expert is analytic."
+    ),
+}
+
+
 def cmd_demo(args) -> None:
     out = Path(args.out)
     console.rule(f"infuser demo: {args.env}")
@@ -334,16 +354,28 @@ def cmd_demo(args) -> None:
             "--out",
             out / "data",
         )
-        train_argv += ["--data", out / "data"]
-    console.rule(f"train {args.model}")
+        train_argv += ["--data", out / "data", "--pool", 2]
+    console.rule(f"train {args.model} at T=2")
     summary = run(*train_argv)
-    result: dict[str, Any] = {"train": summary, "eval": {}}
-    for T in (2, 4):
+    # Throttled-BC as the paper runs it: the T=2 model fine-tuned at T=4 on the
+    # same episodes, with images half as often, before it is evaluated there.
+    console.rule(f"fine-tune at T=4 ({args.finetune_steps} steps from the T=2 model)")
+    i = train_argv.index("--T")
+    ft_argv = train_argv[: i + 1] + [4] + train_argv[i + 2 :]
+    o = ft_argv.index("--out")
+    ft_argv[o + 1] = out / "finetune_T4"
+    s = ft_argv.index("--steps")
+    ft_argv[s + 1] = args.finetune_steps
+    ft_argv += ["--lr", 1e-4, "--init-from", out / "train" / CHECKPOINT]
+    finetune = run(*ft_argv)
+    result: dict[str, Any] = {"train": summary, "finetune_T4": finetune, "eval": {}}
+    checkpoints = {2: out / "train" / CHECKPOINT, 4: out / "finetune_T4" / CHECKPOINT}
+    for T, ckpt_path in checkpoints.items():
         console.rule(f"closed-loop evaluation at T={T}")
         res = run(
             "eval",
             "--checkpoint",
-            out / "train" / CHECKPOINT,
+            ckpt_path,
             "--env",
             args.env,
             "--T",
@@ -362,6 +394,17 @@ def cmd_demo(args) -> None:
             ],
             "expert": res["expert"],
         }
+    console.rule("what the figures mean")
+    console.print(_DEMO_KEY[args.env])
+    for T, what in ((2, "trained at T=2"), (4, "the T=2 model fine-tuned at T=4")):
+        ev = result["eval"][T]
+        for k, m in enumerate(ev["members"]):
+            console.print(
+                f"T={T} ({what}), seed {k}: success {m['success']:.2f}, r_max "
+                f"{m['r_max_mean']:.3f}, r_sum {m['r_sum_mean']:.2f} over "
+                f"{m['rollouts']} rollouts; the expert on the same episodes: "
+                f"success {ev['expert']['success']:.2f}"
+            )
     write_json_atomic(out / "demo.json", result)
     console.print(f"demo finished; outputs in {out}")
 
@@ -415,6 +458,61 @@ def cmd_experiment_report(args) -> None:
     console.print(f"wrote {path}")
 
 
+def cmd_diagnose_ceiling(args) -> dict[str, Any]:
+    data = args.data
+    if data is None:
+        data = str(Path(args.root) / args.env / "data")
+        collect_to_store(
+            args.env, envs.default_config(args.env), args.episodes, data, seed=0
+        )
+    meta = metadata(data)
+    f, u = dataset_arrays(data, meta["env"])
+    spec = ActionSpec(**meta["action"])
+    cfg = CeilingConfig(width=args.width, steps=args.steps)
+    cut = envs.success_threshold(meta["env"])
+    # Held-out rollouts: the seeds of `infuser eval`, apart from collection's.
+    seeds = [10_000_000 + i for i in range(args.rollouts)]
+    per_seed = []
+    for k in range(args.seeds):
+        net = train_ceiling(f, u, spec, cfg, seed=k)
+        r_max, r_sum = ceiling_rollouts(net, meta["env"], meta["env_config"], seeds)
+        row = {
+            "success": float(np.mean(r_max > cut)),
+            "r_max_mean": float(r_max.mean()),
+            "r_max_se": float(r_max.std() / np.sqrt(len(r_max))),
+            "r_sum_mean": float(r_sum.mean()),
+        }
+        per_seed.append(row)
+        console.print(
+            f"seed {k}: success {row['success']:.3f}  r_max {row['r_max_mean']:.3f} "
+            f"± {row['r_max_se']:.3f} (s.e., {len(seeds)} rollouts)"
+        )
+    succ = np.array([r["success"] for r in per_seed])
+    rmax = np.array([r["r_max_mean"] for r in per_seed])
+    result = {
+        "env": meta["env"],
+        "env_config": meta["env_config"],
+        "data": data,
+        "windows": len(f),
+        "features": list(IMAGE_SHOWS[meta["env"]]) + ["x (last interval)", "steps"],
+        "config": dataclasses.asdict(cfg),
+        "rollouts_per_seed": len(seeds),
+        "per_seed": per_seed,
+        "success_mean": float(succ.mean()),
+        "success_std": float(succ.std()),
+        "r_max_mean": float(rmax.mean()),
+        "r_max_std": float(rmax.std()),
+    }
+    console.print(
+        f"{meta['env']} perfect-perception ceiling: success {succ.mean():.3f} ± "
+        f"{succ.std():.3f}, r_max {rmax.mean():.3f} ± {rmax.std():.3f} (σ across "
+        f"{args.seeds} seeds, {len(seeds)} rollouts each)"
+    )
+    if args.out:
+        write_json_atomic(Path(args.out), result)
+    return result
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="infuser", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -430,6 +528,12 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--episodes", type=int, default=200)
     t.add_argument("--image-size", type=int, default=16)
     t.add_argument("--model", default="infuser", choices=MODELS)
+    t.add_argument(
+        "--pool",
+        type=int,
+        default=1,
+        help="average-pool images by this factor inside the encoder (2: 64 -> 32 px)",
+    )
     t.add_argument("--preset", default="cpu", choices=("cpu", "paper"))
     t.add_argument(
         "--interpolation", default="cubic", choices=("cubic", "linear", "rectilinear")
@@ -555,6 +659,24 @@ def build_parser() -> argparse.ArgumentParser:
     xf.add_argument("--out", required=True)
     xf.set_defaults(func=cmd_expert_frames)
 
+    dg = sub.add_parser("diagnose", help="what limits a task, measured")
+    ds = dg.add_subparsers(dest="diagnose_command", required=True)
+    dc = ds.add_parser(
+        "ceiling",
+        help="behaviour cloning with perfect perception: privileged positions the "
+        "image shows plus the high-rate stream, evaluated closed loop",
+    )
+    dc.add_argument("--env", required=True, choices=sorted(IMAGE_SHOWS))
+    dc.add_argument("--data", default=None, help="dataset (default: collect one)")
+    dc.add_argument("--episodes", type=int, default=200, help="to collect")
+    dc.add_argument("--seeds", type=int, default=3)
+    dc.add_argument("--rollouts", type=int, default=100, help="per seed")
+    dc.add_argument("--steps", type=int, default=5000)
+    dc.add_argument("--width", type=int, default=256)
+    dc.add_argument("--out", default=None, help="write the figures as JSON")
+    dc.add_argument("--root", default="runs/diagnose", help="where data is collected")
+    dc.set_defaults(func=cmd_diagnose_ceiling)
+
     d = sub.add_parser("demo", help="collect, train and evaluate end to end")
     d.add_argument("--out", default="runs/demo")
     d.add_argument("--env", default="bic", choices=("bic", "oscillator"))
@@ -562,6 +684,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--episodes", type=int, default=200)
     d.add_argument("--steps", type=int, default=1500)
     d.add_argument("--seeds", type=int, default=1)
+    d.add_argument("--finetune-steps", type=int, default=500)
     d.add_argument("--rollouts", type=int, default=20)
     d.set_defaults(func=cmd_demo)
     return p

@@ -136,12 +136,39 @@ _CPU_LONG = dataclasses.replace(
     _CPU, name="cpu-long", steps_t0=4000, steps_finetune=2000, window=4
 )
 
+# Trained to convergence on 2 cores: the paper's 1000 episodes; each run stops when
+# its held-out loss has gone 20 epochs without a new best (the paper's stall/stop
+# rule, on held-out rather than training loss), at its step limit, or after 50
+# minutes of training; its figure is a final evaluation over 100 rollouts per seed
+# on fixed held-out seeds. The periodic evaluations only draw the learning curves.
+# BiC's T0 rate is the paper's triangular cycle between 2e-4 and 1e-3 instead of a
+# constant 1e-3, so that a held-out stall cuts it (to 2e-4) before the run stops.
+_CPU_CONVERGED = dataclasses.replace(
+    _CPU,
+    name="cpu-converged",
+    protocol_overrides={
+        **_CPU_PROTOCOL,
+        "bic": {"lr_t0": 2e-4, "constant_lr_t0": False},
+    },
+    episodes=1000,
+    steps_t0=20_000,
+    steps_finetune=6000,
+    eval_every=2000,
+    window=2,
+    final_rollouts=100,
+    stop_on="test",
+    stall_epochs=10,
+    stop_epochs=20,
+    max_seconds=3000.0,
+)
+
 PRESETS = {
     p.name: p
     for p in (
         _PAPER,
         _CPU,
         _CPU_LONG,
+        _CPU_CONVERGED,
         # The image-resolution ablation: `cpu` on the full 64 px images.
         dataclasses.replace(_CPU, name="cpu-fullres", pool=1),
         # The data-size ablation: `cpu-long` on the paper's 1000 episodes, where

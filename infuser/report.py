@@ -109,6 +109,82 @@ def dropped_results(grid: Path) -> dict[str, dict[str, list[dict[str, Any]]]]:
     return out
 
 
+def summary_records(root: Path) -> list[dict[str, Any]]:
+    """One record per finished grid cell under `root`, from the per-run JSON: a
+    Throttled-BC run's figure (its final evaluation where the preset has one,
+    else its last evaluations' mean), or one Dropped-BC (mode, p_drop) point."""
+    records = []
+    for grid in sorted(p for p in Path(root).iterdir() if p.is_dir() and "-" in p.name):
+        env, preset_name = grid.name.split("-", 1)
+        if env not in PROTOCOLS:
+            continue
+        base = {"env": env, "variant": "default", "preset": preset_name}
+        for model, byT in throttled_results(grid, env).items():
+            for T, res in sorted(byT.items()):
+                run = grid / "throttled" / model / f"T{T}"
+                records.append(
+                    {
+                        **base,
+                        "protocol": "throttled",
+                        "model": model,
+                        "T": T,
+                        "p_drop": 0.0,
+                        "drop_mode": None,
+                        **_run_figures(run, res),
+                    }
+                )
+        T0 = PROTOCOLS[env].Ts[0]
+        for model, by_mode in dropped_results(grid).items():
+            for mode, rows in by_mode.items():
+                for row in rows:
+                    ms = row["members"]
+                    records.append(
+                        {
+                            **base,
+                            "protocol": "dropped",
+                            "model": model,
+                            "T": T0,
+                            "p_drop": row["p_drop"],
+                            "drop_mode": mode,
+                            "seeds": len(ms),
+                            "rollouts_per_seed": ms[0]["rollouts"],
+                            **{
+                                f"{k}_{s}": float(
+                                    getattr(np, s)([m[f"{k}_mean"] for m in ms])
+                                )
+                                for k in ("r_max", "r_sum")
+                                for s in ("mean", "std")
+                            },
+                        }
+                    )
+    return records
+
+
+def _run_figures(run: Path, res: dict[str, Any]) -> dict[str, Any]:
+    final = res.get("final")
+    if final is not None:
+        return {
+            "seeds": len(final["r_max_per_seed"]),
+            "rollouts_per_seed": final["rollouts_per_seed"],
+            **{
+                f"{k}_{s}": final[f"{k}_{s}"]
+                for k in ("r_max", "r_sum")
+                for s in ("mean", "std", "se")
+            },
+        }
+    window = set(res["window_steps"])
+    evals = [r for r in _metrics(run / "evals.jsonl") if r["step"] in window]
+    return {
+        "seeds": len(res["per_seed"]["r_max"]),
+        "rollouts_per_seed": sum(r["members"][0]["rollouts"] for r in evals),
+        **{
+            f"{k}_{s}": res[f"{k}_{s}"]
+            for k in ("r_max", "r_sum")
+            for s in ("mean", "std")
+        },
+    }
+
+
 def _claim(env: str, res: dict[str, dict[int, dict[str, Any]]]) -> list[str]:
     """Whether InFuser beats every baseline by more than one sigma at T > T0:
     its mean above each baseline's mean by more than the larger of the two sigmas."""
@@ -471,6 +547,7 @@ def build_report(
         _copy_evaluations(grid, out / "runs" / grid.name)
     lines += _preset_tables(by_env)
     write_json_atomic(captions_path, captions)
+    write_json_atomic(out / "summary.json", summary_records(root))
     path = out / "report.md"
     path.write_text("\n".join(lines) + "\n")
     return path

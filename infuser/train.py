@@ -4,7 +4,14 @@ Every seed is a member of a vmapped ensemble: one step updates all of them, each
 its own batch order, with its own learning-rate schedule and stall counters. The
 schedule is the paper's: Adam with a triangular cyclical rate (max/min = 5, cycle =
 8 epochs), the max decayed by 5 after `stall_epochs` without a new best training
-loss, and a member stops after `stop_epochs`.
+loss, and a member stops after `stop_epochs`. With `stop_on="test"` the same rule
+watches the held-out loss at every evaluation instead, and `max_seconds` bounds a
+run's training time; the checkpoint header says why a run stopped early.
+
+Each member's images go through the encoder as one batched NHWC convolution call
+(the members unrolled), the rest of the loss is vmapped over members, images are
+pooled once when the training set is built, and the next batch is gathered on the
+host while the device runs the current step.
 
 Data order comes from (seed, member, epoch) alone, and the checkpoint holds the
 weights, optimiser state, step and schedule state, so a run resumed from a
@@ -435,10 +442,14 @@ def train(
             window_cache[key] = _Arrays.of(w, pool)
         return window_cache[key]
 
+    order: dict[int, np.ndarray] = {}
+
     def batch_at(at: int) -> tuple[jax.Array, ...]:
         epoch, within = divmod(at, steps_per_epoch)
-        idx = _batches(n, cfg.batch_size, cfg.seed, E, epoch)[within]
-        return epoch_arrays(epoch).batch(idx)
+        if epoch not in order:
+            order.clear()
+            order[epoch] = _batches(n, cfg.batch_size, cfg.seed, E, epoch)
+        return epoch_arrays(epoch).batch(order[epoch][within])
 
     bar = Progress(
         TextColumn("[bold]{task.description}"),

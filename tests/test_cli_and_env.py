@@ -80,6 +80,8 @@ def test_demo_runs_end_to_end(tmp_path):
             "6",
             "--steps",
             "3",
+            "--finetune-steps",
+            "2",
             "--seeds",
             "1",
             "--rollouts",
@@ -89,4 +91,8 @@ def test_demo_runs_end_to_end(tmp_path):
     assert code == 0
     result = json.loads((out / "demo.json").read_text())
     assert set(result["eval"]) == {"2", "4"}
+    # The T=4 figure is of the model fine-tuned at T=4, not the T=2 one.
+    assert result["finetune_T4"]["step"] == 2
+    t4 = json.loads((out / "eval_T4" / "eval.json").read_text())
+    assert t4["checkpoint"].endswith("finetune_T4/checkpoint.ckpt")
     assert (out / "eval_T2" / "rollouts.gif").is_file()

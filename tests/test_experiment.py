@@ -5,6 +5,7 @@ import dataclasses
 import json
 import shutil
 
+import numpy as np
 import pytest
 
 from infuser.experiment import Grid, get_preset, parse_models
@@ -146,3 +147,107 @@ def test_a_preset_changes_the_environment_and_protocol_fields_it_names(tmp_path)
     run = json.loads((g.dir / "throttled" / "sb" / "T2" / "config.json").read_text())
     assert run["train"]["min_lr"] == 3e-3
     assert run["policy"]["samples_per_step"] == 4
+
+
+def test_final_summary_standard_errors():
+    from infuser.experiment import final_summary
+
+    members = [
+        {
+            "rollouts": 100,
+            "success": 0.9,
+            "r_max_mean": 0.9,
+            "r_max_std": 0.3,
+            "r_sum_mean": 2.0,
+            "r_sum_std": 1.0,
+        },
+        {
+            "rollouts": 100,
+            "success": 0.7,
+            "r_max_mean": 0.7,
+            "r_max_std": 0.4,
+            "r_sum_mean": 1.0,
+            "r_sum_std": 2.0,
+        },
+    ]
+    got = final_summary(members)
+    assert got["rollouts_per_seed"] == 100
+    assert got["r_max_mean"] == pytest.approx(0.8)
+    assert got["r_max_std"] == pytest.approx(0.1)  # population sigma of 0.9, 0.7
+    assert got["r_max_se_per_seed"] == pytest.approx([0.03, 0.04])
+    # The mean of two independent estimates: sqrt(0.03^2 + 0.04^2) / 2.
+    assert got["r_max_se"] == pytest.approx(0.025)
+    assert got["r_sum_se"] == pytest.approx(np.sqrt(0.1**2 + 0.2**2) / 2)
+
+
+def test_summary_has_one_record_per_finished_cell(grid, tmp_path):
+    build_report(grid.dir.parent, tmp_path, command="test", gifs=0)
+    records = json.loads((tmp_path / "summary.json").read_text())
+    keys = {
+        "env",
+        "variant",
+        "preset",
+        "protocol",
+        "model",
+        "T",
+        "p_drop",
+        "drop_mode",
+        "seeds",
+        "rollouts_per_seed",
+        "r_max_mean",
+        "r_max_std",
+        "r_sum_mean",
+        "r_sum_std",
+    }
+    assert all(keys <= set(r) for r in records)
+    cells = {
+        (r["protocol"], r["model"], r["T"], r["drop_mode"], r["p_drop"])
+        for r in records
+    }
+    want = {("throttled", m, T, None, 0.0) for m in ("infuser", "sb") for T in (2, 4)}
+    want |= {
+        ("dropped", m, 2, mode, p)
+        for m in ("infuser", "sb")
+        for mode in ("stale", "continue")
+        for p in (0.0, 0.5)
+    }
+    assert cells == want and len(records) == len(want)
+    sb = next(
+        r
+        for r in records
+        if r["protocol"] == "throttled" and r["model"] == "sb" and r["T"] == 4
+    )
+    res = json.loads((grid.dir / "throttled" / "sb" / "T4" / "result.json").read_text())
+    assert sb["r_max_mean"] == res["r_max_mean"] and sb["seeds"] == 2
+    # The smoke preset averages 1 evaluation of 2 rollouts per seed.
+    assert sb["rollouts_per_seed"] == 2
+    row = json.loads((grid.dir / "dropped" / "infuser" / "stale_p0.5.json").read_text())
+    point = next(
+        r
+        for r in records
+        if r["protocol"] == "dropped"
+        and r["model"] == "infuser"
+        and r["drop_mode"] == "stale"
+        and r["p_drop"] == 0.5
+    )
+    assert point["r_max_mean"] == pytest.approx(
+        np.mean([m["r_max_mean"] for m in row["members"]])
+    )
+
+
+def test_a_final_evaluation_gives_the_runs_figure(tmp_path):
+    from infuser.report import summary_records
+
+    exp = dataclasses.replace(get_preset("smoke"), final_rollouts=3)
+    g = Grid(tmp_path, "oscillator", exp, seeds=2, log=lambda s: None)
+    g.throttled(["sb"], [2])
+    res = json.loads((g.dir / "throttled" / "sb" / "T2" / "result.json").read_text())
+    final = res["final"]
+    assert final["rollouts_per_seed"] == 3 and len(final["r_max_per_seed"]) == 2
+    direct = g.evaluate(g.dir / "throttled" / "sb" / "T2" / "checkpoint.ckpt", 2, 3)
+    assert final["r_max_per_seed"] == [m["r_max_mean"] for m in direct]
+    assert res["stop"] is None and res["steps_run"] == exp.steps_t0
+    (record,) = summary_records(tmp_path)
+    assert record["rollouts_per_seed"] == 3
+    assert record["r_max_mean"] == final["r_max_mean"]
+    assert record["r_max_se"] == final["r_max_se"]

@@ -175,3 +175,54 @@ def test_cyclical_schedule_and_stall_decay():
         s.epoch_sum[:], s.epoch_steps = 3.0, 1
         s.end_epoch(cfg)
     assert s.stopped[0]
+
+
+def test_held_out_stall_stops_the_run_and_says_why(episodes, tmp_path):
+    from infuser.checkpoint import read
+
+    # A rate of ~0 leaves the held-out loss where it is: after its first reading it
+    # never improves, so the run stops `stop_epochs` later, whatever max_steps says.
+    tc = TrainConfig(
+        T=2,
+        batch_size=8,
+        seeds=2,
+        max_steps=400,
+        eval_every=2,
+        min_lr=1e-30,
+        constant_lr=True,
+        stop_on="test",
+        stall_epochs=1,
+        stop_epochs=2,
+        test_fraction=0.3,
+    )
+    train(tmp_path, config("sb"), tc, episodes, progress=False)
+    header, _ = read(tmp_path / CHECKPOINT)
+    rows = [json.loads(r) for r in (tmp_path / "metrics.jsonl").read_text().split()]
+    steps_per_epoch = round(rows[0]["step"] / rows[0]["epoch"])
+    stop_readings = max(1, round(2 * steps_per_epoch / 2))
+    assert header["step"] == rows[-1]["step"] == 2 * (1 + stop_readings) < 400
+    assert "test loss went 2 epochs without a new best" in header["stop"]
+    # A resumed run that has stopped does nothing more.
+    train(tmp_path, config("sb"), tc, episodes, resume=True, progress=False)
+    assert read(tmp_path / CHECKPOINT)[0]["step"] == header["step"]
+
+
+def test_wall_clock_budget_stops_the_run(episodes, tmp_path):
+    from infuser.checkpoint import read
+
+    tc = TrainConfig(T=2, batch_size=8, seeds=1, max_steps=50, max_seconds=1e-9)
+    train(tmp_path, config("sb"), tc, episodes, progress=False)
+    header, _ = read(tmp_path / CHECKPOINT)
+    assert header["step"] == 1 and "wall-clock budget" in header["stop"]
+    with pytest.raises(ValueError, match="max_seconds > 0"):
+        TrainConfig(T=2, max_seconds=0.0)
+    with pytest.raises(ValueError, match="stop_on"):
+        TrainConfig(T=2, stop_on="valid")
+    with pytest.raises(ValueError, match="needs held-out episodes"):
+        train(
+            tmp_path / "b",
+            config("sb"),
+            TrainConfig(T=2, stop_on="test", test_fraction=0.0),
+            episodes,
+            progress=False,
+        )

@@ -63,3 +63,49 @@ def train_throughput(policy, windows, steps: int, penalty_weight: float) -> floa
     for idx in batches:
         step(idx)
     return steps / (time.perf_counter() - t0)
+
+
+def encoder_fwd_bwd_ms(
+    cfg,
+    members: int,
+    batch: int,
+    size: int,
+    *,
+    channels_last: bool,
+    bf16: bool,
+    repeats: int,
+) -> float:
+    """Forward and backward of `members` encoders, each on its own `batch` images of
+    `size` px: what our ensemble step's encoder does, written as PyTorch users
+    write it (a loop over the models; channels-last and bf16 autocast optional)."""
+    from .torch_policies import Encoder
+
+    torch.manual_seed(0)
+    enc = cfg.encoder
+    encs = [
+        Encoder(cfg.image_shape[2], enc.width, enc.embed, enc.stem_stride)
+        for _ in range(members)
+    ]
+    xs = [torch.randn(batch, cfg.image_shape[2], size, size) for _ in range(members)]
+    if channels_last:
+        encs = [e.to(memory_format=torch.channels_last) for e in encs]
+        xs = [x.contiguous(memory_format=torch.channels_last) for x in xs]
+    params = [p for e in encs for p in e.parameters()]
+
+    def step():
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            loss = sum(
+                (e(x).float() ** 2).mean() for e, x in zip(encs, xs, strict=True)
+            )
+        for p in params:
+            p.grad = None
+        loss.backward()
+
+    for _ in range(3):
+        step()
+    times = np.empty(repeats)
+    for i in range(repeats):
+        t0 = time.perf_counter()
+        step()
+        times[i] = time.perf_counter() - t0
+    return float(np.median(times) * 1e3)

@@ -1,0 +1,198 @@
+"""The perception ceiling of a task: behaviour cloning with perfect perception.
+
+An MLP is trained by behaviour cloning on what the image shows, read exactly from
+the simulator's privileged state at the time of the last image (Ball-in-Cup: the cup
+and ball positions; Cloth-Covering: the block and the cloth's centre), together with
+the high-rate samples of the last control interval and the control steps since that
+image. It is then run closed loop. No image policy of the same observation can be
+expected to do better, so its success and r_max are the figure the image-based
+policies approach, and a low one says the task or its observation is the limit, not
+the policy.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from . import envs
+from .config import ActionSpec
+from .data.dataset import complete_indices, read_episode
+
+# Privileged keys of what each environment's image shows.
+IMAGE_SHOWS = {
+    "bic": ("cup_pos", "ball_pos"),
+    "vbic": ("cup_pos", "ball_pos"),
+    "cc": ("block_pos", "cloth_centre"),
+    "oscillator": ("goal", "position"),
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class CeilingConfig:
+    width: int = 256
+    layers: int = 3
+    steps: int = 5000
+    batch_size: int = 512
+    lr: float = 1e-3
+
+
+def _shown(env: str) -> tuple[str, ...]:
+    try:
+        return IMAGE_SHOWS[env]
+    except KeyError:
+        raise ValueError(
+            f"No perfect-perception features for {env!r}; have "
+            f"{', '.join(sorted(IMAGE_SHOWS))}."
+        ) from None
+
+
+def features(
+    shown: Sequence[np.ndarray], x_recent: np.ndarray, since_image: np.ndarray
+) -> np.ndarray:
+    """[B, f] inputs: the shown positions, the last interval's N high-rate samples
+    (flattened) and the control steps since the image."""
+    parts = [np.asarray(s, np.float32).reshape(len(since_image), -1) for s in shown]
+    parts.append(np.asarray(x_recent, np.float32).reshape(len(since_image), -1))
+    parts.append(np.asarray(since_image, np.float32).reshape(-1, 1))
+    return np.concatenate(parts, axis=1)
+
+
+def dataset_arrays(path: str, env: str) -> tuple[np.ndarray, np.ndarray]:
+    """(inputs, stored actions) for every control step of every episode."""
+    keys = _shown(env)
+    xs, us = [], []
+    for i in complete_indices(path):
+        ep, extras = read_episode(path, i)
+        priv = extras["privileged"]
+        missing = [k for k in keys if k not in priv]
+        if missing:
+            raise ValueError(f"Episode {i} of {path} has no privileged {missing}.")
+        K, N = ep.num_steps, ep.samples_per_step
+        x = ep.sensor_values()
+        steps = np.arange(K)
+        img_steps = ep.image_steps()
+        last = img_steps[np.searchsorted(img_steps, steps, side="right") - 1]
+        # Step k's last interval: samples (k-1)N+1 .. kN; at k = 0 the environment
+        # sends N copies of the sample at rest.
+        idx = np.maximum(steps[:, None] * N + np.arange(1 - N, 1)[None, :], 0)
+        xs.append(features([priv[k][last] for k in keys], x[idx], steps - last))
+        us.append(np.asarray(ep.actions.values, np.float32).reshape(K, -1))
+    if not xs:
+        raise ValueError(f"Dataset {path} has no complete episodes.")
+    return np.concatenate(xs), np.concatenate(us)
+
+
+class _Net(eqx.Module):
+    mlp: eqx.nn.MLP
+    in_mean: jax.Array
+    in_std: jax.Array
+    u_mean: jax.Array
+    u_std: jax.Array
+
+    def __call__(self, f: jax.Array) -> jax.Array:
+        mean, std = jax.lax.stop_gradient((self.in_mean, self.in_std))
+        return self.mlp((f - mean) / std)
+
+
+def _loss(net: _Net, f, u, spec: ActionSpec):
+    raw = jax.vmap(net)(f)
+    mc = spec.continuous
+    target = (u[:, :mc] - net.u_mean) / net.u_std
+    loss = jnp.sum((raw[:, :mc] - jax.lax.stop_gradient(target)) ** 2, axis=1)
+    if spec.binary:
+        logp = jax.nn.log_softmax(raw[:, mc:].reshape(-1, spec.binary, 2), axis=-1)
+        p1 = u[:, mc:]
+        loss = loss - jnp.sum((1 - p1) * logp[..., 0] + p1 * logp[..., 1], axis=1)
+    return jnp.mean(loss)
+
+
+def train_ceiling(
+    f: np.ndarray, u: np.ndarray, spec: ActionSpec, cfg: CeilingConfig, *, seed: int
+) -> _Net:
+    mc = spec.continuous
+    std = f.std(0)
+    u_std = u[:, :mc].std(0)
+    net = _Net(
+        eqx.nn.MLP(
+            f.shape[1],
+            spec.out_dim,
+            cfg.width,
+            cfg.layers - 1,
+            key=jax.random.key(seed),
+        ),
+        jnp.asarray(f.mean(0)),
+        jnp.asarray(np.where(std < 1e-6, 1.0, std), jnp.float32),
+        jnp.asarray(u[:, :mc].mean(0)),
+        jnp.asarray(np.where(u_std < 1e-6, 1.0, u_std), jnp.float32),
+    )
+    opt = optax.adam(optax.cosine_decay_schedule(cfg.lr, cfg.steps))
+    state = opt.init(eqx.filter(net, eqx.is_array))
+
+    @eqx.filter_jit
+    def step(net, state, fb, ub):
+        grads = eqx.filter_grad(_loss)(net, fb, ub, spec)
+        updates, state = opt.update(grads, state, eqx.filter(net, eqx.is_array))
+        return eqx.apply_updates(net, updates), state
+
+    rng = np.random.default_rng(seed)
+    for _ in range(cfg.steps):
+        idx = rng.integers(0, len(f), cfg.batch_size)
+        net, state = step(net, state, jnp.asarray(f[idx]), jnp.asarray(u[idx]))
+    return net
+
+
+def _act(net: _Net, f: np.ndarray, spec: ActionSpec) -> np.ndarray:
+    """Stored-form actions (binary dims as 0/1) for a batch of inputs."""
+    raw = np.asarray(eqx.filter_jit(jax.vmap(net))(jnp.asarray(f)))
+    mc = spec.continuous
+    cont = raw[:, :mc] * np.asarray(net.u_std) + np.asarray(net.u_mean)
+    logits = raw[:, mc:].reshape(len(f), spec.binary, 2)
+    return np.concatenate([cont, np.argmax(logits, -1).astype(np.float32)], axis=1)
+
+
+def rollouts(
+    net: _Net, env: str, env_config: dict[str, Any], seeds: Sequence[int]
+) -> tuple[np.ndarray, np.ndarray]:
+    """r_max and r_sum of closed-loop rollouts, the environments in lockstep."""
+    keys = _shown(env)
+    cfg = dict(env_config)
+    if "render" in cfg:
+        cfg["render"] = False  # the MLP never looks at the image
+    es = [envs.make(env, **cfg) for _ in seeds]
+    spec = es[0].action_spec
+    first = [e.reset(seed=int(s)) for e, s in zip(es, seeds, strict=True)]
+    obs = [o for o, _ in first]
+    shown = [[np.asarray(i["privileged"][k]) for k in keys] for _, i in first]
+    since = np.zeros(len(es))
+    alive = np.ones(len(es), bool)
+    rewards: list[list[float]] = [[] for _ in es]
+    while alive.any():
+        live = np.flatnonzero(alive)
+        f = features(
+            [np.stack([shown[b][j] for b in live]) for j in range(len(keys))],
+            np.stack([obs[b]["x"] for b in live]),
+            since[live],
+        )
+        acts = spec.for_env(_act(net, f, spec))
+        for a, b in zip(acts, live, strict=True):
+            obs[b], r, term, trunc, info = es[b].step(a)
+            rewards[b].append(float(r))
+            since[b] += 1
+            if obs[b]["image_new"]:
+                shown[b] = [np.asarray(info["privileged"][k]) for k in keys]
+                since[b] = 0
+            if term or trunc:
+                alive[b] = False
+    for e in es:
+        e.close()
+    r_max = np.array([max(r) for r in rewards])
+    r_sum = np.array([sum(r) for r in rewards])
+    return r_max, r_sum

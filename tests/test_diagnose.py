@@ -1,0 +1,57 @@
+"""The perfect-perception ceiling: its training inputs are what a live rollout
+sees, and on a task whose image shows everything it reaches the expert."""
+
+import numpy as np
+
+from infuser import envs
+from infuser.data import collect_to_store
+from infuser.data.collect import episode_seed, make_expert
+from infuser.diagnose import (
+    IMAGE_SHOWS,
+    CeilingConfig,
+    dataset_arrays,
+    features,
+    rollouts,
+    train_ceiling,
+)
+from infuser.envs import OscillatorConfig
+
+ENV = OscillatorConfig(image_size=16, N=5, max_steps=30, T=3)
+
+
+def test_dataset_inputs_are_what_a_live_rollout_sees(tmp_path):
+    collect_to_store("oscillator", ENV, 2, tmp_path / "d", seed=0, progress=False)
+    f, u = dataset_arrays(str(tmp_path / "d"), "oscillator")
+    env = envs.make("oscillator", **ENV.__dict__)
+    expert = make_expert("oscillator", env)
+    keys = IMAGE_SHOWS["oscillator"]
+    rows, acts = [], []
+    for i in range(2):
+        obs, info = env.reset(seed=episode_seed(0, i))
+        shown, since = [info["privileged"][k] for k in keys], 0
+        while True:
+            rows.append(features([s[None] for s in shown], obs["x"][None], [since]))
+            a = expert(info)
+            acts.append(a)
+            obs, _, term, trunc, info = env.step(a)
+            since += 1
+            if obs["image_new"]:
+                shown, since = [info["privileged"][k] for k in keys], 0
+            if term or trunc:
+                break
+    np.testing.assert_allclose(f, np.concatenate(rows), rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(u, np.stack(acts), rtol=1e-6)
+    assert f[:, -1].max() == ENV.T - 1  # steps since the image
+
+
+def test_ceiling_of_the_oscillator_reaches_the_expert(tmp_path):
+    cfg = OscillatorConfig(image_size=16, N=5, max_steps=40)
+    collect_to_store("oscillator", cfg, 30, tmp_path / "d", seed=0, progress=False)
+    f, u = dataset_arrays(str(tmp_path / "d"), "oscillator")
+    net = train_ceiling(
+        f, u, envs.action_spec("oscillator"), CeilingConfig(steps=1500), seed=0
+    )
+    seeds = [10_000_000 + i for i in range(20)]
+    r_max, _ = rollouts(net, "oscillator", cfg.__dict__, seeds)
+    cut = envs.success_threshold("oscillator")
+    assert np.mean(r_max > cut) >= 0.9, r_max
