@@ -197,7 +197,9 @@ def test_held_out_stall_stops_the_run_and_says_why(episodes, tmp_path):
     )
     train(tmp_path, config("sb"), tc, episodes, progress=False)
     header, _ = read(tmp_path / CHECKPOINT)
-    rows = [json.loads(r) for r in (tmp_path / "metrics.jsonl").read_text().split()]
+    rows = [
+        json.loads(r) for r in (tmp_path / "metrics.jsonl").read_text().splitlines()
+    ]
     steps_per_epoch = round(rows[0]["step"] / rows[0]["epoch"])
     stop_readings = max(1, round(2 * steps_per_epoch / 2))
     assert header["step"] == rows[-1]["step"] == 2 * (1 + stop_readings) < 400
