@@ -105,7 +105,7 @@ class _Net(eqx.Module):
 def _loss(net: _Net, f, u, spec: ActionSpec):
     raw = jax.vmap(net)(f)
     mc = spec.continuous
-    target = (u[:, :mc] - net.u_mean) / net.u_std
+    target = (u[:, :mc] - net.u_mean[None]) / net.u_std[None]
     loss = jnp.sum((raw[:, :mc] - jax.lax.stop_gradient(target)) ** 2, axis=1)
     if spec.binary:
         logp = jax.nn.log_softmax(raw[:, mc:].reshape(-1, spec.binary, 2), axis=-1)
@@ -149,9 +149,14 @@ def train_ceiling(
     return net
 
 
+@eqx.filter_jit
+def _forward(net: _Net, f: jax.Array) -> jax.Array:
+    return jax.vmap(net)(f)
+
+
 def _act(net: _Net, f: np.ndarray, spec: ActionSpec) -> np.ndarray:
     """Stored-form actions (binary dims as 0/1) for a batch of inputs."""
-    raw = np.asarray(eqx.filter_jit(jax.vmap(net))(jnp.asarray(f)))
+    raw = np.asarray(_forward(net, jnp.asarray(f)))
     mc = spec.continuous
     cont = raw[:, :mc] * np.asarray(net.u_std) + np.asarray(net.u_mean)
     logits = raw[:, mc:].reshape(len(f), spec.binary, 2)
@@ -175,14 +180,16 @@ def rollouts(
     alive = np.ones(len(es), bool)
     rewards: list[list[float]] = [[] for _ in es]
     while alive.any():
-        live = np.flatnonzero(alive)
+        # Every environment's inputs, finished ones too, so the batch keeps one
+        # shape and the network compiles once.
         f = features(
-            [np.stack([shown[b][j] for b in live]) for j in range(len(keys))],
-            np.stack([obs[b]["x"] for b in live]),
-            since[live],
+            [np.stack([sh[j] for sh in shown]) for j in range(len(keys))],
+            np.stack([o["x"] for o in obs]),
+            since,
         )
         acts = spec.for_env(_act(net, f, spec))
-        for a, b in zip(acts, live, strict=True):
+        for b in np.flatnonzero(alive):
+            a = acts[b]
             obs[b], r, term, trunc, info = es[b].step(a)
             rewards[b].append(float(r))
             since[b] += 1
