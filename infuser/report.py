@@ -81,7 +81,20 @@ def _load(path: Path) -> dict[str, Any] | None:
 def _cell(res: dict[str, Any] | None, key: str) -> str:
     if res is None:
         return "–"
-    return f"{res[f'{key}_mean']:.3f} ± {res[f'{key}_std']:.3f}"
+    cell = f"{res[f'{key}_mean']:.3f} ± {res[f'{key}_std']:.3f}"
+    if f"{key}_se" in res:
+        cell += f" (s.e. {res[f'{key}_se']:.3f})"
+    return cell
+
+
+def _figures(res: dict[str, Any]) -> dict[str, Any]:
+    """A run's result with its figures from the final evaluation where it has one
+    (mean and sigma across seeds, and the standard error)."""
+    final = res.get("final")
+    if final is None:
+        return res
+    keys = [f"{k}_{s}" for k in ("r_max", "r_sum") for s in ("mean", "std", "se")]
+    return {**res, **{k: final[k] for k in keys}}
 
 
 def throttled_results(grid: Path, env: str) -> dict[str, dict[int, dict[str, Any]]]:
@@ -90,7 +103,7 @@ def throttled_results(grid: Path, env: str) -> dict[str, dict[int, dict[str, Any
         for T in PROTOCOLS[env].Ts:
             res = _load(grid / "throttled" / model / f"T{T}" / "result.json")
             if res is not None:
-                out.setdefault(model, {})[T] = res
+                out.setdefault(model, {})[T] = _figures(res)
     return out
 
 
@@ -485,7 +498,8 @@ def build_report(
                 f"{e.window} averaged; images pooled {e.pool}x; widths of the "
                 f"`{e.policy}` policy preset."
                 + _overrides(e.env_overrides.get(env), "environment config")
-                + _overrides(e.protocol_overrides.get(env), "protocol"),
+                + _overrides(e.protocol_overrides.get(env), "protocol")
+                + _stopping(e),
                 "",
             ]
         res = throttled_results(grid, env)
@@ -622,6 +636,24 @@ def _dropped_table(drop) -> list[str]:
             out.append(f"| {NAMES[m]} | " + " | ".join(cells) + " |")
         out.append("")
     return out
+
+
+def _stopping(e: Any) -> str:
+    text = ""
+    if e.stop_on != "train" or e.max_seconds is not None:
+        text += (
+            f" A run stops when its {e.stop_on} loss has gone {e.stop_epochs} epochs "
+            f"without a new best (the rate cut by 5 after {e.stall_epochs})"
+            + (f", or after {e.max_seconds:.0f} s of training" if e.max_seconds else "")
+            + "."
+        )
+    if e.final_rollouts:
+        text += (
+            f" Each run's figure is a final evaluation over {e.final_rollouts} "
+            "rollouts per seed on fixed held-out seeds: mean ± σ across seeds, with "
+            "the standard error of the mean."
+        )
+    return text
 
 
 def _overrides(fields: Mapping[str, Any] | None, what: str) -> str:

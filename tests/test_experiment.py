@@ -251,3 +251,9 @@ def test_a_final_evaluation_gives_the_runs_figure(tmp_path):
     assert record["rollouts_per_seed"] == 3
     assert record["r_max_mean"] == final["r_max_mean"]
     assert record["r_max_se"] == final["r_max_se"]
+    text = build_report(tmp_path, tmp_path / "out", command="t", gifs=0).read_text()
+    cell = (
+        f"{final['r_max_mean']:.3f} ± {final['r_max_std']:.3f} "
+        f"(s.e. {final['r_max_se']:.3f})"
+    )
+    assert any(x.startswith("| SB | " + cell) for x in text.splitlines())
