@@ -46,6 +46,7 @@ from infuser.train import (  # noqa: E402
     _batches,
     _optimiser,
     _train_step,
+    _update,
     evaluate_loss,
     make_ensemble,
     member,
@@ -81,13 +82,8 @@ def _rest_grad(models, z_s, tau, x, u):
 
 
 @eqx.filter_jit
-def _optimise(models, opt_state, grads):
-    def one(m, s, g):
-        updates, s = _optimiser.update(g, s)
-        step = jax.tree_util.tree_map(lambda d: -1e-3 * d, updates)
-        return eqx.apply_updates(m, step), s
-
-    return eqx.filter_vmap(one)(models, opt_state, grads)
+def _optimise(models, opt_state, lr, grads):
+    return eqx.filter_vmap(_update)(models, opt_state, lr, grads)
 
 
 def run(
@@ -140,7 +136,7 @@ def run(
         )
         rest = _median_ms(_rest_grad, ens, z_s, tau, x, u, repeats=repeats)
         grads = eqx.filter(ens, eqx.is_array)
-        opt = _median_ms(_optimise, ens, opt_state, grads, repeats=repeats)
+        opt = _median_ms(_optimise, ens, opt_state, lr, grads, repeats=repeats)
         t = time.perf_counter()
         for _ in range(repeats):
             jax.block_until_ready(arrays.batch(idx))

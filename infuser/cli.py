@@ -326,18 +326,12 @@ def cmd_demo(args) -> None:
         args.env,
         "--model",
         args.model,
-        "--T",
-        2,
         "--batch-size",
         64,
-        "--steps",
-        args.steps,
         "--eval-every",
         100,
         "--seeds",
         args.seeds,
-        "--out",
-        out / "train",
     ]
     if args.env == "oscillator":
         train_argv += ["--episodes", args.episodes]
@@ -356,18 +350,23 @@ def cmd_demo(args) -> None:
         )
         train_argv += ["--data", out / "data", "--pool", 2]
     console.rule(f"train {args.model} at T=2")
-    summary = run(*train_argv)
+    summary = run(*train_argv, "--T", 2, "--steps", args.steps, "--out", out / "train")
     # Throttled-BC as the paper runs it: the T=2 model fine-tuned at T=4 on the
     # same episodes, with images half as often, before it is evaluated there.
     console.rule(f"fine-tune at T=4 ({args.finetune_steps} steps from the T=2 model)")
-    i = train_argv.index("--T")
-    ft_argv = train_argv[: i + 1] + [4] + train_argv[i + 2 :]
-    o = ft_argv.index("--out")
-    ft_argv[o + 1] = out / "finetune_T4"
-    s = ft_argv.index("--steps")
-    ft_argv[s + 1] = args.finetune_steps
-    ft_argv += ["--lr", 1e-4, "--init-from", out / "train" / CHECKPOINT]
-    finetune = run(*ft_argv)
+    finetune = run(
+        *train_argv,
+        "--T",
+        4,
+        "--steps",
+        args.finetune_steps,
+        "--out",
+        out / "finetune_T4",
+        "--lr",
+        1e-4,
+        "--init-from",
+        out / "train" / CHECKPOINT,
+    )
     result: dict[str, Any] = {"train": summary, "finetune_T4": finetune, "eval": {}}
     checkpoints = {2: out / "train" / CHECKPOINT, 4: out / "finetune_T4" / CHECKPOINT}
     for T, ckpt_path in checkpoints.items():

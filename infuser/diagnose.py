@@ -25,6 +25,8 @@ import optax
 from . import envs
 from .config import ActionSpec
 from .data.dataset import complete_indices, read_episode
+from .loss import pointwise_loss
+from .normalise import Normaliser
 
 # Privileged keys of what each environment's image shows.
 IMAGE_SHOWS = {
@@ -92,34 +94,21 @@ def dataset_arrays(path: str, env: str) -> tuple[np.ndarray, np.ndarray]:
 
 class _Net(eqx.Module):
     mlp: eqx.nn.MLP
-    in_mean: jax.Array
-    in_std: jax.Array
-    u_mean: jax.Array
-    u_std: jax.Array
+    norm: Normaliser  # its x scales the inputs, its u the continuous actions
 
     def __call__(self, f: jax.Array) -> jax.Array:
-        mean, std = jax.lax.stop_gradient((self.in_mean, self.in_std))
-        return self.mlp((f - mean) / std)
+        return self.mlp(self.norm.x(f))
 
 
 def _loss(net: _Net, f, u, spec: ActionSpec):
     raw = jax.vmap(net)(f)
-    mc = spec.continuous
-    target = (u[:, :mc] - net.u_mean[None]) / net.u_std[None]
-    loss = jnp.sum((raw[:, :mc] - jax.lax.stop_gradient(target)) ** 2, axis=1)
-    if spec.binary:
-        logp = jax.nn.log_softmax(raw[:, mc:].reshape(-1, spec.binary, 2), axis=-1)
-        p1 = u[:, mc:]
-        loss = loss - jnp.sum((1 - p1) * logp[..., 0] + p1 * logp[..., 1], axis=1)
-    return jnp.mean(loss)
+    target = net.norm.u(u)
+    return jnp.mean(jax.vmap(lambda r, t: pointwise_loss(r, t, spec))(raw, target))
 
 
 def train_ceiling(
     f: np.ndarray, u: np.ndarray, spec: ActionSpec, cfg: CeilingConfig, *, seed: int
 ) -> _Net:
-    mc = spec.continuous
-    std = f.std(0)
-    u_std = u[:, :mc].std(0)
     net = _Net(
         eqx.nn.MLP(
             f.shape[1],
@@ -128,10 +117,7 @@ def train_ceiling(
             cfg.layers - 1,
             key=jax.random.key(seed),
         ),
-        jnp.asarray(f.mean(0)),
-        jnp.asarray(np.where(std < 1e-6, 1.0, std), jnp.float32),
-        jnp.asarray(u[:, :mc].mean(0)),
-        jnp.asarray(np.where(u_std < 1e-6, 1.0, u_std), jnp.float32),
+        Normaliser.fit_arrays(f, u, spec),
     )
     opt = optax.adam(optax.cosine_decay_schedule(cfg.lr, cfg.steps))
     state = opt.init(eqx.filter(net, eqx.is_array))
@@ -156,11 +142,7 @@ def _forward(net: _Net, f: jax.Array) -> jax.Array:
 
 def _act(net: _Net, f: np.ndarray, spec: ActionSpec) -> np.ndarray:
     """Stored-form actions (binary dims as 0/1) for a batch of inputs."""
-    raw = np.asarray(_forward(net, jnp.asarray(f)))
-    mc = spec.continuous
-    cont = raw[:, :mc] * np.asarray(net.u_std) + np.asarray(net.u_mean)
-    logits = raw[:, mc:].reshape(len(f), spec.binary, 2)
-    return np.concatenate([cont, np.argmax(logits, -1).astype(np.float32)], axis=1)
+    return net.norm.action(_forward(net, jnp.asarray(f)), spec)
 
 
 def rollouts(

@@ -50,13 +50,31 @@ class Normaliser(eqx.Module):
     @staticmethod
     def fit(windows: Windows, action: ActionSpec) -> Normaliser:
         img = windows.image.astype(np.float32) / 255.0
-        c = img.shape[-1]
-        flat = img.reshape(-1, c)
-        x = windows.x.reshape(-1, windows.x.shape[-1])
-        u = windows.u.reshape(-1, windows.u.shape[-1])[:, : action.continuous]
+        return Normaliser.fit_arrays(
+            windows.x.reshape(-1, windows.x.shape[-1]),
+            windows.u.reshape(-1, windows.u.shape[-1]),
+            action,
+            pixels=img.reshape(-1, img.shape[-1]),
+        )
+
+    @staticmethod
+    def fit_arrays(
+        x: np.ndarray,
+        u: np.ndarray,
+        action: ActionSpec,
+        pixels: np.ndarray | None = None,
+    ) -> Normaliser:
+        """From flat samples: inputs x [M, n], stored actions u [M, m] and pixels
+        [P, C] in [0, 1]; without pixels the image scaling is the identity."""
+        u = u[:, : action.continuous]
+        if pixels is None:
+            image_mean, image_std = jnp.zeros(1), jnp.ones(1)
+        else:
+            image_mean = jnp.asarray(pixels.mean(0), jnp.float32)
+            image_std = jnp.asarray(_safe_std(pixels.std(0)))
         return Normaliser(
-            image_mean=jnp.asarray(flat.mean(0), jnp.float32),
-            image_std=jnp.asarray(_safe_std(flat.std(0))),
+            image_mean=image_mean,
+            image_std=image_std,
             x_mean=jnp.asarray(x.mean(0), jnp.float32),
             x_std=jnp.asarray(_safe_std(x.std(0))),
             u_mean=jnp.asarray(u.mean(0), jnp.float32),

@@ -129,72 +129,76 @@ def summary_records(root: Path) -> list[dict[str, Any]]:
     records = []
     for grid in sorted(p for p in Path(root).iterdir() if p.is_dir() and "-" in p.name):
         env, preset_name = grid.name.split("-", 1)
-        if env not in PROTOCOLS:
-            continue
-        base = {"env": env, "variant": "default", "preset": preset_name}
-        for model, byT in throttled_results(grid, env).items():
-            for T, res in sorted(byT.items()):
-                run = grid / "throttled" / model / f"T{T}"
+        if env in PROTOCOLS:
+            records += _grid_records(
+                grid,
+                env,
+                preset_name,
+                throttled_results(grid, env),
+                dropped_results(grid),
+            )
+    return records
+
+
+def _grid_records(grid: Path, env: str, preset_name: str, res, drop) -> list[Any]:
+    base = {"env": env, "variant": "default", "preset": preset_name}
+    records = []
+    for model, byT in res.items():
+        for T, r in sorted(byT.items()):
+            records.append(
+                {
+                    **base,
+                    "protocol": "throttled",
+                    "model": model,
+                    "T": T,
+                    "p_drop": 0.0,
+                    "drop_mode": None,
+                    **_run_figures(grid / "throttled" / model / f"T{T}", r),
+                }
+            )
+    T0 = PROTOCOLS[env].Ts[0]
+    for model, by_mode in drop.items():
+        for mode, rows in by_mode.items():
+            for row in rows:
+                ms = row["members"]
                 records.append(
                     {
                         **base,
-                        "protocol": "throttled",
+                        "protocol": "dropped",
                         "model": model,
-                        "T": T,
-                        "p_drop": 0.0,
-                        "drop_mode": None,
-                        **_run_figures(run, res),
+                        "T": T0,
+                        "p_drop": row["p_drop"],
+                        "drop_mode": mode,
+                        "seeds": len(ms),
+                        "rollouts_per_seed": ms[0]["rollouts"],
+                        **{
+                            f"{k}_{s}": float(
+                                getattr(np, s)([m[f"{k}_mean"] for m in ms])
+                            )
+                            for k in ("r_max", "r_sum")
+                            for s in ("mean", "std")
+                        },
                     }
                 )
-        T0 = PROTOCOLS[env].Ts[0]
-        for model, by_mode in dropped_results(grid).items():
-            for mode, rows in by_mode.items():
-                for row in rows:
-                    ms = row["members"]
-                    records.append(
-                        {
-                            **base,
-                            "protocol": "dropped",
-                            "model": model,
-                            "T": T0,
-                            "p_drop": row["p_drop"],
-                            "drop_mode": mode,
-                            "seeds": len(ms),
-                            "rollouts_per_seed": ms[0]["rollouts"],
-                            **{
-                                f"{k}_{s}": float(
-                                    getattr(np, s)([m[f"{k}_mean"] for m in ms])
-                                )
-                                for k in ("r_max", "r_sum")
-                                for s in ("mean", "std")
-                            },
-                        }
-                    )
     return records
 
 
 def _run_figures(run: Path, res: dict[str, Any]) -> dict[str, Any]:
+    """Seeds, rollouts per seed and the figures of a run (`_figures` applied)."""
     final = res.get("final")
     if final is not None:
-        return {
-            "seeds": len(final["r_max_per_seed"]),
-            "rollouts_per_seed": final["rollouts_per_seed"],
-            **{
-                f"{k}_{s}": final[f"{k}_{s}"]
-                for k in ("r_max", "r_sum")
-                for s in ("mean", "std", "se")
-            },
-        }
-    window = set(res["window_steps"])
-    evals = [r for r in _metrics(run / "evals.jsonl") if r["step"] in window]
+        rollouts = final["rollouts_per_seed"]
+    else:
+        window = set(res["window_steps"])
+        evals = _metrics(run / "evals.jsonl")
+        rollouts = sum(
+            r["members"][0]["rollouts"] for r in evals if r["step"] in window
+        )
+    keys = [f"{k}_{s}" for k in ("r_max", "r_sum") for s in ("mean", "std", "se")]
     return {
         "seeds": len(res["per_seed"]["r_max"]),
-        "rollouts_per_seed": sum(r["members"][0]["rollouts"] for r in evals),
-        **{
-            f"{k}_{s}": res[f"{k}_{s}"]
-            for k in ("r_max", "r_sum")
-            for s in ("mean", "std")
-        },
+        "rollouts_per_seed": rollouts,
+        **{k: res[k] for k in keys if k in res},
     }
 
 
@@ -484,6 +488,7 @@ def build_report(
     grids = sorted(p for p in root.iterdir() if p.is_dir() and "-" in p.name)
     # env -> preset -> (Throttled results, T0 loss rows per model)
     by_env: dict[str, dict[str, tuple[Any, LossRows]]] = {}
+    records: list[dict[str, Any]] = []  # summary.json
     for grid in grids:
         env, preset_name = grid.name.split("-", 1)
         if env not in PROTOCOLS:
@@ -542,6 +547,7 @@ def build_report(
             else:
                 lines += ["All models near r_max ≈ 0.99: no runs yet.", ""]
         drop = dropped_results(grid)
+        records += _grid_records(grid, env, preset_name, res, drop)
         lines += ["### Dropped-BC", ""]
         if drop:
             fig = out / f"dropped_{env}_{preset_name}.png"
@@ -561,7 +567,7 @@ def build_report(
         _copy_evaluations(grid, out / "runs" / grid.name)
     lines += _preset_tables(by_env)
     write_json_atomic(captions_path, captions)
-    write_json_atomic(out / "summary.json", summary_records(root))
+    write_json_atomic(out / "summary.json", records)
     path = out / "report.md"
     path.write_text("\n".join(lines) + "\n")
     return path

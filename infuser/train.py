@@ -185,20 +185,24 @@ def _train_step(models, opt_state, lr, penalty_weight, image, tau, x, u):
         models, image, tau, x, u, penalty_weight=penalty_weight, pooled=True
     )
 
-    def update(model, state, lr, g):
-        updates, state = _optimiser.update(g, state)
-        updates = jax.tree_util.tree_map(lambda d: -lr * d, updates)
-        return eqx.apply_updates(model, updates), state
-
-    models, opt_state = eqx.filter_vmap(update)(models, opt_state, lr, grads)
+    models, opt_state = eqx.filter_vmap(_update)(models, opt_state, lr, grads)
     return models, opt_state, loss
+
+
+def _update(model, state, lr, grads):
+    """One member's Adam step at rate `lr`."""
+    updates, state = _optimiser.update(grads, state)
+    updates = jax.tree_util.tree_map(lambda d: -lr * d, updates)
+    return eqx.apply_updates(model, updates), state
 
 
 @eqx.filter_jit
 def _eval_loss(models, image, tau, x, u):
     members = jax.tree_util.tree_leaves(models)[0].shape[0]
+    # Every member sees the same windows: pool their images once, not per member.
+    image = pool_images(image, models.encoder.pool)
     each = [jnp.broadcast_to(a, (members, *a.shape)) for a in (image, tau, x, u)]
-    return ensemble_loss(models, *each, penalty_weight=0.0)[1]
+    return ensemble_loss(models, *each, penalty_weight=0.0, pooled=True)[1]
 
 
 def evaluate_loss(
@@ -472,6 +476,11 @@ def train(
             lr="-",
             rate="-",
         )
+        # The stall/stop spans in epochs, as counts of held-out readings.
+        held_out_rule = (
+            _in_evaluations(cfg.stall_epochs, steps_per_epoch, cfg.eval_every),
+            _in_evaluations(cfg.stop_epochs, steps_per_epoch, cfg.eval_every),
+        )
         batch = batch_at(step)
         while _why_stopped(cfg, schedule, step) is None and step < cfg.max_steps:
             t_step = time.perf_counter()
@@ -511,16 +520,7 @@ def train(
                     else None
                 )
                 if cfg.stop_on == "test" and test is not None:
-                    schedule.observe(
-                        np.asarray(test),
-                        _in_evaluations(
-                            cfg.stall_epochs, steps_per_epoch, cfg.eval_every
-                        ),
-                        _in_evaluations(
-                            cfg.stop_epochs, steps_per_epoch, cfg.eval_every
-                        ),
-                        cfg.min_lr,
-                    )
+                    schedule.observe(np.asarray(test), *held_out_rule, cfg.min_lr)
                 row = {
                     "step": step,
                     "epoch": step / steps_per_epoch,
@@ -533,18 +533,9 @@ def train(
                 metrics.flush()
                 bar.update(task, rate=f"{rate:.1f}")
             # A held-out reading may just have stopped the run: save it now.
-            done = done or _why_stopped(cfg, schedule, step) is not None
-            if step % cfg.checkpoint_every == 0 or done:
-                _save(
-                    run_dir,
-                    models,
-                    opt_state,
-                    step,
-                    schedule,
-                    policy_cfg,
-                    cfg,
-                    _why_stopped(cfg, schedule, step),
-                )
+            stop = _why_stopped(cfg, schedule, step)
+            if step % cfg.checkpoint_every == 0 or done or stop is not None:
+                _save(run_dir, models, opt_state, step, schedule, policy_cfg, cfg, stop)
             bar.update(
                 task,
                 completed=step,
