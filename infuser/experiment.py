@@ -68,6 +68,10 @@ class ExperimentPreset:
     stall_epochs: int = 50
     stop_epochs: int = 100
     max_seconds: float | None = None
+    # TrainConfig.anneal for every run of the grid.
+    anneal: float = 0.0
+    # The CDE solver, instead of the policy preset's (the paper's rk4).
+    solver: str | None = None
     encoder_width: int | None = None
     width: int | None = None  # fusion and decoder widths
     # Per environment, the environment config and EnvProtocol fields this preset
@@ -143,6 +147,11 @@ _CPU_LONG = dataclasses.replace(
 # on fixed held-out seeds. The periodic evaluations only draw the learning curves.
 # BiC's T0 rate is the paper's triangular cycle between 2e-4 and 1e-3 instead of a
 # constant 1e-3, so that a held-out stall cuts it (to 2e-4) before the run stops.
+# The last 30% of each run (by steps or by the time budget) anneals the rate: the
+# first converged run stopped on its budget mid-cycle, its held-out loss lowest
+# wherever the cycle had been low. The CDE takes midpoint steps instead of rk4's:
+# half the vector-field evaluations, the same held-out loss at the same step
+# (results/bench), 17% off the step.
 _CPU_CONVERGED = dataclasses.replace(
     _CPU,
     name="cpu-converged",
@@ -151,15 +160,27 @@ _CPU_CONVERGED = dataclasses.replace(
         "bic": {"lr_t0": 2e-4, "constant_lr_t0": False},
     },
     episodes=1000,
-    steps_t0=20_000,
+    steps_t0=24_000,
     steps_finetune=6000,
-    eval_every=2000,
+    eval_every=3000,
     window=2,
     final_rollouts=100,
     stop_on="test",
     stall_epochs=10,
     stop_epochs=20,
     max_seconds=3000.0,
+    anneal=0.3,
+    solver="midpoint",
+)
+# The first converged preset, kept so its committed results stay reproducible: rk4,
+# no anneal, 20000 T0 steps, evaluations every 2000.
+_CPU_CONVERGED_RK4 = dataclasses.replace(
+    _CPU_CONVERGED,
+    name="cpu-converged-rk4",
+    steps_t0=20_000,
+    eval_every=2000,
+    anneal=0.0,
+    solver=None,
 )
 
 PRESETS = {
@@ -169,6 +190,7 @@ PRESETS = {
         _CPU,
         _CPU_LONG,
         _CPU_CONVERGED,
+        _CPU_CONVERGED_RK4,
         # The image-resolution ablation: `cpu` on the full 64 px images.
         dataclasses.replace(_CPU, name="cpu-fullres", pool=1),
         # The data-size ablation: `cpu-long` on the paper's 1000 episodes, where
@@ -249,7 +271,7 @@ def policy_config(
     encoder = dataclasses.replace(
         pc.encoder, pool=exp.pool, width=exp.encoder_width or pc.encoder.width
     )
-    pc = dataclasses.replace(pc, encoder=encoder)
+    pc = dataclasses.replace(pc, encoder=encoder, solver=exp.solver or pc.solver)
     if exp.width is not None:
         pc = dataclasses.replace(
             pc, fusion_width=exp.width, fusion_out=exp.width, decoder_width=exp.width
@@ -366,6 +388,8 @@ class Grid:
             stall_epochs=e.stall_epochs,
             stop_epochs=e.stop_epochs,
             max_seconds=e.max_seconds,
+            anneal=e.anneal,
+            total_steps=steps,
         )
         pc = self.policy_config(model)
         evals_path = run_dir / "evals.jsonl"

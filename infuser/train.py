@@ -6,7 +6,9 @@ schedule is the paper's: Adam with a triangular cyclical rate (max/min = 5, cycl
 8 epochs), the max decayed by 5 after `stall_epochs` without a new best training
 loss, and a member stops after `stop_epochs`. With `stop_on="test"` the same rule
 watches the held-out loss at every evaluation instead, and `max_seconds` bounds a
-run's training time; the checkpoint header says why a run stopped early.
+run's training time; the checkpoint header says why a run stopped early. An optional
+final anneal (`anneal`) decays the rate over the end of the run, by steps or by the
+time budget, whichever is further along.
 
 Each member's images go through the encoder as one batched NHWC convolution call
 (the members unrolled), the rest of the loss is vmapped over members, images are
@@ -63,6 +65,13 @@ class TrainConfig:
     # Wall-clock budget of the run in seconds (over every resumed invocation).
     max_seconds: float | None = None
     max_steps: int = 10_000
+    # The last `anneal` fraction of the run decays the rate to ANNEAL_FLOOR of its
+    # value (a half cosine), so a run ends at a low rate whichever limit ends it:
+    # progress is the larger of step / total_steps and seconds / max_seconds.
+    # `total_steps` is the whole run's length when it is trained in pieces (each
+    # piece's max_steps pauses it); by default max_steps.
+    anneal: float = 0.0
+    total_steps: int | None = None
     eval_every: int = 200
     checkpoint_every: int = 1_000
     seeds: int = 3
@@ -83,6 +92,8 @@ class TrainConfig:
             "max_steps >= 1": self.max_steps >= 1,
             "stop_on in ('train', 'test')": self.stop_on in ("train", "test"),
             "max_seconds > 0": self.max_seconds is None or self.max_seconds > 0,
+            "0 <= anneal <= 1": 0 <= self.anneal <= 1,
+            "total_steps >= 1": self.total_steps is None or self.total_steps >= 1,
         }
         bad = [k for k, ok in checks.items() if not ok]
         if bad:
@@ -218,13 +229,35 @@ def evaluate_loss(
     return total / len(windows)
 
 
-def _lr(cfg: TrainConfig, step: int, steps_per_epoch: int, max_lr: np.ndarray):
+ANNEAL_FLOOR = 0.02
+
+
+def _anneal(cfg: TrainConfig, step: int, seconds: float) -> float:
+    if cfg.anneal == 0:
+        return 1.0
+    progress = step / (cfg.total_steps or cfg.max_steps)
+    if cfg.max_seconds is not None:
+        progress = max(progress, seconds / cfg.max_seconds)
+    into = min(1.0, (progress - (1.0 - cfg.anneal)) / cfg.anneal)
+    if into <= 0:
+        return 1.0
+    return ANNEAL_FLOOR + (1.0 - ANNEAL_FLOOR) * 0.5 * (1.0 + np.cos(np.pi * into))
+
+
+def _lr(
+    cfg: TrainConfig,
+    step: int,
+    steps_per_epoch: int,
+    max_lr: np.ndarray,
+    seconds: float = 0.0,
+):
+    scale = _anneal(cfg, step, seconds)
     if cfg.constant_lr:
-        return np.full_like(max_lr, cfg.min_lr)
+        return np.full_like(max_lr, cfg.min_lr * scale)
     cycle = cfg.cycle_epochs * steps_per_epoch
     pos = (step % cycle) / cycle
     tri = 1.0 - abs(2.0 * pos - 1.0)
-    return cfg.min_lr + (max_lr - cfg.min_lr) * tri
+    return (cfg.min_lr + (max_lr - cfg.min_lr) * tri) * scale
 
 
 def _batches(n: int, batch: int, seed: int, members: int, epoch: int) -> np.ndarray:
@@ -484,7 +517,7 @@ def train(
         batch = batch_at(step)
         while _why_stopped(cfg, schedule, step) is None and step < cfg.max_steps:
             t_step = time.perf_counter()
-            lr = _lr(cfg, step, steps_per_epoch, schedule.max_lr)
+            lr = _lr(cfg, step, steps_per_epoch, schedule.max_lr, schedule.seconds)
             lr = np.where(schedule.stopped, 0.0, lr)
             models, opt_state, loss = _train_step(
                 models,

@@ -1,3 +1,4 @@
+import dataclasses
 import json
 
 import jax
@@ -145,6 +146,29 @@ def test_warm_start_and_bad_configs(episodes, tmp_path):
         )
     with pytest.raises(ValueError, match="batch_size >= 1"):
         TrainConfig(T=2, batch_size=0)
+
+
+def test_final_anneal_by_steps_or_by_time_budget():
+    from infuser.train import ANNEAL_FLOOR, _lr
+
+    top = np.array([1e-3])
+    cfg = TrainConfig(T=2, min_lr=1e-3, constant_lr=True, anneal=0.5, max_steps=10)
+    # The run is paused at 10 steps but is 100 long: the anneal spans steps 50-100.
+    run = dataclasses.replace(cfg, total_steps=100)
+    assert _lr(run, 50, 10, top)[0] == pytest.approx(1e-3)
+    # Half-way through the anneal the half cosine is half-way down.
+    assert _lr(run, 75, 10, top)[0] == pytest.approx(1e-3 * (1 + ANNEAL_FLOOR) / 2)
+    assert _lr(run, 100, 10, top)[0] == pytest.approx(1e-3 * ANNEAL_FLOOR)
+    # A time budget further along than the steps drives it instead.
+    timed = dataclasses.replace(run, max_seconds=1000.0)
+    assert _lr(timed, 10, 10, top, seconds=750.0)[0] == pytest.approx(
+        1e-3 * (1 + ANNEAL_FLOOR) / 2
+    )
+    assert _lr(timed, 10, 10, top, seconds=100.0)[0] == pytest.approx(1e-3)
+    # Without an anneal the rate ignores progress.
+    assert _lr(TrainConfig(T=2), 10**6, 10, np.array([5e-3]))[0] == pytest.approx(1e-3)
+    with pytest.raises(ValueError, match="anneal"):
+        TrainConfig(T=2, anneal=1.5)
 
 
 def test_cyclical_schedule_and_stall_decay():
