@@ -29,6 +29,37 @@ class CheckpointError(ValueError):
     """A checkpoint file that is missing, truncated, corrupted or of another format."""
 
 
+_KINDS = {
+    int: "an integer",
+    str: "a string",
+    dict: "an object",
+    list: "a list",
+    float: "a number",
+    type(None): "null",
+}
+
+
+def header_field(path: Path | str, header: dict[str, Any], name: str, *kinds: type):
+    """`header[name]`, refused with a CheckpointError naming the field when it is
+    absent or of none of `kinds` (a header can be valid JSON yet hand-edited or
+    written by another tool)."""
+    if name not in header:
+        raise CheckpointError(f"{path}: the header has no {name!r} field.")
+    value = header[name]
+    # JSON has one number type: an int is a valid float, a bool is not an int.
+    ok = any(
+        isinstance(value, k) and not (isinstance(value, bool) and k is not bool)
+        for k in (*kinds, *((int,) if float in kinds else ()))
+    )
+    if not ok:
+        raise CheckpointError(
+            f"{path}: header field {name!r} should be "
+            f"{' or '.join(_KINDS.get(k, k.__name__) for k in kinds)}, "
+            f"found {type(value).__name__} {value!r:.60}."
+        )
+    return value
+
+
 def _atomic_write(path: Path, data: bytes) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
@@ -86,19 +117,25 @@ def read(path: str | Path) -> tuple[dict[str, Any], bytes]:
         header = json.loads(data[n + 8 : head_end])
     except ValueError as e:
         raise CheckpointError(f"{path} has a corrupted header: {e}.") from None
+    if not isinstance(header, dict):
+        raise CheckpointError(
+            f"{path}: the header should be a JSON object, found "
+            f"{type(header).__name__}."
+        )
     if header.get("format") != FORMAT:
         raise CheckpointError(
             f"{path} has checkpoint format {header.get('format')!r}; "
             f"this version reads format {FORMAT}."
         )
     payload = data[head_end:]
-    want = header["payload_bytes"]
+    want = header_field(path, header, "payload_bytes", int)
+    digest = header_field(path, header, "payload_sha256", str)
     if len(payload) != want:
         raise CheckpointError(
             f"{path} is truncated or padded: expected {want} payload bytes, "
             f"found {len(payload)}."
         )
-    if hashlib.sha256(payload).hexdigest() != header["payload_sha256"]:
+    if hashlib.sha256(payload).hexdigest() != digest:
         raise CheckpointError(f"{path} is corrupted: payload checksum mismatch.")
     return header, payload
 

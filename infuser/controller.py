@@ -8,6 +8,18 @@ control interval at the next action (tau = 0 there). When an image is due (every
 `image_period` control steps) and has not come, "stale" restarts the interval on the
 last image as if it were new (the paper's policy), and "continue" keeps integrating
 the latent from where it is, as a throttled interval would.
+
+Late sensor samples. On a real loop a sample can arrive after an action later than
+its stamp (sensor latency). Such a sample cannot change the path already integrated,
+so it is not refused: it is counted (`late_samples`), and if it is newer than every
+sample seen so far it becomes the held value: the start of the zero-order hold at
+the next action when no newer sample has come, and x0 of the next interval. A late
+sample older than one already seen is superseded and only counted
+(`superseded_samples`). A sample stamped after the last action but not after the
+previous sample is out of order within the open interval and is refused.
+
+Every message is checked before it touches any state, so a refused message changes
+nothing: timestamps must be finite, pixels and values finite, shapes the policy's.
 """
 
 from __future__ import annotations
@@ -33,7 +45,33 @@ _ORDER = (
     "timestamps must be strictly increasing."
 )
 _SHAPE = "{kind} message: expected shape {want}, got {got}."
-_NAN = "sensor message at t={t} has NaN or inf values; it was rejected."
+_NAN = "{kind} message at t={t} has NaN or inf values; it was rejected."
+
+
+def _stamp(kind: str, t) -> float:
+    try:
+        t = float(t)
+    except (TypeError, ValueError):
+        raise ValueError(
+            f"{kind} message: the timestamp should be a number, got {t!r}."
+        ) from None
+    if not np.isfinite(t):
+        raise ValueError(
+            f"{kind} message at t={t}: timestamps must be finite; it was rejected."
+        )
+    return t
+
+
+def _check_values(kind: str, t: float, a: np.ndarray) -> None:
+    if a.dtype == np.bool_ or not (
+        np.issubdtype(a.dtype, np.integer) or np.issubdtype(a.dtype, np.floating)
+    ):
+        raise ValueError(
+            f"{kind} message at t={t}: values should be integers or floats, got "
+            f"dtype {a.dtype}."
+        )
+    if np.issubdtype(a.dtype, np.floating) and not np.all(np.isfinite(a)):
+        raise ValueError(_NAN.format(kind=kind, t=t))
 
 
 class Controller:
@@ -79,36 +117,49 @@ class Controller:
         self._buffer_t: list[float] = []
         self._buffer_x: list[np.ndarray] = []
         self._interval_t0 = 0.0
+        self.late_samples = 0
+        self.superseded_samples = 0
 
     def image(self, t: float, pixels) -> None:
+        t = _stamp("image", t)
         shape = tuple(self.policy.config.image_shape)
         pixels = np.asarray(pixels)
         if pixels.shape != shape:
             raise ValueError(_SHAPE.format(kind="image", want=shape, got=pixels.shape))
+        _check_values("image", t, pixels)
         if not t > self._last_image_t:
             raise ValueError(
                 _ORDER.format(kind="image", t=t, what="image", prev=self._last_image_t)
             )
-        self._last_image_t = float(t)
+        self._last_image_t = t
         self._pending = pixels
 
     def sensor(self, t: float, values) -> None:
+        t = _stamp("sensor", t)
         n = self.policy.config.sensor_dim
-        values = np.asarray(values, np.float32)
-        if values.shape != (n,):
-            raise ValueError(_SHAPE.format(kind="sensor", want=(n,), got=values.shape))
-        for prev, what in (
-            (self._last_sensor_t, "sensor"),
-            (self._last_action_t, "action"),
-        ):
-            if not t > prev:
-                raise ValueError(
-                    _ORDER.format(kind="sensor", t=t, what=what, prev=prev)
+        raw = np.asarray(values)
+        if raw.shape != (n,):
+            raise ValueError(_SHAPE.format(kind="sensor", want=(n,), got=raw.shape))
+        _check_values("sensor", t, raw)
+        values = raw.astype(np.float32)
+        _check_values("sensor", t, values)  # beyond float32's range
+        if t <= self._last_action_t:
+            self.late_samples += 1
+            if t > self._last_sensor_t:
+                # Newest known value: held from now on (see the module docstring).
+                self._last_sensor_t = t
+                self._last_x = values
+            else:
+                self.superseded_samples += 1
+            return
+        if not t > self._last_sensor_t:
+            raise ValueError(
+                _ORDER.format(
+                    kind="sensor", t=t, what="sensor", prev=self._last_sensor_t
                 )
-        if not np.all(np.isfinite(values)):
-            raise ValueError(_NAN.format(t=t))
-        self._last_sensor_t = float(t)
-        self._buffer_t.append(float(t))
+            )
+        self._last_sensor_t = t
+        self._buffer_t.append(t)
         self._buffer_x.append(values)
 
     def _latest_x(self) -> np.ndarray:
@@ -145,7 +196,7 @@ class Controller:
 
     def raw_action(self, t: float) -> np.ndarray:
         """The raw policy output at time t (normalised; binary dims as logits)."""
-        t = float(t)
+        t = _stamp("action", t)
         if not t > self._last_action_t:
             raise ValueError(
                 _ORDER.format(
@@ -158,6 +209,12 @@ class Controller:
             )
         if self._last_x is None and not self._buffer_x:
             raise ValueError("action() before any sensor message.")
+        if self._carry is None and self._last_image_t > t + self._eps:
+            raise ValueError(
+                f"action at t={t} before the first usable image: the only image is "
+                f"stamped t={self._last_image_t}, and an action may use only "
+                "messages stamped at or before its time."
+            )
         if self._buffer_t and self._buffer_t[-1] > t + self._eps:
             raise ValueError(
                 f"action at t={t} but a sensor sample at t={self._buffer_t[-1]} is "

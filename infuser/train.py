@@ -23,6 +23,7 @@ checkpoint ends with the same weights as one that was never interrupted.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import time
 from collections.abc import Sequence
@@ -369,17 +370,51 @@ def _skeleton(policy_cfg: PolicyConfig, seeds: int):
     return eqx.filter_eval_shape(build)
 
 
+def _train_header(path: str | Path, header: dict[str, Any]) -> PolicyConfig:
+    """Check every field a training checkpoint's header is read for; the policy
+    config it describes."""
+    field = functools.partial(ckpt.header_field, path, header)
+    if field("kind", str) != "train_state":
+        raise ckpt.CheckpointError(
+            f"{path} is not a training checkpoint (kind {header['kind']!r})."
+        )
+    try:
+        policy_cfg = PolicyConfig.from_json(field("policy", dict))
+    except (KeyError, TypeError, ValueError, AttributeError) as e:
+        raise ckpt.CheckpointError(
+            f"{path}: header field 'policy' is not a valid policy config: "
+            f"{type(e).__name__}: {e}"
+        ) from None
+    seeds = field("ensemble", int)
+    if seeds < 1 or field("step", int) < 0:
+        raise ckpt.CheckpointError(
+            f"{path}: header fields 'ensemble' (>= 1) and 'step' (>= 0) are out of "
+            f"range: {seeds}, {header['step']}."
+        )
+    field("stop", str, type(None))
+    field("train", dict)
+    try:
+        schedule = _Schedule.from_json(field("schedule", dict))
+    except (KeyError, TypeError, ValueError) as e:
+        raise ckpt.CheckpointError(
+            f"{path}: header field 'schedule' is malformed: {type(e).__name__}: {e}"
+        ) from None
+    if any(
+        np.shape(v) != (seeds,)
+        for v in (schedule.max_lr, schedule.best, schedule.since_best)
+        + (schedule.stopped, schedule.epoch_sum)
+    ):
+        raise ckpt.CheckpointError(
+            f"{path}: header field 'schedule' should hold one value per member "
+            f"({seeds}) in each list."
+        )
+    return policy_cfg
+
+
 def load_train_state(path: str | Path):
     """(header, ensemble, optimiser state) from a training checkpoint."""
     header, payload = ckpt.read(path)
-    if header.get("kind") != "train_state":
-        raise ckpt.CheckpointError(f"{path} is not a training checkpoint.")
-    try:
-        policy_cfg = PolicyConfig.from_json(header["policy"])
-    except (KeyError, TypeError, ValueError) as e:
-        raise ckpt.CheckpointError(
-            f"{path} has an invalid policy config: {e}"
-        ) from None
+    policy_cfg = _train_header(path, header)
     models, opt_state = ckpt.restore(payload, _skeleton(policy_cfg, header["ensemble"]))
     return header, models, opt_state
 

@@ -1,4 +1,5 @@
 import equinox as eqx
+import jax
 import numpy as np
 import pytest
 
@@ -124,10 +125,84 @@ def test_controller_rejects_bad_messages(getkey):
     with pytest.raises(ValueError, match="action message at t=0.0 is not after"):
         ctrl.action(0.0)
     ctrl.action(0.01)  # no new sample: the last one is held
-    with pytest.raises(ValueError, match="not after the previous action at t=0.01"):
-        ctrl.sensor(0.005, np.zeros(3))
+    ctrl.sensor(0.005, np.zeros(3))  # late (sensor latency): counted, not refused
+    assert ctrl.late_samples == 1
+    ctrl.sensor(0.015, np.zeros(3))
+    with pytest.raises(ValueError, match="sensor message at t=0.012 is not after"):
+        ctrl.sensor(0.012, np.zeros(3))
     with pytest.raises(ValueError, match="drop_mode"):
         Controller(policy, control_dt=DT, image_period=2, drop_mode="hold")  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("kind", ["sensor", "image", "action"])
+@pytest.mark.parametrize("t", [np.inf, -np.inf, np.nan, "soon"])
+def test_non_finite_stamps_are_refused_and_never_wedge(getkey, kind, t):
+    policy = tiny_policy("sb", getkey())
+    image = np.zeros(policy.config.image_shape, np.uint8)
+    ctrl = Controller(policy, control_dt=DT, image_period=2)
+    send = {
+        "sensor": lambda t: ctrl.sensor(t, np.zeros(3)),
+        "image": lambda t: ctrl.image(t, image),
+        "action": ctrl.action,
+    }
+    ctrl.sensor(0.0, np.zeros(3))
+    ctrl.image(0.0, image)
+    first = ctrl.raw_action(0.0)
+    with pytest.raises(ValueError, match=f"{kind} message.*(finite|number)"):
+        send[kind](t)
+    # Every later message is still taken, and the outputs are a clean run's.
+    ctrl.sensor(0.01, np.ones(3))
+    ctrl.image(0.02, image)
+    got = ctrl.raw_action(0.02)
+    clean = Controller(policy, control_dt=DT, image_period=2)
+    clean.sensor(0.0, np.zeros(3))
+    clean.image(0.0, image)
+    np.testing.assert_array_equal(clean.raw_action(0.0), first)
+    clean.sensor(0.01, np.ones(3))
+    clean.image(0.02, image)
+    np.testing.assert_array_equal(clean.raw_action(0.02), got)
+
+
+def test_bad_pixels_and_an_image_from_the_future(getkey):
+    policy = tiny_policy("infuser", getkey())
+    shape = policy.config.image_shape
+    ctrl = Controller(policy, control_dt=DT, image_period=2)
+    ctrl.sensor(0.0, np.zeros(3))
+    bad = np.zeros(shape, np.float32)
+    bad[0, 0, 0] = np.nan
+    with pytest.raises(ValueError, match="image message at t=0.0 has NaN"):
+        ctrl.image(0.0, bad)
+    with pytest.raises(ValueError, match="dtype bool"):
+        ctrl.image(0.0, np.zeros(shape, bool))
+    ctrl.image(0.05, np.zeros(shape, np.uint8))
+    with pytest.raises(ValueError, match="before the first usable image.*t=0.05"):
+        ctrl.action(0.0)
+    assert np.all(np.isfinite(ctrl.action(0.05)))
+
+
+def test_a_late_sample_is_held_from_the_next_action(getkey):
+    policy = tiny_policy("infuser", getkey())
+    image = np.zeros(policy.config.image_shape, np.uint8)
+    x = np.asarray(jax.random.normal(getkey(), (3, 3)))
+
+    def start():
+        c = Controller(policy, control_dt=DT, image_period=8)
+        c.sensor(0.0, x[0])
+        c.image(0.0, image)
+        c.raw_action(0.0)
+        c.sensor(0.01, x[1])
+        c.raw_action(0.02)
+        return c
+
+    late = start()
+    late.sensor(0.015, x[2])  # stamped before the action at 0.02, arrived after
+    late.sensor(0.012, x[0])  # older than one already seen: superseded
+    assert (late.late_samples, late.superseded_samples) == (2, 1)
+    # The same value delivered on time at the next action gives the same path.
+    on_time = start()
+    on_time.sensor(0.04, x[2])
+    np.testing.assert_allclose(late.raw_action(0.04), on_time.raw_action(0.04))
+    np.testing.assert_allclose(late.raw_action(0.06), on_time.raw_action(0.06))
 
 
 @pytest.mark.parametrize("drop_mode", ["stale", "continue"])

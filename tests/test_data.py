@@ -41,3 +41,56 @@ def test_bad_stores(tmp_path):
         load_episodes(out)
     with pytest.raises(DatasetError, match="No dataset at"):
         load_episodes(tmp_path / "nothing")
+
+
+@pytest.fixture(scope="module")
+def two_episodes(tmp_path_factory):
+    out = tmp_path_factory.mktemp("store") / "ds"
+    collect_to_store("oscillator", CFG, 2, out, workers=1, progress=False)
+    return out
+
+
+@pytest.mark.parametrize("array", ["image", "x", "action", "x_t", "reward"])
+@pytest.mark.parametrize("fault", ["deleted", "truncated", "flipped"])
+def test_a_missing_or_damaged_chunk_is_refused_by_name(
+    tmp_path, two_episodes, array, fault
+):
+    out = tmp_path / "ds"
+    shutil.copytree(two_episodes, out)
+    chunks = sorted(
+        p
+        for p in (out / "episodes" / "000001" / array).rglob("*")
+        if p.is_file() and p.name != "zarr.json"
+    )
+    victim = chunks[len(chunks) // 2]
+    data = victim.read_bytes()
+    if fault == "deleted":
+        victim.unlink()
+    elif fault == "truncated":
+        victim.write_bytes(data[: len(data) // 2])
+    else:  # one byte changed: it may still decompress, to other values
+        victim.write_bytes(data[:-1] + bytes([data[-1] ^ 1]))
+    with pytest.raises(DatasetError, match=f"Episode 1 .*({array!r}|unreadable)"):
+        load_episodes(out)
+    read_episode(out, 0)  # the other episode is untouched
+
+
+def test_stores_written_before_checksums_still_catch_missing_chunks(
+    tmp_path, two_episodes
+):
+    import zarr
+
+    out = tmp_path / "ds"
+    shutil.copytree(two_episodes, out)
+    g = zarr.open_group(str(out / "episodes" / "000000"), mode="r+")
+    attrs = dict(g.attrs)
+    del attrs["crc32"]
+    g.attrs.put(attrs)
+    read_episode(out, 0)
+    next(
+        p
+        for p in (out / "episodes" / "000000" / "x").rglob("*")
+        if p.is_file() and p.name != "zarr.json"
+    ).unlink()
+    with pytest.raises(DatasetError, match="array 'x' .* chunk files missing"):
+        read_episode(out, 0)

@@ -1,5 +1,6 @@
 import dataclasses
 import json
+import re
 
 import jax
 import numpy as np
@@ -116,6 +117,74 @@ def test_checkpoint_round_trip_and_corruption(episodes, tmp_path):
         load_policy(bad)
     with pytest.raises(CheckpointError, match="No checkpoint"):
         load_policy(tmp_path / "missing.ckpt")
+
+
+def _with_header(data: bytes, edit) -> bytes:
+    """The checkpoint `data` with its JSON header replaced by `edit(header)`."""
+    import struct
+
+    from infuser.checkpoint import MAGIC
+
+    n = len(MAGIC)
+    (hlen,) = struct.unpack("<Q", data[n : n + 8])
+    header = json.loads(data[n + 8 : n + 8 + hlen])
+    head = json.dumps(edit(header)).encode()
+    return MAGIC + struct.pack("<Q", len(head)) + head + data[n + 8 + hlen :]
+
+
+def _set(path: str, value):
+    def edit(h):
+        *outer, last = path.split(".")
+        d = h
+        for k in outer:
+            d = d[k]
+        d[last] = value
+        return h
+
+    return edit
+
+
+def _rename(old: str, new: str):
+    def edit(h):
+        h[new] = h.pop(old)
+        return h
+
+    return edit
+
+
+@pytest.mark.parametrize(
+    ("edit", "names"),
+    [
+        (lambda h: [h], "JSON object"),
+        (_rename("policy", "polcy"), "'policy'"),
+        (_rename("payload_sha256", "sha"), "'payload_sha256'"),
+        (_set("ensemble", "2"), "'ensemble'"),
+        (_set("ensemble", 0), "'ensemble'"),
+        (_set("step", 2.5), "'step'"),
+        (_set("step", True), "'step'"),
+        (_set("payload_bytes", [1]), "'payload_bytes'"),
+        (_set("schedule", [1, 2]), "'schedule'"),
+        (_set("schedule.max_lr", [1e-3]), "'schedule'"),
+        (_rename("schedule", "sched"), "'schedule'"),
+        (_set("policy.action", [0, 2]), "'policy'"),
+        (_set("policy.encoder", {"width": "wide"}), "'policy'"),
+        (_set("policy.model", "transformer"), "'policy'"),
+        (_set("stop", 5), "'stop'"),
+        (_set("kind", "policy"), "not a training checkpoint"),
+        (_set("train", None), "'train'"),
+    ],
+)
+def test_a_malformed_header_is_refused_naming_the_field(
+    episodes, tmp_path_factory, edit, names
+):
+    run = tmp_path_factory.getbasetemp() / "header-base"
+    if not (run / CHECKPOINT).exists():
+        tc = TrainConfig(T=2, batch_size=16, seeds=2, max_steps=1, test_fraction=0.0)
+        train(run, config("sb"), tc, episodes, progress=False)
+    bad = tmp_path_factory.mktemp("bad") / "bad.ckpt"
+    bad.write_bytes(_with_header((run / CHECKPOINT).read_bytes(), edit))
+    with pytest.raises(CheckpointError, match=re.escape(names)):
+        load_policy(bad)
 
 
 def test_warm_start_and_bad_configs(episodes, tmp_path):

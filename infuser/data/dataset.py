@@ -5,7 +5,11 @@
 
 Each episode is written into a hidden temporary group and renamed into place when
 complete, so an interrupted writer never leaves a half episode where a reader looks,
-and re-running a collection fills in exactly the missing indices.
+and re-running a collection fills in exactly the missing indices. Each array's CRC-32
+is kept in the episode's attributes and checked on reading: zarr reads a missing
+chunk back as its fill value (zeros), so a deleted or damaged chunk file would
+otherwise pass silently. Every chunk is written, even all-zero ones, so a chunk that
+is absent is always a fault.
 """
 
 from __future__ import annotations
@@ -15,6 +19,7 @@ import os
 import re
 import shutil
 import uuid
+import zlib
 from pathlib import Path
 from typing import Any, cast
 
@@ -31,6 +36,10 @@ _STREAMS = ("image", "image_t", "x", "x_t", "action", "action_t")
 
 class DatasetError(ValueError):
     """A dataset directory that is missing, of another format, or inconsistent."""
+
+
+def _crc(a: np.ndarray) -> int:
+    return zlib.crc32(np.ascontiguousarray(a).data)
 
 
 def _attrs_json(obj: Any) -> Any:
@@ -87,15 +96,23 @@ def write_episode(
     try:
         g = zarr.open_group(str(tmp), mode="w")
         img = episode.images.values
-        g.create_array("image", data=img, chunks=(1, *img.shape[1:]))
-        g.create_array("image_t", data=episode.images.t)
-        g.create_array("x", data=episode.sensor_values())
-        g.create_array("x_t", data=episode.sensor_t)
-        g.create_array("action", data=np.asarray(episode.actions.values, np.float32))
-        g.create_array("action_t", data=episode.actions.t)
-        g.create_array("reward", data=np.asarray(rewards, np.float32))
-        for k, v in privileged.items():
-            g.create_array(f"priv_{k}", data=np.asarray(v))
+        arrays = {
+            "image": img,
+            "image_t": episode.images.t,
+            "x": episode.sensor_values(),
+            "x_t": episode.sensor_t,
+            "action": np.asarray(episode.actions.values, np.float32),
+            "action_t": episode.actions.t,
+            "reward": np.asarray(rewards, np.float32),
+            **{f"priv_{k}": np.asarray(v) for k, v in privileged.items()},
+        }
+        for name, data in arrays.items():
+            g.create_array(
+                name,
+                data=data,
+                chunks=(1, *img.shape[1:]) if name == "image" else "auto",
+                config={"write_empty_chunks": True},
+            )
         g.attrs.update(
             _attrs_json(
                 {
@@ -103,6 +120,7 @@ def write_episode(
                     "index": index,
                     "num_steps": episode.num_steps,
                     "control_dt": episode.control_dt,
+                    "crc32": {k: _crc(v) for k, v in arrays.items()},
                 }
             )
         )
@@ -130,13 +148,36 @@ def read_episode(path: str | Path, index: int) -> tuple[Episode, dict[str, Any]]
     where = Path(path) / "episodes" / f"{index:06d}"
     try:
         g = zarr.open_group(str(where), mode="r")
-        arrays = {k: np.asarray(a[...]) for k, a in g.arrays()}
+        handles = dict(g.arrays())
+        arrays = {k: np.asarray(a[...]) for k, a in handles.items()}
         attrs = dict(g.attrs)
     except Exception as e:
         raise DatasetError(f"Episode {index} in {path} is unreadable: {e}") from None
     missing = [k for k in _STREAMS if k not in arrays]
     if missing:
         raise DatasetError(f"Episode {index} in {path} lacks arrays {missing}.")
+    crcs = attrs.get("crc32")
+    for name, a in handles.items():
+        if isinstance(crcs, dict):
+            if name not in crcs:
+                raise DatasetError(
+                    f"Episode {index} in {path}: array {name!r} has no checksum in "
+                    "the episode's attributes; the episode was altered after writing."
+                )
+            intact = _crc(arrays[name]) == crcs[name]
+        elif name in _STREAMS:
+            # Written before checksums: zarr skipped all-zero chunks then, but no
+            # stream array can be all zeros over a whole chunk.
+            intact = a.nchunks_initialized == a.nchunks
+        else:
+            continue
+        if not intact:
+            raise DatasetError(
+                f"Episode {index} in {path}: array {name!r} does not match what was "
+                f"written ({a.nchunks - a.nchunks_initialized} of {a.nchunks} chunk "
+                "files missing, or a chunk damaged). Delete the episode's directory "
+                "and re-run the collection to rewrite it."
+            )
     if attrs.get("num_steps") != len(arrays["action"]):
         raise DatasetError(
             f"Episode {index} in {path} is inconsistent: attrs say "
