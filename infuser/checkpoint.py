@@ -69,9 +69,16 @@ def _atomic_write(path: Path, data: bytes) -> None:
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as e:
         if os.path.exists(tmp):
             os.unlink(tmp)
+        if isinstance(e, OSError):
+            # A full disk or a failing device: say which file, and that the
+            # previous version (if any) was not touched.
+            raise OSError(
+                e.errno,
+                f"{e.strerror}: writing {path} failed; the previous file is intact",
+            ) from e
         raise
 
 

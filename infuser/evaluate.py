@@ -4,6 +4,11 @@ per control step, each policy seeing only what a real loop would.
 An environment follows the multi-rate observation contract: `obs["x"]` and
 `obs["x_t"]` hold the N high-rate samples since the previous step with their
 timestamps, and `obs["image"]` is delivered when `obs["image_new"]` is set.
+
+An environment that goes unstable (`PhysicsError`) or returns a non-finite
+observation or reward ends its rollout there, marked failed with the reason; the
+other rollouts of the batch go on. A failed rollout keeps the rewards it earned
+before the fault and never counts as a success.
 """
 
 from __future__ import annotations
@@ -17,6 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .envs.multirate import PhysicsError
 from .policies import AbstractPolicy, embed, online_restart, online_start, online_step
 
 
@@ -26,6 +32,7 @@ class Rollout:
     reward_sum: float
     reward_max: float
     steps: int
+    failed: str | None = None  # why the environment ended the rollout early
 
     def to_json(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -94,6 +101,7 @@ def policy_rollouts(
     eps = 1e-6 * dt
     t0 = np.zeros(B)
     alive = np.ones(B, bool)
+    failed: list[str | None] = [None] * B
     rewards: list[list[float]] = [[] for _ in range(B)]
     frames: list[list[dict[str, Any]]] = [[] for _ in range(min(record, B))]
     n = policy.config.sensor_dim
@@ -128,14 +136,31 @@ def policy_rollouts(
                         "action": act[b],
                     }
                 )
-            obs[b], r, term, trunc, _ = envs_[b].step(act[b])
-            rewards[b].append(r)
-            if term or trunc:
+            try:
+                o, r, term, trunc, _ = envs_[b].step(act[b])
+            except PhysicsError as e:
+                failed[b] = f"step {k}: {e}"
+            else:
+                if np.isfinite(r) and np.all(np.isfinite(o["x"])):
+                    obs[b] = o
+                    rewards[b].append(r)
+                    alive[b] = not (term or trunc)
+                else:
+                    failed[b] = f"step {k}: non-finite observation or reward"
+            if failed[b] is not None:
+                # Its last good observation stays in the batch; its outputs are
+                # never read again.
                 alive[b] = False
         k += 1
     rolls = [
-        Rollout(s, float(np.sum(r)), float(np.max(r)), len(r))
-        for s, r in zip(seeds, rewards, strict=True)
+        Rollout(
+            s,
+            float(np.sum(r)),
+            float(np.max(r)) if r else 0.0,
+            len(r),
+            failed=f,
+        )
+        for s, r, f in zip(seeds, rewards, failed, strict=True)
     ]
     return rolls, frames
 
@@ -159,12 +184,15 @@ def expert_rollouts(
 
 def summarise(rollouts: list[Rollout], success_above: float = 0.0) -> dict[str, float]:
     """Means of r_max and r_sum, and the share of rollouts whose r_max exceeds
-    `success_above` (a catch in Ball-in-Cup: r_max = 1)."""
+    `success_above` (a catch in Ball-in-Cup: r_max = 1); a failed rollout is never
+    a success. `failed` counts the rollouts an environment fault ended."""
     rs = np.asarray([r.reward_sum for r in rollouts])
     rm = np.asarray([r.reward_max for r in rollouts])
+    ok = np.asarray([r.failed is None for r in rollouts])
     return {
         "rollouts": len(rollouts),
-        "success": float(np.mean(rm > success_above)),
+        "failed": int((~ok).sum()),
+        "success": float(np.mean((rm > success_above) & ok)),
         "r_sum_mean": float(rs.mean()),
         "r_sum_std": float(rs.std()),
         "r_max_mean": float(rm.mean()),

@@ -125,6 +125,13 @@ def write_episode(
             )
         )
         os.replace(tmp, final)
+    except OSError as e:
+        raise OSError(
+            e.errno,
+            f"{e.strerror}: writing episode {index} to {path} failed; the episodes "
+            "already written are intact, and re-running the collection resumes "
+            "with this one",
+        ) from e
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)

@@ -10,6 +10,7 @@ from .ball_in_cup import BallInCupConfig as BallInCupConfig
 from .ball_in_cup import BallInCupEnv as BallInCupEnv
 from .cloth import ClothConfig as ClothConfig
 from .cloth import ClothEnv as ClothEnv
+from .multirate import PhysicsError as PhysicsError
 from .oscillator import OscillatorConfig as OscillatorConfig
 from .oscillator import OscillatorEnv as OscillatorEnv
 

@@ -33,6 +33,8 @@ import numpy as np  # noqa: E402
 from ..config import ActionSpec  # noqa: E402
 from .multirate import (  # noqa: E402
     check_config,
+    check_stable,
+    instabilities,
     observation,
     observation_space,
     sample_times,
@@ -262,6 +264,7 @@ class BallInCupEnv(gym.Env):
         xs = np.empty((N, self.sensor_dim), np.float32)
         ts = self._timestamps(self._step * N)
         m, d, variable = self.model, self.data, self.config.variable
+        unstable = instabilities(d)
         for k in range(N):
             mujoco.mj_step(m, d)
             if variable:
@@ -269,6 +272,7 @@ class BallInCupEnv(gym.Env):
                 # must be the one at the sample's own time.
                 mujoco.mj_forward(m, d)
             self._sample(xs[k])
+        check_stable(d, unstable)
         self._step += 1
         caught = self.in_cup()
         self._in_cup = self._in_cup + 1 if caught else 0

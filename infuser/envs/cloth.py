@@ -48,6 +48,8 @@ import numpy as np  # noqa: E402
 from ..config import ActionSpec  # noqa: E402
 from .multirate import (  # noqa: E402
     check_config,
+    check_stable,
+    instabilities,
     observation,
     observation_space,
     sample_times,
@@ -445,11 +447,13 @@ class ClothEnv(gym.Env):
         M = c.samples_per_step
         xs = np.empty((M, SENSOR_DIM), np.float32)
         ts = self._timestamps(self._step * M)
+        unstable = instabilities(d)
         for k in range(c.N):
             mujoco.mj_step2(m, d)
             mujoco.mj_step1(m, d)
             if (k + 1) % c.sensor_every == 0:
                 self._sample(xs[(k + 1) // c.sensor_every - 1])
+        check_stable(d, unstable)
         self._step += 1
         # The reward is a render too: render=False turns off only the images.
         self._coverage = self.coverage()

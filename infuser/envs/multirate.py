@@ -11,7 +11,38 @@ from __future__ import annotations
 from typing import Any
 
 import gymnasium as gym
+import mujoco
 import numpy as np
+
+
+class PhysicsError(RuntimeError):
+    """The simulation went unstable: MuJoCo found NaN, inf or huge values in the
+    state or its acceleration (and reset the state, which would otherwise pass
+    silently), or the state is not finite."""
+
+
+_UNSTABLE = (
+    mujoco.mjtWarning.mjWARN_BADQPOS,
+    mujoco.mjtWarning.mjWARN_BADQVEL,
+    mujoco.mjtWarning.mjWARN_BADQACC,
+)
+
+
+def instabilities(data: mujoco.MjData) -> int:
+    """How many times MuJoCo has flagged this data as unstable since its reset."""
+    return sum(int(data.warning[w].number) for w in _UNSTABLE)
+
+
+def check_stable(data: mujoco.MjData, before: int) -> None:
+    """Raise PhysicsError if MuJoCo flagged instability since `before` (a count
+    from `instabilities`) or the state is not finite."""
+    if instabilities(data) > before or not (
+        np.all(np.isfinite(data.qpos)) and np.all(np.isfinite(data.qvel))
+    ):
+        raise PhysicsError(
+            f"the simulation went unstable at t={data.time:.4f} s (NaN, inf or huge "
+            "values in the state or its acceleration)"
+        )
 
 
 def observation_space(image_size: int, N: int, n: int) -> gym.spaces.Dict:
