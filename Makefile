@@ -37,6 +37,7 @@ test: lint typecheck pytest
 
 bench: $(BENCH_STAMP)
 	MUJOCO_GL=egl $(BIN)/python -m benchmarks.run
+	$(BIN)/python -m benchmarks.controller_soak
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache .mypy_cache .ruff_cache
