@@ -36,6 +36,7 @@ import numpy as np  # noqa: E402
 
 from infuser import envs  # noqa: E402
 from infuser.data import collect_episodes  # noqa: E402
+from infuser.ensemble import make_ensemble, member  # noqa: E402
 from infuser.experiment import get_preset, policy_config, protocol  # noqa: E402
 from infuser.loss import batch_loss_embedded  # noqa: E402
 from infuser.normalise import Normaliser  # noqa: E402
@@ -48,8 +49,6 @@ from infuser.train import (  # noqa: E402
     _train_step,
     _update,
     evaluate_loss,
-    make_ensemble,
-    member,
     split_episodes,
 )
 

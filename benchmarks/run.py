@@ -44,11 +44,12 @@ import numpy as np  # noqa: E402
 
 from infuser import ActionSpec, Controller, make_policy, preset  # noqa: E402
 from infuser.data import collect_episodes  # noqa: E402
+from infuser.ensemble import make_ensemble  # noqa: E402
 from infuser.envs import OscillatorConfig  # noqa: E402
 from infuser.normalise import Normaliser  # noqa: E402
 from infuser.policies import embed, online_start, online_step  # noqa: E402
 from infuser.streams import make_windows  # noqa: E402
-from infuser.train import _optimiser, _train_step, make_ensemble  # noqa: E402
+from infuser.train import _optimiser, _train_step  # noqa: E402
 
 MODELS = ("infuser", "sb", "masb", "ndp")
 REFERENCE = ("infuser", "sb", "ndp")
@@ -384,15 +385,15 @@ def env_report(steps: int, rollouts: int) -> None:
         return envs.make("bic")
 
     seeds = list(range(rollouts))
-    policy_rollouts(make_env, policy, seeds, image_period=cfg.T)  # compile
-    policy_rollouts(make_env, policy, seeds[:1], image_period=cfg.T)
+    policy_rollouts(make_env, policy, seeds)  # compile
+    policy_rollouts(make_env, policy, seeds[:1])
     t0 = time.perf_counter()
-    rolls, _ = policy_rollouts(make_env, policy, seeds, image_period=cfg.T)
+    rolls, _ = policy_rollouts(make_env, policy, seeds)
     lockstep = sum(r.steps for r in rolls) / (time.perf_counter() - t0)
     t0 = time.perf_counter()
     n = 0
     for s in seeds:
-        one, _ = policy_rollouts(make_env, policy, [s], image_period=cfg.T)
+        one, _ = policy_rollouts(make_env, policy, [s])
         n += one[0].steps
     single = n / (time.perf_counter() - t0)
     print(

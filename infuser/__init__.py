@@ -7,6 +7,8 @@ from .config import NDPConfig as NDPConfig
 from .config import PolicyConfig as PolicyConfig
 from .config import preset as preset
 from .controller import Controller as Controller
+from .ensemble import load_policy as load_policy
+from .ensemble import member as member
 from .interpolation import PiecewisePath as PiecewisePath
 from .interpolation import interval_path as interval_path
 from .interpolation import window_paths as window_paths
@@ -29,8 +31,6 @@ from .streams import Stream as Stream
 from .streams import Windows as Windows
 from .streams import make_windows as make_windows
 from .train import TrainConfig as TrainConfig
-from .train import load_policy as load_policy
-from .train import member as member
 from .train import train as train
 
 __version__ = "0.1.0"

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import sys
 import time
 from pathlib import Path
@@ -13,7 +12,7 @@ from typing import Any
 import numpy as np
 from rich.console import Console
 
-from . import envs
+from . import envs, runs
 from .checkpoint import CheckpointError, write_json_atomic
 from .config import MODELS, ActionSpec, preset
 from .data import DatasetError, collect_episodes, collect_to_store, load_episodes
@@ -21,9 +20,10 @@ from .data.collect import make_expert
 from .data.dataset import metadata
 from .diagnose import IMAGE_SHOWS, CeilingConfig, dataset_arrays, train_ceiling
 from .diagnose import rollouts as ceiling_rollouts
-from .evaluate import expert_rollouts, policy_rollouts, summarise
+from .ensemble import load_policy
+from .evaluate import evaluate_checkpoint, expert_rollouts, summarise
 from .experiment import PRESETS
-from .train import CHECKPOINT, TrainConfig, load_policy, member, train
+from .train import TrainConfig, train
 from .video import write_video
 
 console = Console()
@@ -105,7 +105,7 @@ def cmd_train(args) -> dict[str, Any]:
     out = Path(args.out)
     t = time.perf_counter()
     train(out, pc, tc, eps, resume=args.resume, init_from=args.init_from)
-    rows = [json.loads(r) for r in (out / "metrics.jsonl").read_text().splitlines()]
+    rows = runs.read_jsonl(out / runs.METRICS)
     last = rows[-1] if rows else {}
     summary = {
         "run_dir": str(out),
@@ -135,7 +135,7 @@ def cmd_collect(args) -> dict[str, Any]:
 
 def cmd_eval(args) -> dict[str, Any]:
     try:
-        models, header = load_policy(args.checkpoint)
+        _, header = load_policy(args.checkpoint)
     except CheckpointError as e:
         raise SystemExit(str(e)) from None
     size = header["policy"]["image_shape"][0]
@@ -158,15 +158,15 @@ def cmd_eval(args) -> dict[str, Any]:
     }
     out = Path(args.out) if args.out else Path(args.checkpoint).parent
     t = time.perf_counter()
-    for i in range(header["ensemble"]):
-        rolls, frames = policy_rollouts(
-            make_env,
-            member(models, i),
-            seeds,
-            image_period=args.T,
-            drop_mode=args.drop_mode,
-            record=args.video if i == 0 else 0,
-        )
+    runs = evaluate_checkpoint(
+        args.checkpoint,
+        args.env,
+        dataclasses.asdict(env_cfg),
+        seeds,
+        drop_mode=args.drop_mode,
+        record=args.video,
+    )
+    for i, (rolls, frames) in enumerate(runs):
         stats: dict[str, Any] = dict(summarise(rolls, cut))
         stats["per_rollout"] = [r.to_json() for r in rolls]
         result["members"].append(stats)
@@ -365,10 +365,13 @@ def cmd_demo(args) -> None:
         "--lr",
         1e-4,
         "--init-from",
-        out / "train" / CHECKPOINT,
+        out / "train" / runs.CHECKPOINT,
     )
     result: dict[str, Any] = {"train": summary, "finetune_T4": finetune, "eval": {}}
-    checkpoints = {2: out / "train" / CHECKPOINT, 4: out / "finetune_T4" / CHECKPOINT}
+    checkpoints = {
+        2: out / "train" / runs.CHECKPOINT,
+        4: out / "finetune_T4" / runs.CHECKPOINT,
+    }
     for T, ckpt_path in checkpoints.items():
         console.rule(f"closed-loop evaluation at T={T}")
         res = run(

@@ -14,7 +14,8 @@ before the fault and never counts as a success.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
 import equinox as eqx
@@ -22,6 +23,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .ensemble import load_policy, member
+from .envs import make
 from .envs.multirate import PhysicsError
 from .policies import AbstractPolicy, embed, online_restart, online_start, online_step
 
@@ -77,13 +80,13 @@ def policy_rollouts(
     policy: AbstractPolicy,
     seeds: list[int],
     *,
-    image_period: int,
     drop_mode: str = "stale",
     record: int = 0,
 ) -> tuple[list[Rollout], list[list[dict[str, Any]]]]:
     """Roll out `policy` in len(seeds) environments in lockstep. An interval restarts
-    on a delivered image, or (drop_mode "stale") when an image was due and dropped.
-    Returns the rollouts and, for the first `record` of them, per-step frames."""
+    on a delivered image, or (drop_mode "stale") when an image was due (every
+    `T` control steps of the environment's config) and dropped. Returns the
+    rollouts and, for the first `record` of them, per-step frames."""
     if drop_mode not in ("stale", "continue"):
         raise ValueError(f"drop_mode must be 'stale' or 'continue', got {drop_mode!r}.")
     spec = policy.config.action
@@ -98,6 +101,7 @@ def policy_rollouts(
     B = len(envs_)
     obs = [env.reset(seed=s)[0] for env, s in zip(envs_, seeds, strict=True)]
     dt = envs_[0].config.control_dt
+    image_period = envs_[0].config.T
     eps = 1e-6 * dt
     t0 = np.zeros(B)
     alive = np.ones(B, bool)
@@ -163,6 +167,39 @@ def policy_rollouts(
         for s, r, f in zip(seeds, rewards, failed, strict=True)
     ]
     return rolls, frames
+
+
+def evaluate_checkpoint(
+    path: str | Path,
+    env: str,
+    env_config: Mapping[str, Any],
+    seeds: list[int],
+    *,
+    drop_mode: str = "stale",
+    members: Sequence[int] | None = None,
+    record: int = 0,
+) -> list[tuple[list[Rollout], list[list[dict[str, Any]]]]]:
+    """The one way a checkpoint is evaluated: each member (all by default) of the
+    ensemble at `path` rolled out on `seeds` in `env` built from `env_config` (its
+    `T` is the image period, its `p_drop` the drops). Every member meets the same
+    episodes. The first member evaluated records `record` rollouts' frames."""
+    ensemble, header = load_policy(path)
+
+    def make_env() -> Any:
+        return make(env, **env_config)
+
+    out = []
+    for k, i in enumerate(range(header["ensemble"]) if members is None else members):
+        out.append(
+            policy_rollouts(
+                make_env,
+                member(ensemble, i),
+                seeds,
+                drop_mode=drop_mode,
+                record=record if k == 0 else 0,
+            )
+        )
+    return out
 
 
 def expert_rollouts(

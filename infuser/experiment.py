@@ -30,15 +30,15 @@ from typing import Any
 
 import numpy as np
 
-from . import envs
+from . import envs, runs
 from .checkpoint import read as read_checkpoint
 from .checkpoint import write_json_atomic
 from .config import MODELS, ActionSpec, PolicyConfig, preset
 from .data import collect_to_store, load_episodes
 from .data.dataset import metadata
-from .evaluate import policy_rollouts, summarise
+from .evaluate import evaluate_checkpoint, summarise
 from .streams import Episode
-from .train import CHECKPOINT, TrainConfig, load_policy, member, stop_reason, train
+from .train import TrainConfig, stop_reason, train
 
 DROP_MODES = ("stale", "continue")
 
@@ -301,7 +301,7 @@ class Grid:
         )
         self.env, self.exp, self.seeds, self.log = env, exp, seeds, log
         self.dir = grid_dir(root, env, exp.name)
-        self.data = self.dir / "data"
+        self.data = runs.data_dir(self.dir)
         cfg = dataclasses.replace(
             envs.default_config(env), **exp.env_overrides.get(env, {})
         )
@@ -330,28 +330,15 @@ class Grid:
             self.exp, model, self.episodes[0], ActionSpec(**self.meta["action"])
         )
 
-    def make_env(self, T: int, p_drop: float = 0.0):
-        cfg = {**self.meta["env_config"], "T": T, "p_drop": p_drop}
-        return lambda: envs.make(self.env, **cfg)
-
     def evaluate(
         self, ckpt: Path, T: int, rollouts: int, p_drop=0.0, drop_mode="stale"
     ) -> list[dict[str, float]]:
         """r_max, r_sum and success of each seed over the same rollouts."""
-        ensemble, _ = load_policy(ckpt)
         seeds = [_EVAL_SEED + i for i in range(rollouts)]
         cut = envs.success_threshold(self.env)
-        out = []
-        for i in range(self.seeds):
-            rolls, _ = policy_rollouts(
-                self.make_env(T, p_drop),
-                member(ensemble, i),
-                seeds,
-                image_period=T,
-                drop_mode=drop_mode,
-            )
-            out.append(summarise(rolls, cut))
-        return out
+        cfg = {**self.meta["env_config"], "T": T, "p_drop": p_drop}
+        runs = evaluate_checkpoint(ckpt, self.env, cfg, seeds, drop_mode=drop_mode)
+        return [summarise(rolls, cut) for rolls, _ in runs]
 
     # -- one training run with evaluations along the way ------------------------
 
@@ -367,7 +354,7 @@ class Grid:
         p_drop: float = 0.0,
         track: bool = True,
     ) -> dict[str, Any]:
-        result_path = run_dir / "result.json"
+        result_path = run_dir / runs.RESULT
         if result_path.exists():
             return json.loads(result_path.read_text())
         if init_from is not None and not init_from.exists():
@@ -392,8 +379,7 @@ class Grid:
             total_steps=steps,
         )
         pc = self.policy_config(model)
-        evals_path = run_dir / "evals.jsonl"
-        evals = _read_jsonl(evals_path)
+        evals = runs.read_jsonl(run_dir / runs.EVALS, repair=True)
         done_steps = {r["step"] for r in evals}
         targets = list(range(e.eval_every, steps + 1, e.eval_every)) if track else []
         if not targets or targets[-1] != steps:
@@ -411,7 +397,7 @@ class Grid:
                 init_from=init_from,
                 progress=False,
             )
-            header, _ = read_checkpoint(run_dir / CHECKPOINT)
+            header, _ = read_checkpoint(run_dir / runs.CHECKPOINT)
             stop = stop_reason(header)
             if stop is not None:
                 target = int(header["step"])
@@ -419,7 +405,7 @@ class Grid:
                 self._record_evaluation(run_dir, T, target, evals)
             if stop is not None:
                 break
-        header, _ = read_checkpoint(run_dir / CHECKPOINT)
+        header, _ = read_checkpoint(run_dir / runs.CHECKPOINT)
         result: dict[str, Any] = {
             "model": model,
             "T": T,
@@ -450,7 +436,7 @@ class Grid:
                 },
             )
             if e.final_rollouts:
-                members = self.evaluate(run_dir / CHECKPOINT, T, e.final_rollouts)
+                members = self.evaluate(run_dir / runs.CHECKPOINT, T, e.final_rollouts)
                 result["final"] = final_summary(members)
         write_json_atomic(result_path, result)
         return result
@@ -458,10 +444,9 @@ class Grid:
     def _record_evaluation(
         self, run_dir: Path, T: int, step: int, evals: list[dict[str, Any]]
     ) -> None:
-        members = self.evaluate(run_dir / CHECKPOINT, T, self.exp.eval_rollouts)
+        members = self.evaluate(run_dir / runs.CHECKPOINT, T, self.exp.eval_rollouts)
         row = {"step": step, "members": members}
-        with (run_dir / "evals.jsonl").open("a") as f:
-            f.write(json.dumps(row) + "\n")
+        runs.append_jsonl(run_dir / runs.EVALS, row)
         evals.append(row)
         self.log(
             f"  {run_dir.relative_to(self.dir)} step {step}: r_max "
@@ -473,7 +458,7 @@ class Grid:
     # -- the protocols ---------------------------------------------------------
 
     def t0_dir(self, model: str) -> Path:
-        return self.dir / "throttled" / model / f"T{self.proto.Ts[0]}"
+        return runs.throttled(self.dir, model, self.proto.Ts[0])
 
     def throttled(self, models: list[str], Ts: list[int]) -> None:
         T0 = self.proto.Ts[0]
@@ -495,13 +480,13 @@ class Grid:
                     )
                 else:
                     self._tracked_run(
-                        self.dir / "throttled" / model / f"T{T}",
+                        runs.throttled(self.dir, model, T),
                         model,
                         T,
                         self.exp.steps_finetune,
                         self.proto.lr_finetune,
                         False,
-                        self.t0_dir(model) / CHECKPOINT,
+                        self.t0_dir(model) / runs.CHECKPOINT,
                     )
 
     def dropped(self, models: list[str], modes: tuple[str, ...] = DROP_MODES) -> None:
@@ -509,7 +494,7 @@ class Grid:
         self.throttled(models, [T0])
         for model in models:
             self.log(f"{self.env} dropped {model}: fine-tune at p_drop 0.1")
-            ft = self.dir / "dropped" / model / "finetune"
+            ft = runs.dropped_finetune(self.dir, model)
             self._tracked_run(
                 ft,
                 model,
@@ -517,13 +502,13 @@ class Grid:
                 self.exp.steps_finetune,
                 self.proto.lr_finetune,
                 False,
-                self.t0_dir(model) / CHECKPOINT,
+                self.t0_dir(model) / runs.CHECKPOINT,
                 p_drop=0.1,
                 track=False,
             )
             for mode in modes:
                 for p in self.exp.drop_grid:
-                    path = self.dir / "dropped" / model / f"{mode}_p{p:.1f}.json"
+                    path = runs.dropped_result(self.dir, model, mode, p)
                     if path.exists():
                         continue
                     # With no drops the modes are one computation (same policy,
@@ -537,7 +522,7 @@ class Grid:
                         members = json.loads(done[0].read_text())["members"]
                     else:
                         members = self.evaluate(
-                            ft / CHECKPOINT, T0, self.exp.drop_rollouts, p, mode
+                            ft / runs.CHECKPOINT, T0, self.exp.drop_rollouts, p, mode
                         )
                     write_json_atomic(
                         path,
@@ -547,23 +532,6 @@ class Grid:
                         f"  {model} {mode} p_drop {p:.1f}: r_max "
                         + " ".join(f"{m['r_max_mean']:.3f}" for m in members)
                     )
-
-
-def _read_jsonl(path: Path) -> list[dict[str, Any]]:
-    """Rows of a JSON-lines file; a torn last line (an interrupted write) is
-    dropped, and so redone."""
-    if not path.exists():
-        return []
-    rows = []
-    lines = path.read_text().splitlines()
-    for k, line in enumerate(lines):
-        try:
-            rows.append(json.loads(line))
-        except json.JSONDecodeError:
-            if k != len(lines) - 1:
-                raise RuntimeError(f"{path} line {k + 1} is corrupt.") from None
-            path.write_text("".join(x + "\n" for x in lines[:k]))
-    return rows
 
 
 def final_summary(members: list[dict[str, float]]) -> dict[str, Any]:

@@ -18,6 +18,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from . import runs  # noqa: E402
 from .checkpoint import write_json_atomic  # noqa: E402
 from .experiment import DROP_MODES, MODELS, PRESETS, PROTOCOLS, machine  # noqa: E402
 
@@ -101,7 +102,7 @@ def throttled_results(grid: Path, env: str) -> dict[str, dict[int, dict[str, Any
     out: dict[str, dict[int, dict[str, Any]]] = {}
     for model in MODELS:
         for T in PROTOCOLS[env].Ts:
-            res = _load(grid / "throttled" / model / f"T{T}" / "result.json")
+            res = _load(runs.throttled(grid, model, T) / runs.RESULT)
             if res is not None:
                 out.setdefault(model, {})[T] = _figures(res)
     return out
@@ -113,7 +114,7 @@ def dropped_results(grid: Path) -> dict[str, dict[str, list[dict[str, Any]]]]:
         for mode in DROP_MODES:
             rows = [
                 json.loads(p.read_text())
-                for p in sorted((grid / "dropped" / model).glob(f"{mode}_p*.json"))
+                for p in runs.dropped_results(grid, model, mode)
             ]
             if rows:
                 out.setdefault(model, {})[mode] = sorted(
@@ -153,7 +154,7 @@ def _grid_records(grid: Path, env: str, preset_name: str, res, drop) -> list[Any
                     "T": T,
                     "p_drop": 0.0,
                     "drop_mode": None,
-                    **_run_figures(grid / "throttled" / model / f"T{T}", r),
+                    **_run_figures(runs.throttled(grid, model, T), r),
                 }
             )
     T0 = PROTOCOLS[env].Ts[0]
@@ -190,7 +191,7 @@ def _run_figures(run: Path, res: dict[str, Any]) -> dict[str, Any]:
         rollouts = final["rollouts_per_seed"]
     else:
         window = set(res["window_steps"])
-        evals = _metrics(run / "evals.jsonl")
+        evals = runs.read_jsonl(run / runs.EVALS)
         rollouts = sum(
             r["members"][0]["rollouts"] for r in evals if r["step"] in window
         )
@@ -324,7 +325,7 @@ def _plot_loss(env: str, grid: Path, path: Path) -> bool:
     drew = False
     for ax, T in zip(axes[0], Ts, strict=True):
         for i, m in enumerate(MODELS):
-            rows = _metrics(grid / "throttled" / m / f"T{T}" / "metrics.jsonl")
+            rows = runs.read_jsonl(runs.throttled(grid, m, T) / runs.METRICS)
             rows = [r for r in rows if r.get("test_loss")]
             if not rows:
                 continue
@@ -353,7 +354,7 @@ def _plot_learning(env: str, grid: Path, steps_t0: int, path: Path) -> bool:
     for ax, T in zip(axes[0], Ts, strict=True):
         offset = 0 if T == Ts[0] else steps_t0
         for i, m in enumerate(MODELS):
-            rows = _metrics(grid / "throttled" / m / f"T{T}" / "evals.jsonl")
+            rows = runs.read_jsonl(runs.throttled(grid, m, T) / runs.EVALS)
             if not rows:
                 continue
             rows = sorted(rows, key=lambda r: r["step"])
@@ -394,7 +395,7 @@ def _diagnostics(env: str, grid: Path, res, losses: LossRows) -> list[str]:
         test_end, gap = _end_losses(last)
         test_q = np.mean(q["test_loss"])
         evals = sorted(
-            _metrics(grid / "throttled" / m / f"T{T0}" / "evals.jsonl"),
+            runs.read_jsonl(runs.throttled(grid, m, T0) / runs.EVALS),
             key=lambda r: r["step"],
         )
         window = [r for r in evals if r["step"] in r0["window_steps"]]
@@ -415,7 +416,7 @@ def _diagnostics(env: str, grid: Path, res, losses: LossRows) -> list[str]:
 
 def _loss_rows(grid: Path, model: str, T: int) -> list[dict[str, Any]]:
     """A run's metrics rows with a test loss (none without a test split)."""
-    rows = _metrics(grid / "throttled" / model / f"T{T}" / "metrics.jsonl")
+    rows = runs.read_jsonl(runs.throttled(grid, model, T) / runs.METRICS)
     return [r for r in rows if r.get("test_loss") and r.get("train_loss")]
 
 
@@ -425,37 +426,26 @@ def _end_losses(row: Mapping[str, Any]) -> tuple[float, float]:
     return test, float(np.mean(row["train_loss"])) - test
 
 
-def _metrics(path: Path) -> list[dict[str, Any]]:
-    if not path.exists():
-        return []
-    return [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
-
-
 def _gif(env: str, grid: Path, path: Path, rollouts: int) -> str | None:
     """Rollouts of InFuser at the largest T it finished."""
     from .data.dataset import metadata
     from .envs import make
-    from .evaluate import policy_rollouts
-    from .train import CHECKPOINT, load_policy, member
+    from .evaluate import evaluate_checkpoint
     from .video import write_video
 
     for T in reversed(PROTOCOLS[env].Ts):
-        ckpt = grid / "throttled" / "infuser" / f"T{T}" / CHECKPOINT
-        if (ckpt.parent / "result.json").exists():
+        ckpt = runs.throttled(grid, "infuser", T) / runs.CHECKPOINT
+        if (ckpt.parent / runs.RESULT).exists():
             if not ckpt.exists():
                 # Results restored from the committed JSON keep no checkpoint.
                 return None
-            cfg = {**metadata(grid / "data")["env_config"], "T": T}
-
-            def make_env(cfg: dict[str, Any] = cfg) -> Any:
-                return make(env, **cfg)
-
-            ensemble, _ = load_policy(ckpt)
-            _, frames = policy_rollouts(
-                make_env,
-                member(ensemble, 0),
+            cfg = {**metadata(runs.data_dir(grid))["env_config"], "T": T}
+            [(_, frames)] = evaluate_checkpoint(
+                ckpt,
+                env,
+                cfg,
                 [123 + i for i in range(rollouts)],
-                image_period=T,
+                members=[0],
                 record=rollouts,
             )
             write_video(path, frames, make(env, **cfg).config.control_dt)

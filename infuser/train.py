@@ -23,12 +23,10 @@ checkpoint ends with the same weights as one that was never interrupted.
 from __future__ import annotations
 
 import dataclasses
-import functools
-import json
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any
 
 import equinox as eqx
 import jax
@@ -39,15 +37,14 @@ from jaxtyping import Array, Float
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from . import checkpoint as ckpt
+from . import runs
 from .config import PolicyConfig
+from .ensemble import checked_header, make_ensemble, member, untrained
 from .loss import batch_loss_embedded
 from .nn import pool_images
 from .normalise import Normaliser
-from .policies import AbstractPolicy, embed_batch, make_policy
+from .policies import AbstractPolicy, embed_batch
 from .streams import Episode, Windows, make_windows
-
-CHECKPOINT = "checkpoint.ckpt"
-_Tree = TypeVar("_Tree")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -143,18 +140,6 @@ def split_episodes(
     if not train:
         raise ValueError(f"No training episodes left from {len(episodes)} episodes.")
     return train, test
-
-
-def make_ensemble(
-    config: PolicyConfig, norm: Normaliser, seeds: int, seed: int
-) -> AbstractPolicy:
-    keys = jax.random.split(jax.random.key(seed), seeds)
-    return eqx.filter_vmap(lambda k: make_policy(config, norm, key=k))(keys)
-
-
-def member(ensemble: _Tree, i: int) -> _Tree:
-    """One seed's policy (or optimiser state) out of a vmapped ensemble."""
-    return jax.tree_util.tree_map(lambda a: a[i] if eqx.is_array(a) else a, ensemble)
 
 
 _optimiser = optax.scale_by_adam()
@@ -355,83 +340,22 @@ def _save(
         "step": step,
         "schedule": schedule.to_json(),
     }
-    ckpt.save(run_dir / CHECKPOINT, header, (models, opt_state))
-
-
-def _skeleton(policy_cfg: PolicyConfig, seeds: int):
-    def build():
-        norm = Normaliser.identity(
-            policy_cfg.image_shape[2], policy_cfg.sensor_dim, policy_cfg.action
-        )
-        models = make_ensemble(policy_cfg, norm, seeds, 0)
-        opt_state = eqx.filter_vmap(_optimiser.init)(eqx.filter(models, eqx.is_array))
-        return models, opt_state
-
-    return eqx.filter_eval_shape(build)
-
-
-def _train_header(path: str | Path, header: dict[str, Any]) -> PolicyConfig:
-    """Check every field a training checkpoint's header is read for; the policy
-    config it describes."""
-    field = functools.partial(ckpt.header_field, path, header)
-    if field("kind", str) != "train_state":
-        raise ckpt.CheckpointError(
-            f"{path} is not a training checkpoint (kind {header['kind']!r})."
-        )
-    try:
-        policy_cfg = PolicyConfig.from_json(field("policy", dict))
-    except (KeyError, TypeError, ValueError, AttributeError) as e:
-        raise ckpt.CheckpointError(
-            f"{path}: header field 'policy' is not a valid policy config: "
-            f"{type(e).__name__}: {e}"
-        ) from None
-    seeds = field("ensemble", int)
-    if seeds < 1 or field("step", int) < 0:
-        raise ckpt.CheckpointError(
-            f"{path}: header fields 'ensemble' (>= 1) and 'step' (>= 0) are out of "
-            f"range: {seeds}, {header['step']}."
-        )
-    field("stop", str, type(None))
-    field("train", dict)
-    try:
-        schedule = _Schedule.from_json(field("schedule", dict))
-    except (KeyError, TypeError, ValueError) as e:
-        raise ckpt.CheckpointError(
-            f"{path}: header field 'schedule' is malformed: {type(e).__name__}: {e}"
-        ) from None
-    if any(
-        np.shape(v) != (seeds,)
-        for v in (schedule.max_lr, schedule.best, schedule.since_best)
-        + (schedule.stopped, schedule.epoch_sum)
-    ):
-        raise ckpt.CheckpointError(
-            f"{path}: header field 'schedule' should hold one value per member "
-            f"({seeds}) in each list."
-        )
-    return policy_cfg
+    ckpt.save(run_dir / runs.CHECKPOINT, header, (models, opt_state))
 
 
 def load_train_state(path: str | Path):
     """(header, ensemble, optimiser state) from a training checkpoint."""
     header, payload = ckpt.read(path)
-    policy_cfg = _train_header(path, header)
-    models, opt_state = ckpt.restore(payload, _skeleton(policy_cfg, header["ensemble"]))
+    policy_cfg = checked_header(path, header)
+
+    def build():
+        models = untrained(policy_cfg, header["ensemble"])
+        return models, eqx.filter_vmap(_optimiser.init)(
+            eqx.filter(models, eqx.is_array)
+        )
+
+    models, opt_state = ckpt.restore(payload, eqx.filter_eval_shape(build))
     return header, models, opt_state
-
-
-def load_policy(path: str | Path) -> tuple[AbstractPolicy, dict[str, Any]]:
-    """The trained ensemble (index it with `member`) and the checkpoint's header."""
-    header, models, _ = load_train_state(path)
-    return models, header
-
-
-def _truncate_metrics(path: Path, step: int) -> None:
-    """Drop rows logged after the checkpoint we resume from; they will be redone."""
-    if not path.exists():
-        return
-    rows = [r for r in path.read_text().splitlines() if r.strip()]
-    kept = [r for r in rows if json.loads(r)["step"] <= step]
-    path.write_text("".join(r + "\n" for r in kept))
 
 
 def train(
@@ -459,8 +383,8 @@ def train(
     E = cfg.seeds
 
     step = 0
-    if resume and (run_dir / CHECKPOINT).exists():
-        header, models, opt_state = load_train_state(run_dir / CHECKPOINT)
+    if resume and (run_dir / runs.CHECKPOINT).exists():
+        header, models, opt_state = load_train_state(run_dir / runs.CHECKPOINT)
         saved = PolicyConfig.from_json(header["policy"])
         if saved != policy_cfg or header["ensemble"] != E:
             raise ValueError(
@@ -469,7 +393,8 @@ def train(
             )
         step = int(header["step"])
         schedule = _Schedule.from_json(header["schedule"])
-        _truncate_metrics(run_dir / "metrics.jsonl", step)
+        # Rows logged after the checkpoint are redone from it.
+        runs.keep_jsonl(run_dir / runs.METRICS, lambda r: r["step"] <= step)
     else:
         if init_from is not None:
             _, models, _ = load_train_state(init_from)
@@ -492,14 +417,13 @@ def train(
             epoch_steps=0,
         )
         ckpt.write_json_atomic(
-            run_dir / "config.json",
+            run_dir / runs.CONFIG,
             {"policy": policy_cfg.to_json(), "train": dataclasses.asdict(cfg)},
         )
-        (run_dir / "metrics.jsonl").write_text("")
+        runs.write_jsonl(run_dir / runs.METRICS, [])
 
     n = len(base_windows)
     steps_per_epoch = max(1, n // cfg.batch_size)
-    metrics = (run_dir / "metrics.jsonl").open("a")
     pool = policy_cfg.encoder.pool
     window_cache: dict[int, _Arrays] = {}
 
@@ -597,8 +521,7 @@ def train(
                     "lr": lr.tolist(),
                     "steps_per_s": rate,
                 }
-                metrics.write(json.dumps(row) + "\n")
-                metrics.flush()
+                runs.append_jsonl(run_dir / runs.METRICS, row)
                 bar.update(task, rate=f"{rate:.1f}")
             # A held-out reading may just have stopped the run: save it now.
             stop = _why_stopped(cfg, schedule, step)
@@ -610,5 +533,4 @@ def train(
                 loss=f"{float(np.mean(loss)):.4g}",
                 lr=f"{float(np.mean(lr)):.2g}",
             )
-    metrics.close()
     return models

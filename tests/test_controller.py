@@ -227,7 +227,7 @@ def test_batched_evaluation_matches_the_controller(drop_mode, getkey):
 
     seeds = [5, 6]
     rolls, frames = policy_rollouts(
-        make_env, policy, seeds, image_period=3, drop_mode=drop_mode, record=2
+        make_env, policy, seeds, drop_mode=drop_mode, record=2
     )
     due = [f for fr in frames for f in fr[3::3]]
     assert not all(f["image_new"] for f in due), "no image was dropped"
@@ -267,4 +267,4 @@ def test_evaluation_refuses_an_environment_at_another_sample_rate(getkey):
         action=ActionSpec(2),
     )
     with pytest.raises(ValueError, match="trained on 5 .* this environment sends 10"):
-        policy_rollouts(lambda: envs.make("oscillator"), policy, [0], image_period=2)
+        policy_rollouts(lambda: envs.make("oscillator"), policy, [0])

@@ -61,13 +61,11 @@ def test_an_unstable_simulation_fails_its_rollout_and_the_rest_go_on(getkey):
         return (_Blows if len(made) - 1 in faulty else BallInCupEnv)(cfg)
 
     seeds = [11, 12, 13]
-    rolls, _ = policy_rollouts(make_env, policy, seeds, image_period=cfg.T)
+    rolls, _ = policy_rollouts(make_env, policy, seeds)
     assert rolls[1].failed is not None and rolls[1].failed.startswith("step 3:")
     assert rolls[1].steps == 3
     made.clear()
-    clean, _ = policy_rollouts(
-        lambda: make_env(faulty=()), policy, [11, 13], image_period=cfg.T
-    )
+    clean, _ = policy_rollouts(lambda: make_env(faulty=()), policy, [11, 13])
     # The other rollouts are exactly what they are without the faulty one.
     assert [rolls[0], rolls[2]] == clean
     stats = summarise(rolls, envs.success_threshold("bic"))

@@ -9,18 +9,12 @@ import pytest
 from infuser.checkpoint import CheckpointError
 from infuser.config import ActionSpec, EncoderConfig, PolicyConfig
 from infuser.data import collect_episodes
+from infuser.ensemble import load_policy, make_ensemble, member
 from infuser.envs import OscillatorConfig
 from infuser.normalise import Normaliser
+from infuser.runs import CHECKPOINT
 from infuser.streams import make_windows
-from infuser.train import (
-    CHECKPOINT,
-    TrainConfig,
-    evaluate_loss,
-    load_policy,
-    make_ensemble,
-    member,
-    train,
-)
+from infuser.train import TrainConfig, evaluate_loss, train
 
 ENV = OscillatorConfig(image_size=16, N=5, max_steps=40)
 

@@ -1,0 +1,91 @@
+"""Where a run and an experiment grid keep their files, and the JSON-lines files
+in them: the one place that knows these paths.
+
+    RUN/config.json      the policy and training configs (train)
+    RUN/metrics.jsonl    one row per held-out loss evaluation (train)
+    RUN/evals.jsonl      one row per rollout evaluation (the grid)
+    RUN/result.json      a finished run's figures (the grid)
+    RUN/checkpoint.ckpt  weights, optimiser and schedule state (train)
+
+    GRID/data/                                 the expert dataset
+    GRID/throttled/{model}/T{T}/               one run per model and T
+    GRID/dropped/{model}/finetune/             the run trained with drops
+    GRID/dropped/{model}/{mode}_p{p:.1f}.json  its evaluation per drop rate
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+CONFIG = "config.json"
+METRICS = "metrics.jsonl"
+EVALS = "evals.jsonl"
+RESULT = "result.json"
+CHECKPOINT = "checkpoint.ckpt"
+
+
+def data_dir(grid: Path) -> Path:
+    return grid / "data"
+
+
+def throttled(grid: Path, model: str, T: int) -> Path:
+    return grid / "throttled" / model / f"T{T}"
+
+
+def dropped_finetune(grid: Path, model: str) -> Path:
+    return grid / "dropped" / model / "finetune"
+
+
+def dropped_result(grid: Path, model: str, mode: str, p: float) -> Path:
+    return grid / "dropped" / model / f"{mode}_p{p:.1f}.json"
+
+
+def dropped_results(grid: Path, model: str, mode: str) -> list[Path]:
+    return sorted((grid / "dropped" / model).glob(f"{mode}_p*.json"))
+
+
+def read_jsonl(path: Path, *, repair: bool = False) -> list[dict[str, Any]]:
+    """The rows of a JSON-lines file ([] if it does not exist). A torn last line
+    (a writer killed mid-row) is left out and, with `repair`, cut from the file so
+    that the next row appended starts on a line of its own; a corrupt line
+    anywhere else is an error."""
+    if not path.exists():
+        return []
+    rows = []
+    lines = path.read_text().splitlines()
+    for k, line in enumerate(lines):
+        if not line.strip():
+            continue
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            if k != len(lines) - 1:
+                raise RuntimeError(
+                    f"{path} line {k + 1} is corrupt (not JSON): {line[:80]!r}"
+                ) from None
+            if repair:
+                write_jsonl(path, rows)
+    return rows
+
+
+def write_jsonl(path: Path, rows: list[dict[str, Any]]) -> None:
+    """Replace the file with `rows`, atomically."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    os.replace(tmp, path)
+
+
+def append_jsonl(path: Path, row: dict[str, Any]) -> None:
+    with path.open("a") as f:
+        f.write(json.dumps(row) + "\n")
+        f.flush()
+
+
+def keep_jsonl(path: Path, keep: Callable[[dict[str, Any]], bool]) -> None:
+    """Drop the rows for which `keep` is false (e.g. those logged after the
+    checkpoint a run resumes from, which it will log again)."""
+    write_jsonl(path, [r for r in read_jsonl(path) if keep(r)])
