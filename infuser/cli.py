@@ -123,7 +123,13 @@ def cmd_collect(args) -> dict[str, Any]:
     if args.T is not None:
         cfg = dataclasses.replace(cfg, T=args.T)
     stats = collect_to_store(
-        args.env, cfg, args.episodes, args.out, seed=args.seed, workers=args.workers
+        args.env,
+        cfg,
+        args.episodes,
+        args.out,
+        seed=args.seed,
+        workers=args.workers,
+        dart=args.dart,
     )
     console.print(
         f"{args.env}: {stats['new_episodes']} new episodes, {stats['skipped']} "
@@ -570,6 +576,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     c.add_argument("--seed", type=int, default=0)
     c.add_argument("--workers", type=int, default=2)
+    c.add_argument(
+        "--dart",
+        type=float,
+        default=0.0,
+        help="std of the noise added to the expert's executed continuous actions "
+        "(its clean actions are recorded): demonstrations of recovery",
+    )
     c.set_defaults(func=cmd_collect)
 
     e = sub.add_parser("eval", help="closed-loop rollouts of a checkpoint")

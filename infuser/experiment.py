@@ -68,6 +68,9 @@ class ExperimentPreset:
     stall_epochs: int = 50
     stop_epochs: int = 100
     max_seconds: float | None = None
+    # Per environment, the DART noise of the expert's executed actions when the
+    # grid's data are collected (data.collect.expert_episode).
+    dart: Mapping[str, float] = dataclasses.field(default_factory=dict)
     # TrainConfig.anneal for every run of the grid.
     anneal: float = 0.0
     # The CDE solver, instead of the policy preset's (the paper's rk4).
@@ -309,7 +312,14 @@ class Grid:
         if cfg.T != T0:
             cfg = dataclasses.replace(cfg, T=T0)
         stats = collect_to_store(
-            env, cfg, exp.episodes, self.data, seed=0, workers=workers, progress=False
+            env,
+            cfg,
+            exp.episodes,
+            self.data,
+            seed=0,
+            workers=workers,
+            progress=False,
+            dart=exp.dart.get(env, 0.0),
         )
         if stats["new_episodes"]:
             log(

@@ -82,6 +82,24 @@ def test_grasp_binds_the_vertices_inside_the_hand_and_release_frees_them(env):
     assert env.cloth_vertices()[held][:, 2].mean() < z_held - 0.05
 
 
+@pytest.mark.parametrize("reopen", [False, True])
+def test_a_hand_closed_too_early_still_picks_up_the_cloth(env, reopen):
+    """Closed 8 cm above the cloth, nothing binds. Lowered still closed (or opened
+    and closed again lower down), the hand binds the cloth it reaches and lifts it."""
+    _, info = env.reset(seed=2)
+    centre = info["privileged"]["cloth_centre"]
+    info = drive(env, info, centre + [0, 0, 0.08], False, 40)
+    info = drive(env, info, centre + [0, 0, 0.08], True, 3)
+    assert info["privileged"]["grasped"] == 0
+    if reopen:
+        info = drive(env, info, centre + [0, 0, 0.012], False, 15)
+    info = drive(env, info, centre + [0, 0, 0.012], True, 15)
+    assert info["privileged"]["grasped"] >= 5
+    z0 = env.cloth_vertices()[:, 2].mean()
+    info = drive(env, info, centre + [0, 0, 0.2], True, 15)
+    assert env.cloth_vertices()[:, 2].mean() > z0 + 0.05
+
+
 def test_actions_of_the_wrong_shape_or_not_finite_are_refused(env):
     env.reset(seed=0)
     with pytest.raises(ValueError, match=r"shape \(5,\)"):
@@ -93,7 +111,7 @@ def test_actions_of_the_wrong_shape_or_not_finite_are_refused(env):
 def test_sensor_every_keeps_every_kth_sample_of_the_full_rate_stream():
     full = envs.make("cc", render=False)
     thin = envs.make("cc", render=False, sensor_every=5)
-    assert thin.observation_space["x"].shape == (4, 28)
+    assert thin.observation_space["x"].shape == (4, 31)
     of, _ = full.reset(seed=3)
     ot, _ = thin.reset(seed=3)
     np.testing.assert_allclose(ot["x_t"], [-0.03, -0.02, -0.01, 0.0], atol=1e-12)

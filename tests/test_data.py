@@ -94,3 +94,19 @@ def test_stores_written_before_checksums_still_catch_missing_chunks(
     ).unlink()
     with pytest.raises(DatasetError, match="array 'x' .* chunk files missing"):
         read_episode(out, 0)
+
+
+def test_dart_executes_noisy_actions_and_records_the_experts_clean_ones():
+    from infuser import envs
+    from infuser.data.collect import expert_episode
+
+    env = envs.make("oscillator", max_steps=30)
+    clean, _, _ = expert_episode(env, env.expert, 5)
+    noisy, _, priv = expert_episode(env, env.expert, 5, dart=0.3)
+    # The noise moved the system off the expert's own path ...
+    assert not np.allclose(noisy.sensor_values(), clean.sensor_values())
+    # ... and every recorded action is what the expert asks for in the state the
+    # system was in (privileged row k is the state before action k).
+    for k in range(noisy.num_steps):
+        want = env.expert({"privileged": {key: v[k] for key, v in priv.items()}})
+        np.testing.assert_allclose(noisy.actions.values[k], want, atol=1e-6)

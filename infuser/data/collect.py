@@ -46,11 +46,22 @@ def _flatten_privileged(rows: list[dict[str, Any]]) -> dict[str, np.ndarray]:
 
 
 def expert_episode(
-    env: Any, expert: Callable[[dict[str, Any]], np.ndarray], seed: int
+    env: Any,
+    expert: Callable[[dict[str, Any]], np.ndarray],
+    seed: int,
+    *,
+    dart: float = 0.0,
 ) -> tuple[Episode, np.ndarray, dict[str, np.ndarray]]:
     """One expert episode as streams, with rewards and privileged state per step
-    (K + 1 rows: at reset and after each step)."""
+    (K + 1 rows: at reset and after each step).
+
+    `dart` > 0 is DART (Laskey et al., 2017): the environment executes the expert's
+    continuous action plus Gaussian noise of that standard deviation, while the
+    stream records the expert's clean action, so the data holds states just off
+    the expert's path, each labelled with the way back."""
     obs, info = env.reset(seed=seed)
+    noise = np.random.default_rng([seed, 7])
+    cont = env.action_spec.continuous
     img_t, imgs = [float(obs["image_t"][0])], [obs["image"]]
     x_t, xs = [obs["x_t"][-1:]], [obs["x"][-1:]]
     u_t, us, rewards, priv = [], [], [], [info["privileged"]]
@@ -58,6 +69,9 @@ def expert_episode(
         a = np.asarray(expert(info), np.float32)
         u_t.append(env.time)
         us.append(env.action_spec.stored(a))
+        if dart:
+            a = a.copy()
+            a[:cont] = np.clip(a[:cont] + noise.normal(0, dart, cont), -1.0, 1.0)
         obs, r, terminated, truncated, info = env.step(a)
         rewards.append(r)
         priv.append(info["privileged"])
@@ -89,16 +103,16 @@ def collect_episodes(
 _worker: dict[str, Any] = {}
 
 
-def _init_worker(name: str, config: dict[str, Any]) -> None:
+def _init_worker(name: str, config: dict[str, Any], dart: float) -> None:
     env = envs.make(name, **config)
-    _worker.update(env=env, expert=make_expert(name, env), name=name)
+    _worker.update(env=env, expert=make_expert(name, env), name=name, dart=dart)
 
 
 def _collect_one(args: tuple[str, int, int]) -> dict[str, Any]:
     out, index, seed = args
     env, expert = _worker["env"], _worker["expert"]
     s = episode_seed(seed, index)
-    ep, rewards, priv = expert_episode(env, expert, s)
+    ep, rewards, priv = expert_episode(env, expert, s, dart=_worker["dart"])
     dataset.write_episode(
         out, index, ep, rewards=rewards, privileged=priv, attrs={"seed": s}
     )
@@ -119,14 +133,17 @@ def collect_to_store(
     seed: int = 0,
     workers: int = 2,
     progress: bool = True,
+    dart: float = 0.0,
 ) -> dict[str, Any]:
     """Collect episodes 0..count-1 into the dataset at `out`, skipping those already
-    complete; returns counts and throughput."""
+    complete; returns counts and throughput. `dart`: see `expert_episode`."""
     cfg = dataclasses.asdict(config)
     spec = dataclasses.asdict(envs.action_spec(name))
-    dataset.create_or_open(
-        out, {"env": name, "env_config": cfg, "seed": seed, "action": spec}
-    )
+    meta = {"env": name, "env_config": cfg, "seed": seed, "action": spec}
+    if dart:
+        # Only when used, so stores collected before the option still open.
+        meta["dart"] = dart
+    dataset.create_or_open(out, meta)
     have = set(dataset.complete_indices(out))
     todo = [(str(out), i, seed) for i in range(count) if i not in have]
     results: list[dict[str, Any]] = []
@@ -135,7 +152,7 @@ def collect_to_store(
         task = bar.add_task(f"collect {name}", total=count, completed=len(have))
         if todo:
             ctx = mp.get_context("spawn")
-            with ctx.Pool(workers, _init_worker, (name, cfg)) as pool:
+            with ctx.Pool(workers, _init_worker, (name, cfg, dart)) as pool:
                 for r in pool.imap_unordered(_collect_one, todo):
                     results.append(r)
                     bar.advance(task)

@@ -59,7 +59,10 @@ from .rendering import make_renderer  # noqa: E402
 PHYSICS_DT = 0.002
 STEP_LENGTH = 0.02  # metres of target motion per unit action per control step
 GRASP_RADIUS = 0.058
-GRASP_DEPTH = 0.03
+# Vertices within this height of the grip point bind. 3 cm made the grasp work in
+# a one-step window of the descent (one step early the grip was 3.3 cm up, two
+# steps 4.8 cm); 5 cm forgives a close one or two steps early.
+GRASP_DEPTH = 0.05
 CLOTH_COUNT = 7  # odd, so one vertex sits at the centre
 CLOTH_SPACING = 0.05
 BLOCK_HALF = np.array([0.04, 0.04, 0.03])
@@ -69,7 +72,9 @@ HOME = np.array([0.4, 0.0, 0.25])
 ARM_JOINTS = tuple(f"arm/joint_{i}" for i in range(1, 7))
 FINGERS = tuple(f"arm/hand/finger_{i}" for i in range(1, 4))
 FINGER_OPEN, FINGER_CLOSED = 0.2, 1.1
-SENSOR_DIM = 28
+# 28 proprioceptive channels, then the commanded grip target (3): the controller
+# integrates the actions into it, and a policy cannot infer it from the rest.
+SENSOR_DIM = 31
 # Geom groups: the arm in 1 so the reward renders can hide it; the block in 2.
 ARM_GROUP, BLOCK_GROUP = 1, 2
 # As a plain int: comparing an array with the enum itself goes element by element
@@ -320,9 +325,12 @@ class ClothEnv(gym.Env):
         out[21:24] = d.qvel[self._fingers_v]
         out[24:27] = d.site_xpos[ik.site]
         out[27] = float(self._closed)
+        out[28:31] = self._target
 
     def _grasp(self) -> None:
-        """Bind the cloth vertices near the grip point to the hand where they are."""
+        """Bind the cloth vertices near the grip point to the hand where they are.
+        Called at every step the hand is closed, so a hand that closed early, or
+        opened and closed again, still picks up the cloth it comes down on."""
         m, d = self.model, self.data
         grip = d.site_xpos[self._ik.site]
         verts = d.xpos[self._verts]
@@ -332,7 +340,7 @@ class ClothEnv(gym.Env):
         )
         hand_pos = d.xpos[self._hand]
         hand_rot = d.xmat[self._hand].reshape(3, 3)
-        for i in np.flatnonzero(near):
+        for i in np.flatnonzero(near & (d.eq_active[self._grasp_eq] == 0)):
             eq = self._grasp_eq[i]
             m.eq_data[eq, 0:3] = hand_rot.T @ (verts[i] - hand_pos)
             m.eq_data[eq, 3:6] = 0.0
@@ -436,9 +444,9 @@ class ClothEnv(gym.Env):
         move = np.clip(a[:3], -1.0, 1.0) * STEP_LENGTH
         self._target = np.clip(self._target + move, WORKSPACE[0], WORKSPACE[1])
         close = bool(a[4] > a[3])
-        if close and not self._closed:
+        if close:
             self._grasp()
-        elif not close and self._closed:
+        elif self._closed:
             self._release()
         self._closed = close
         d.ctrl[self._finger_ctrl] = FINGER_CLOSED if close else FINGER_OPEN

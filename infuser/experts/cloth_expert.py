@@ -1,6 +1,8 @@
-"""The scripted Cloth-Covering expert: with privileged cloth and block positions it
-moves the grip point over the cloth's centre, descends, closes, lifts, carries the
-cloth over the block, lowers it and opens."""
+"""The scripted Cloth-Covering expert: with the cloth and block positions at reset
+(what the first image shows) it moves the grip point over the cloth's centre,
+descends, closes, lifts, carries the cloth over the block, lowers it and opens.
+It steers by the measured grip point, which the policy observes, not by the
+environment's internal commanded target."""
 
 from __future__ import annotations
 
@@ -81,5 +83,5 @@ class ClothExpert:
                 goal, grip, dwell = self._goal(p)
             else:
                 self._wait += 1
-        move = np.clip((goal - np.asarray(p["target"])) / STEP_LENGTH, -1.0, 1.0)
+        move = np.clip((goal - np.asarray(p["grip_pos"])) / STEP_LENGTH, -1.0, 1.0)
         return np.concatenate([move, grip]).astype(np.float32)
