@@ -111,6 +111,25 @@ def test_vbic_parameters_vary_within_a_third():
         assert v.min() < nom * 0.72 and v.max() > nom * 1.28
 
 
+@pytest.mark.parametrize("name", ["bic", "vbic"])
+def test_the_commanded_action_can_ride_in_the_high_rate_stream(name):
+    plain = envs.make(name, render=False)
+    env = envs.make(name, render=False, action_in_stream=True)
+    check_env(env, skip_render_check=True)
+    assert env.sensor_dim == plain.sensor_dim + 2
+    obs, _ = env.reset(seed=4)
+    ref, _ = plain.reset(seed=4)
+    np.testing.assert_array_equal(obs["x"][:, -2:], 0.0)  # nothing sent yet
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        a = rng.uniform(-1, 1, 2)
+        obs, *_ = env.step(a)
+        ref, *_ = plain.step(a)
+        # The same physics, plus the action each sample was taken under.
+        np.testing.assert_array_equal(obs["x"][:, :-2], ref["x"])
+        np.testing.assert_allclose(obs["x"][:, -2:], np.tile(a, (10, 1)), atol=1e-6)
+
+
 def test_privileged_state_stays_out_of_observations():
     obs, info = envs.make("vbic").reset(seed=0)
     assert set(obs) == {"image", "image_new", "image_t", "x", "x_t"}

@@ -55,6 +55,10 @@ class BallInCupConfig:
     max_steps: int = 100
     jitter: float = 0.0  # timestamp jitter, as a fraction of the sample spacing
     render: bool = True
+    # Append the commanded action (the last one sent, 2 channels) to each high-rate
+    # sample: what any real controller knows. vBiC's force-torque reading alone
+    # holds no velocity, and every interval restarts from one image.
+    action_in_stream: bool = False
 
     def __post_init__(self) -> None:
         check_config(self)
@@ -149,7 +153,7 @@ class BallInCupEnv(gym.Env):
         self._ball_v = _pair(m.joint("ball_x").dofadr[0], m.joint("ball_z").dofadr[0])
         self._force = m.sensor("mount_force").adr[0]
         self._torque = m.sensor("mount_torque").adr[0]
-        self.sensor_dim = 3 if config.variable else 4
+        self.sensor_dim = (3 if config.variable else 4) + 2 * config.action_in_stream
         self.action_dim = 2
         s = config.image_size
         self.observation_space = observation_space(s, config.N, self.sensor_dim)
@@ -175,7 +179,9 @@ class BallInCupEnv(gym.Env):
             out[2] = sd[self._torque + 1]
         else:
             out[:2] = d.qpos[self._cup_q]
-            out[2:] = d.qvel[self._cup_v]
+            out[2:4] = d.qvel[self._cup_v]
+        if self.config.action_in_stream:
+            out[-2:] = d.ctrl
 
     def in_cup(self) -> bool:
         d, m = self.data, self.model
