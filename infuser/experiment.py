@@ -151,10 +151,8 @@ _CPU_LONG = dataclasses.replace(
 # BiC's T0 rate is the paper's triangular cycle between 2e-4 and 1e-3 instead of a
 # constant 1e-3, so that a held-out stall cuts it (to 2e-4) before the run stops.
 # The last 30% of each run (by steps or by the time budget) anneals the rate: the
-# first converged run stopped on its budget mid-cycle, its held-out loss lowest
-# wherever the cycle had been low. The CDE takes midpoint steps instead of rk4's:
-# half the vector-field evaluations, the same held-out loss at the same step
-# (results/bench), 17% off the step.
+# first converged run (now `cpu-converged-rk4`) stopped on its budget mid-cycle,
+# its held-out loss lowest wherever the cycle had been low.
 _CPU_CONVERGED = dataclasses.replace(
     _CPU,
     name="cpu-converged",
@@ -173,17 +171,21 @@ _CPU_CONVERGED = dataclasses.replace(
     stop_epochs=20,
     max_seconds=3000.0,
     anneal=0.3,
-    solver="midpoint",
 )
-# The first converged preset, kept so its committed results stay reproducible: rk4,
-# no anneal, 20000 T0 steps, evaluations every 2000.
+# The first converged preset, kept so its committed results stay reproducible: no
+# anneal, 20000 T0 steps, evaluations every 2000.
 _CPU_CONVERGED_RK4 = dataclasses.replace(
     _CPU_CONVERGED,
     name="cpu-converged-rk4",
     steps_t0=20_000,
     eval_every=2000,
     anneal=0.0,
-    solver=None,
+)
+# `cpu-converged` with the CDE on midpoint steps (half rk4's vector-field
+# evaluations, 17% off the step): the same held-out loss at the same step
+# (results/bench), but its final r_max is measured against rk4's, not assumed.
+_CPU_CONVERGED_MIDPOINT = dataclasses.replace(
+    _CPU_CONVERGED, name="cpu-converged-midpoint", solver="midpoint"
 )
 
 PRESETS = {
@@ -194,6 +196,7 @@ PRESETS = {
         _CPU_LONG,
         _CPU_CONVERGED,
         _CPU_CONVERGED_RK4,
+        _CPU_CONVERGED_MIDPOINT,
         # The image-resolution ablation: `cpu` on the full 64 px images.
         dataclasses.replace(_CPU, name="cpu-fullres", pool=1),
         # The data-size ablation: `cpu-long` on the paper's 1000 episodes, where

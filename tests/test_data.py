@@ -110,3 +110,16 @@ def test_dart_executes_noisy_actions_and_records_the_experts_clean_ones():
     for k in range(noisy.num_steps):
         want = env.expert({"privileged": {key: v[k] for key, v in priv.items()}})
         np.testing.assert_allclose(noisy.actions.values[k], want, atol=1e-6)
+
+
+def test_a_store_written_before_a_new_option_opens_while_it_is_at_its_default(
+    tmp_path,
+):
+    old = {"env": "bic", "env_config": {"T": 2}, "seed": 0}
+    create_or_open(tmp_path / "ds", old)
+    new = {**old, "env_config": {"T": 2, "action_in_stream": False}}
+    defaults = {"T": 4, "action_in_stream": False}
+    create_or_open(tmp_path / "ds", new, config_defaults=defaults)
+    changed = {**old, "env_config": {"T": 2, "action_in_stream": True}}
+    with pytest.raises(DatasetError, match="other settings"):
+        create_or_open(tmp_path / "ds", changed, config_defaults=defaults)

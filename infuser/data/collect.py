@@ -143,7 +143,9 @@ def collect_to_store(
     if dart:
         # Only when used, so stores collected before the option still open.
         meta["dart"] = dart
-    dataset.create_or_open(out, meta)
+    dataset.create_or_open(
+        out, meta, config_defaults=dataclasses.asdict(type(config)())
+    )
     have = set(dataset.complete_indices(out))
     todo = [(str(out), i, seed) for i in range(count) if i not in have]
     results: list[dict[str, Any]] = []

@@ -46,14 +46,29 @@ def _attrs_json(obj: Any) -> Any:
     return json.loads(json.dumps(obj))
 
 
-def create_or_open(path: str | Path, meta: dict[str, Any]) -> Path:
+def create_or_open(
+    path: str | Path,
+    meta: dict[str, Any],
+    *,
+    config_defaults: dict[str, Any] | None = None,
+) -> Path:
     """Open a dataset for appending, creating it with `meta` if new. An existing
-    dataset must have been made with the same `meta` (env, config, seed)."""
+    dataset must have been made with the same `meta` (env, config, seed). A field
+    of `meta["env_config"]` that an existing store lacks (an option added since it
+    was written) matches if it is at its default in `config_defaults`."""
     path = Path(path)
     meta = _attrs_json({"format": FORMAT, "version": VERSION, **meta})
     if (path / "zarr.json").exists():
         root = zarr.open_group(str(path), mode="r")
-        have = dict(root.attrs)
+        have: dict[str, Any] = dict(root.attrs)
+        stored = have.get("env_config")
+        if isinstance(stored, dict) and config_defaults:
+            added = _attrs_json(config_defaults)
+            asked = meta.get("env_config", {})
+            have["env_config"] = {
+                **{k: v for k, v in added.items() if k in asked},
+                **stored,
+            }
         if have.get("format") != FORMAT:
             raise DatasetError(f"{path} exists and is not an infuser dataset.")
         diff = {k for k in meta if have.get(k) != meta[k]}
