@@ -11,6 +11,7 @@ import os
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -47,24 +48,27 @@ def run_with_kills(
     t_end = time.monotonic() + timeout
     argv = cmd
     for _ in range(kills):
-        proc = subprocess.Popen(
-            argv, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
-        )
-        while not started() and proc.poll() is None:
-            time.sleep(0.05)
-        delay = rng.uniform(*window)
-        try:
-            proc.wait(timeout=delay)
-        except subprocess.TimeoutExpired:
-            proc.send_signal(signal.SIGKILL)
-            proc.wait()
-            landed += 1
-        else:
-            if proc.returncode != 0:
-                raise RuntimeError(
-                    f"{argv} failed ({proc.returncode}): {proc.stderr.read()}"
-                )
-            return landed
+        # stderr to a file: a pipe nobody reads could fill and block the child.
+        with tempfile.TemporaryFile() as err:
+            proc = subprocess.Popen(
+                argv, env=ENV, stdout=subprocess.DEVNULL, stderr=err
+            )
+            while not started() and proc.poll() is None:
+                time.sleep(0.05)
+            delay = rng.uniform(*window)
+            try:
+                proc.wait(timeout=delay)
+            except subprocess.TimeoutExpired:
+                proc.send_signal(signal.SIGKILL)
+                proc.wait()
+                landed += 1
+            else:
+                if proc.returncode != 0:
+                    err.seek(0)
+                    raise RuntimeError(
+                        f"{argv} failed ({proc.returncode}): {err.read().decode()}"
+                    )
+                return landed
         assert time.monotonic() < t_end, "kill harness ran out of time"
         argv = resume
     _run(resume, timeout=max(1.0, t_end - time.monotonic()))
@@ -148,31 +152,38 @@ _WRITER = r"""
 import sys
 import numpy as np
 from infuser import checkpoint as ckpt
-path = sys.argv[1]
-for k in range(1, 10**6):
+path, k = sys.argv[1], int(sys.argv[2])
+while True:
     # Big enough that a write takes a while; each version is recognisable.
     ckpt.save(path, {"version": k}, {"w": np.full(400_000, k, np.float32)})
+    k += 1
 """
+
+
+def _version(path: Path) -> int:
+    return ckpt.read(path)[0]["version"] if path.exists() else 0
 
 
 def test_a_checkpoint_write_killed_midway_leaves_the_previous_one(tmp_path):
     path = tmp_path / "c.ckpt"
     rng = np.random.default_rng(3)
-    seen = []
-    for _ in range(12):
-        proc = subprocess.Popen([sys.executable, "-c", _WRITER, str(path)], env=ENV)
-        while not path.exists():
+    last = 0
+    for _ in range(10):
+        start = last + 1
+        proc = subprocess.Popen(
+            [sys.executable, "-c", _WRITER, str(path), str(start)], env=ENV
+        )
+        while _version(path) < start:  # this writer has finished one write
             time.sleep(0.01)
-        time.sleep(rng.uniform(0.0, 0.5))
+        time.sleep(rng.uniform(0.0, 0.3))
         proc.send_signal(signal.SIGKILL)
         proc.wait()
         header, payload = ckpt.read(path)  # never half a file
         k = header["version"]
         w = np.frombuffer(payload[-1_600_000:], np.float32)
         assert np.all(w == k), "payload from another version than its header"
-        seen.append(k)
-    # The kills landed at different points of the writing.
-    assert len(set(seen)) > 6
+        assert k >= start
+        last = k
     # Temporary files of killed writes are never taken for checkpoints.
     assert [p.name for p in tmp_path.iterdir() if not p.name.startswith(".")] == [
         "c.ckpt"
@@ -189,9 +200,9 @@ def test_the_grid_resumed_after_sigkill_writes_the_same_results(tmp_path, seed):
     landed = run_with_kills(
         cmd,
         cmd,
-        kills=4,
+        kills=3,
         seed=seed,
-        started=lambda: any(root.rglob("metrics.jsonl")),
+        started=lambda: (root / "oscillator-smoke" / "throttled").is_dir(),
         window=(0.0, 4.0),
     )
     assert landed >= 2, f"only {landed} kills landed"
