@@ -14,7 +14,7 @@ from rich.console import Console
 
 from . import envs, runs
 from .checkpoint import CheckpointError, write_json_atomic
-from .config import MODELS, ActionSpec, preset
+from .config import DROP_MODES, MODELS, ActionSpec, preset
 from .data import DatasetError, collect_episodes, collect_to_store, load_episodes
 from .data.collect import make_expert
 from .data.dataset import metadata
@@ -449,7 +449,7 @@ def cmd_experiment_throttled(args) -> None:
 def cmd_experiment_dropped(args) -> None:
     grid, models = _grid(args)
     modes = tuple(m.strip() for m in args.modes.split(","))
-    bad = [m for m in modes if m not in ("stale", "continue")]
+    bad = [m for m in modes if m not in DROP_MODES]
     if bad:
         raise SystemExit(f"Unknown drop modes {bad}; expected stale and/or continue.")
     grid.dropped(models, modes)
@@ -590,7 +590,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--env", default="oscillator", choices=envs.names())
     e.add_argument("--T", type=int, default=2)
     e.add_argument("--p-drop", type=float, default=0.0)
-    e.add_argument("--drop-mode", default="stale", choices=("stale", "continue"))
+    e.add_argument("--drop-mode", default="stale", choices=DROP_MODES)
     e.add_argument("--rollouts", type=int, default=20)
     e.add_argument("--seed", type=int, default=0)
     e.add_argument("--out", default=None)

@@ -3,12 +3,18 @@
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
+from typing import Any, Literal
 
 from .interpolation import KINDS
 from .solvers import SOLVERS
 
-MODELS = ("infuser", "sb", "masb", "ndp")
+# The four policies: each name's class is in policies.POLICIES, its display name here.
+MODEL_NAMES = {"infuser": "InFuser", "sb": "SB", "masb": "MA-SB", "ndp": "NDP"}
+MODELS = tuple(MODEL_NAMES)
+# What happens when a due image does not come: "stale" restarts the interval on the
+# last image (the paper's policy), "continue" keeps integrating the latent.
+DropMode = Literal["stale", "continue"]
+DROP_MODES: tuple[DropMode, ...] = ("stale", "continue")
 
 
 @dataclasses.dataclass(frozen=True)

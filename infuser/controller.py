@@ -24,12 +24,11 @@ nothing: timestamps must be finite, pixels and values finite, shapes the policy'
 
 from __future__ import annotations
 
-from typing import Literal
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .config import DROP_MODES, DropMode
 from .policies import (
     AbstractPolicy,
     OnlineState,
@@ -37,8 +36,6 @@ from .policies import (
     online_start,
     online_step,
 )
-
-DropMode = Literal["stale", "continue"]
 
 _ORDER = (
     "{kind} message at t={t} is not after the previous {what} at t={prev}; "
@@ -83,7 +80,7 @@ class Controller:
         image_period: int,
         drop_mode: DropMode = "stale",
     ):
-        if drop_mode not in ("stale", "continue"):
+        if drop_mode not in DROP_MODES:
             raise ValueError(
                 f"drop_mode must be 'stale' or 'continue', got {drop_mode!r}."
             )

@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .config import DROP_MODES
 from .ensemble import load_policy, member
 from .envs import make
 from .envs.multirate import PhysicsError
@@ -87,7 +88,7 @@ def policy_rollouts(
     on a delivered image, or (drop_mode "stale") when an image was due (every
     `T` control steps of the environment's config) and dropped. Returns the
     rollouts and, for the first `record` of them, per-step frames."""
-    if drop_mode not in ("stale", "continue"):
+    if drop_mode not in DROP_MODES:
         raise ValueError(f"drop_mode must be 'stale' or 'continue', got {drop_mode!r}.")
     spec = policy.config.action
     envs_ = [make_env() for _ in seeds]

@@ -33,14 +33,12 @@ import numpy as np
 from . import envs, runs
 from .checkpoint import read as read_checkpoint
 from .checkpoint import write_json_atomic
-from .config import MODELS, ActionSpec, PolicyConfig, preset
+from .config import DROP_MODES, MODELS, ActionSpec, PolicyConfig, preset
 from .data import collect_to_store, load_episodes
 from .data.dataset import metadata
 from .evaluate import evaluate_checkpoint, summarise
 from .streams import Episode
 from .train import TrainConfig, stop_reason, train
-
-DROP_MODES = ("stale", "continue")
 
 
 @dataclasses.dataclass(frozen=True)

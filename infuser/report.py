@@ -20,9 +20,8 @@ import numpy as np  # noqa: E402
 
 from . import runs  # noqa: E402
 from .checkpoint import write_json_atomic  # noqa: E402
-from .experiment import DROP_MODES, MODELS, PRESETS, PROTOCOLS, machine  # noqa: E402
-
-NAMES = {"infuser": "InFuser", "sb": "SB", "masb": "MA-SB", "ndp": "NDP"}
+from .config import DROP_MODES, MODEL_NAMES, MODELS  # noqa: E402
+from .experiment import PRESETS, PROTOCOLS, machine  # noqa: E402
 
 # The paper's Table "all-stats": (mean, sigma) over 3 seeds, per T.
 PAPER: dict[str, dict[str, dict[str, list[tuple[float, float]]]]] = {
@@ -223,7 +222,7 @@ def _claim(env: str, res: dict[str, dict[int, dict[str, Any]]]) -> list[str]:
                 beats.append((m, gap > sigma, gap, sigma))
             verdict = "yes" if all(b for _, b, _, _ in beats) else "no"
             detail = ", ".join(
-                f"{NAMES[m]} {g:+.3f} (σ {s:.3f})" for m, _, g, s in beats
+                f"{MODEL_NAMES[m]} {g:+.3f} (σ {s:.3f})" for m, _, g, s in beats
             )
             lines.append(
                 f"- {METRICS[key]}, T = {T}: **{verdict}** (InFuser minus {detail})"
@@ -248,7 +247,7 @@ def _throttled_tables(env: str, res) -> list[str]:
                 cells.append(_cell(res.get(m, {}).get(T), key))
                 mu, sd = PAPER[env][key][m][k] if env in PAPER else (np.nan, np.nan)
                 cells.append(f"{mu:.3f} ± {sd:.3f}" if np.isfinite(mu) else "–")
-            out.append(f"| {NAMES[m]} | " + " | ".join(cells) + " |")
+            out.append(f"| {MODEL_NAMES[m]} | " + " | ".join(cells) + " |")
         out.append("")
     return out
 
@@ -277,7 +276,7 @@ def _plot_throttled(env: str, res, path: Path) -> None:
                     color=colour,
                     marker="o",
                     capsize=3,
-                    label=f"{NAMES[m]} (ours)",
+                    label=f"{MODEL_NAMES[m]} (ours)",
                 )
             if env in PAPER:
                 pm = np.array([v[0] for v in PAPER[env][key][m]])
@@ -287,7 +286,7 @@ def _plot_throttled(env: str, res, path: Path) -> None:
                     color=colour,
                     ls="--",
                     alpha=0.5,
-                    label=f"{NAMES[m]} (paper)",
+                    label=f"{MODEL_NAMES[m]} (paper)",
                 )
         ax.set_xlabel("T (control steps per image)")
         ax.set_ylabel(label)
@@ -310,7 +309,7 @@ def _plot_dropped(env: str, res, path: Path) -> None:
                     [[mm[f"{key}_mean"] for mm in row["members"]] for row in rows]
                 )
                 mu, sd = vals.mean(1), vals.std(1)
-                ax.plot(p, mu, marker="o", color=f"C{i}", label=NAMES[m])
+                ax.plot(p, mu, marker="o", color=f"C{i}", label=MODEL_NAMES[m])
                 ax.fill_between(p, mu - sd, mu + sd, color=f"C{i}", alpha=0.2)
             ax.set_xlabel("p_drop")
             ax.set_ylabel(label)
@@ -331,7 +330,7 @@ def _plot_loss(env: str, grid: Path, path: Path) -> bool:
                 continue
             steps = [r["step"] for r in rows]
             loss = np.array([r["test_loss"] for r in rows])
-            ax.plot(steps, loss.mean(1), color=f"C{i}", label=NAMES[m])
+            ax.plot(steps, loss.mean(1), color=f"C{i}", label=MODEL_NAMES[m])
             drew = True
         ax.set_title(f"T = {T}", fontsize=9)
         ax.set_xlabel("training step")
@@ -361,7 +360,7 @@ def _plot_learning(env: str, grid: Path, steps_t0: int, path: Path) -> bool:
             steps = np.array([r["step"] + offset for r in rows])
             vals = np.array([[mm["r_max_mean"] for mm in r["members"]] for r in rows])
             mu, sd = vals.mean(1), vals.std(1)
-            ax.plot(steps, mu, marker=".", color=f"C{i}", label=NAMES[m])
+            ax.plot(steps, mu, marker=".", color=f"C{i}", label=MODEL_NAMES[m])
             ax.fill_between(steps, mu - sd, mu + sd, color=f"C{i}", alpha=0.15)
             drew = True
         ax.set_title(f"T = {T}", fontsize=9)
@@ -406,7 +405,8 @@ def _diagnostics(env: str, grid: Path, res, losses: LossRows) -> list[str]:
         ]
         sampling = float(np.sqrt(np.mean(var) / len(window))) if var else np.nan
         out.append(
-            f"| {NAMES[m]} | {test_end:.4f} | {100 * (test_end / test_q - 1):+.0f}% "
+            f"| {MODEL_NAMES[m]} | {test_end:.4f} | "
+            f"{100 * (test_end / test_q - 1):+.0f}% "
             f"(from step {q['step']}) | {gap:+.4f} | {r0['r_max_std']:.3f} | "
             f"{sampling:.3f} |"
         )
@@ -521,7 +521,7 @@ def build_report(
             lines += _claim(env, res) + [""]
         if env == "cc":
             near = [
-                f"{NAMES[m]} T={T}: {r['r_max_mean']:.3f}"
+                f"{MODEL_NAMES[m]} T={T}: {r['r_max_mean']:.3f}"
                 for m, byT in res.items()
                 for T, r in byT.items()
             ]
@@ -578,7 +578,7 @@ def _preset_tables(
         if not out:
             out += ["## Presets compared at T0", ""]
         header = [
-            "| preset | " + " | ".join(NAMES[m] for m in MODELS) + " |",
+            "| preset | " + " | ".join(MODEL_NAMES[m] for m in MODELS) + " |",
             "|---" * (1 + len(MODELS)) + "|",
         ]
         scores = [f"{env}, T = {T0}: r_max (r_Σ), mean ± σ across seeds", ""]
@@ -629,7 +629,7 @@ def _dropped_table(drop) -> list[str]:
                     cells.append(f"{np.mean(vals):.3f} ± {np.std(vals):.3f}")
                 else:
                     cells.append("–")
-            out.append(f"| {NAMES[m]} | " + " | ".join(cells) + " |")
+            out.append(f"| {MODEL_NAMES[m]} | " + " | ".join(cells) + " |")
         out.append("")
     return out
 

@@ -142,3 +142,10 @@ def test_single_step_window(getkey):
     carry, u0 = online_start(policy, image, x[0])
     np.testing.assert_allclose(actions[0], u0, rtol=1e-6)
     assert actions.shape == (1, policy.config.action.out_dim)
+
+
+def test_every_model_name_has_one_policy_class_and_one_display_name():
+    from infuser.config import MODEL_NAMES, MODELS
+    from infuser.policies import POLICIES
+
+    assert tuple(POLICIES) == MODELS == tuple(MODEL_NAMES)
