@@ -13,6 +13,7 @@ import numpy as np
 from rich.console import Console
 
 from . import envs, runs
+from . import seeds as seed_ranges
 from .checkpoint import CheckpointError, write_json_atomic
 from .config import DROP_MODES, MODELS, ActionSpec, preset
 from .data import DatasetError, collect_episodes, collect_to_store, load_episodes
@@ -152,7 +153,7 @@ def cmd_eval(args) -> dict[str, Any]:
     def make_env():
         return envs.make(args.env, **dataclasses.asdict(env_cfg))
 
-    seeds = [10_000_000 + args.seed * 100_000 + i for i in range(args.rollouts)]
+    seeds = seed_ranges.seeds(seed_ranges.CLI_EVAL + args.seed * 100_000, args.rollouts)
     cut = envs.success_threshold(args.env)
     result: dict[str, Any] = {
         "env": args.env,
@@ -272,7 +273,7 @@ def cmd_expert_eval(args) -> dict[str, Any]:
         )
 
     expert = make_expert(args.env, make_env())
-    seeds = [20_000_000 + i for i in range(args.episodes)]
+    seeds = seed_ranges.seeds(seed_ranges.EXPERT_EVAL, args.episodes)
     t = time.perf_counter()
     rolls = expert_rollouts(make_env, expert, seeds)
     stats = summarise(rolls, envs.success_threshold(args.env))
@@ -479,7 +480,7 @@ def cmd_diagnose_ceiling(args) -> dict[str, Any]:
     cfg = CeilingConfig(width=args.width, steps=args.steps)
     cut = envs.success_threshold(meta["env"])
     # Held-out rollouts: the seeds of `infuser eval`, apart from collection's.
-    seeds = [10_000_000 + i for i in range(args.rollouts)]
+    seeds = seed_ranges.seeds(seed_ranges.CLI_EVAL, args.rollouts)
     per_seed = []
     for k in range(args.seeds):
         net = train_ceiling(f, u, spec, cfg, seed=k)

@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from . import envs, runs
+from . import seeds as seed_ranges
 from .checkpoint import read as read_checkpoint
 from .checkpoint import write_json_atomic
 from .config import DROP_MODES, MODELS, ActionSpec, PolicyConfig, preset
@@ -238,9 +239,6 @@ PROTOCOLS = {
     "oscillator": EnvProtocol((2, 4), 32, 1e-3, False, 1e-4),
 }
 
-# Evaluation episodes, apart from training data (collect seeds) and expert checks.
-_EVAL_SEED = 30_000_000
-
 
 def protocol(env: str) -> EnvProtocol:
     try:
@@ -345,7 +343,7 @@ class Grid:
         self, ckpt: Path, T: int, rollouts: int, p_drop=0.0, drop_mode="stale"
     ) -> list[dict[str, float]]:
         """r_max, r_sum and success of each seed over the same rollouts."""
-        seeds = [_EVAL_SEED + i for i in range(rollouts)]
+        seeds = seed_ranges.seeds(seed_ranges.GRID_EVAL, rollouts)
         cut = envs.success_threshold(self.env)
         cfg = {**self.meta["env_config"], "T": T, "p_drop": p_drop}
         runs = evaluate_checkpoint(ckpt, self.env, cfg, seeds, drop_mode=drop_mode)

@@ -19,6 +19,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from . import runs  # noqa: E402
+from . import seeds as seed_ranges  # noqa: E402
 from .checkpoint import write_json_atomic  # noqa: E402
 from .config import DROP_MODES, MODEL_NAMES, MODELS  # noqa: E402
 from .experiment import PRESETS, PROTOCOLS, machine  # noqa: E402
@@ -444,7 +445,7 @@ def _gif(env: str, grid: Path, path: Path, rollouts: int) -> str | None:
                 ckpt,
                 env,
                 cfg,
-                [123 + i for i in range(rollouts)],
+                seed_ranges.seeds(seed_ranges.VIDEO, rollouts),
                 members=[0],
                 record=rollouts,
             )

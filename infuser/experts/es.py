@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import envs
+from .. import seeds as seed_ranges
 from .mlp_expert import (
     EXTRA_FEATURES,
     WEIGHTS_DIR,
@@ -86,9 +87,9 @@ def _lockstep(
     return ret, shaping, caught
 
 
-# Training episodes are drawn below the held-out ranges (evaluation uses 20_000_000+i,
-# the ES progress check 10**9+i), so no evaluation episode is ever trained on.
-_TRAIN_SEEDS = 20_000_000
+# Training episodes are drawn below the experts' held-out range and the ES progress
+# check's, so no evaluation episode is ever trained on.
+_TRAIN_SEEDS = seed_ranges.ES_TRAIN_BELOW
 
 
 def _failing_seeds(
@@ -150,7 +151,7 @@ def train_expert(
     pool: list = []
     # Progress is judged on a fixed held-out set: each iteration's own seeds are
     # too few to tell a better policy from easier episodes.
-    check_seeds = [10**9 + i for i in range(check_episodes)]
+    check_seeds = seed_ranges.seeds(seed_ranges.ES_CHECK, check_episodes)
 
     # Best by held-out success, then return: at a few percent failures the return
     # trades a missed catch against a few slower ones, and the catch comes first.
