@@ -17,13 +17,13 @@ from . import seeds as seed_ranges
 from .checkpoint import CheckpointError, write_json_atomic
 from .config import DROP_MODES, MODELS, ActionSpec, preset
 from .data import DatasetError, collect_episodes, collect_to_store, load_episodes
-from .data.collect import make_expert
 from .data.dataset import metadata
 from .diagnose import IMAGE_SHOWS, CeilingConfig, dataset_arrays, train_ceiling
 from .diagnose import rollouts as ceiling_rollouts
 from .ensemble import load_policy
 from .evaluate import evaluate_checkpoint, expert_rollouts, summarise
 from .experiment import PRESETS
+from .experts import make_expert
 from .train import TrainConfig, train
 from .video import write_video
 

@@ -5,7 +5,7 @@ import numpy as np
 
 from infuser import envs
 from infuser.data import collect_to_store
-from infuser.data.collect import episode_seed, make_expert
+from infuser.data.collect import episode_seed
 from infuser.diagnose import (
     IMAGE_SHOWS,
     CeilingConfig,
@@ -15,6 +15,7 @@ from infuser.diagnose import (
     train_ceiling,
 )
 from infuser.envs import OscillatorConfig
+from infuser.experts import make_expert
 
 ENV = OscillatorConfig(image_size=16, N=5, max_steps=30, T=3)
 

@@ -19,25 +19,13 @@ import numpy as np
 from rich.progress import Progress
 
 from .. import envs
+from ..experts import make_expert
 from ..streams import Episode, Stream
 from . import dataset
 
 
 def episode_seed(seed: int, index: int) -> int:
     return int(np.random.SeedSequence([seed, index]).generate_state(1)[0])
-
-
-def make_expert(name: str, env: Any) -> Callable[[dict[str, Any]], np.ndarray]:
-    """The privileged expert of a registered environment."""
-    if name == "oscillator":
-        return env.expert
-    if name == "cc":
-        from ..experts.cloth_expert import ClothExpert
-
-        return ClothExpert()
-    from ..experts import load_expert
-
-    return load_expert(name)
 
 
 def _flatten_privileged(rows: list[dict[str, Any]]) -> dict[str, np.ndarray]:

@@ -1,4 +1,22 @@
 """Privileged experts that generate the demonstrations."""
 
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
 from .mlp_expert import MLPExpert as MLPExpert
 from .mlp_expert import load_expert as load_expert
+
+
+def make_expert(name: str, env: Any) -> Callable[[dict[str, Any]], np.ndarray]:
+    """The privileged expert of a registered environment."""
+    if name == "oscillator":
+        return env.expert
+    if name == "cc":
+        from .cloth_expert import ClothExpert
+
+        return ClothExpert()
+    return load_expert(name)
