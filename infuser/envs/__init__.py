@@ -2,7 +2,13 @@
 
 from __future__ import annotations
 
-import dataclasses
+import os
+
+# Headless rendering, the one place it is chosen: it must be set before MuJoCo is
+# first imported, and every environment module is imported through this package.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import dataclasses  # noqa: E402
 from collections.abc import Callable
 from typing import Any
 

@@ -20,11 +20,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import functools
-import os
 from typing import Any
-
-# Headless rendering; must be chosen before MuJoCo is imported.
-os.environ.setdefault("MUJOCO_GL", "egl")
 
 import gymnasium as gym  # noqa: E402
 import mujoco  # noqa: E402

@@ -35,11 +35,8 @@ from __future__ import annotations
 import copy
 import dataclasses
 import functools
-import os
 from pathlib import Path
 from typing import Any
-
-os.environ.setdefault("MUJOCO_GL", "egl")
 
 import gymnasium as gym  # noqa: E402
 import mujoco  # noqa: E402

@@ -2,12 +2,7 @@
 
 from __future__ import annotations
 
-import os
-
-# Headless rendering; must be chosen before MuJoCo is imported.
-os.environ.setdefault("MUJOCO_GL", "egl")
-
-import mujoco  # noqa: E402
+import mujoco
 
 
 def make_renderer(model: mujoco.MjModel, size: int, hint: str = "") -> mujoco.Renderer:
