@@ -441,6 +441,7 @@ def cmd_experiment_throttled(args) -> None:
     grid, models = _grid(args)
     try:
         Ts = [int(t) for t in args.T.split(",")] if args.T else list(grid.proto.Ts)
+        # Checked, then collected, then trained: a bad --T costs no collection.
         grid.throttled(models, Ts)
     except ValueError as e:
         raise SystemExit(f"--T {args.T}: {e}") from None
@@ -449,10 +450,13 @@ def cmd_experiment_throttled(args) -> None:
 
 def cmd_experiment_dropped(args) -> None:
     grid, models = _grid(args)
+    from .experiment import check_drop_modes
+
     modes = tuple(m.strip() for m in args.modes.split(","))
-    bad = [m for m in modes if m not in DROP_MODES]
-    if bad:
-        raise SystemExit(f"Unknown drop modes {bad}; expected stale and/or continue.")
+    try:
+        check_drop_modes(modes)
+    except ValueError as e:
+        raise SystemExit(f"--modes {args.modes}: {e}") from None
     grid.dropped(models, modes)
     console.print(f"dropped grid complete under {grid.dir}")
 

@@ -24,7 +24,7 @@ import dataclasses
 import json
 import platform
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -286,7 +286,11 @@ def grid_dir(root: str | Path, env: str, preset_name: str) -> Path:
 
 
 class Grid:
-    """One environment at one preset: its dataset, policies and run directories."""
+    """One environment at one preset: its dataset, policies and run directories.
+
+    Building a Grid does no work. Its expert data are collected by `collect()`,
+    which everything that needs them calls first, after checking its own
+    arguments, so a bad argument is refused before any collection."""
 
     def __init__(
         self,
@@ -308,29 +312,41 @@ class Grid:
             envs.default_config(env), **exp.env_overrides.get(env, {})
         )
         T0 = self.proto.Ts[0]
-        if cfg.T != T0:
-            cfg = dataclasses.replace(cfg, T=T0)
-        stats = collect_to_store(
-            env,
-            cfg,
-            exp.episodes,
-            self.data,
-            seed=0,
-            workers=workers,
-            progress=False,
-            dart=exp.dart.get(env, 0.0),
-        )
-        if stats["new_episodes"]:
-            log(
-                f"{env}: collected {stats['new_episodes']} expert episodes "
-                f"({stats['steps_per_s']:.0f} control steps/s)"
-            )
-        self.meta = metadata(self.data)
+        self._env_cfg = dataclasses.replace(cfg, T=T0) if cfg.T != T0 else cfg
+        self._workers = workers
+        self._meta: dict[str, Any] | None = None
         self._episodes: list[Episode] | None = None
+
+    def collect(self) -> dict[str, Any]:
+        """Collect whatever part of the grid's expert data is missing (resumable);
+        the dataset's metadata."""
+        if self._meta is None:
+            stats = collect_to_store(
+                self.env,
+                self._env_cfg,
+                self.exp.episodes,
+                self.data,
+                seed=0,
+                workers=self._workers,
+                progress=False,
+                dart=self.exp.dart.get(self.env, 0.0),
+            )
+            if stats["new_episodes"]:
+                self.log(
+                    f"{self.env}: collected {stats['new_episodes']} expert episodes "
+                    f"({stats['steps_per_s']:.0f} control steps/s)"
+                )
+            self._meta = metadata(self.data)
+        return self._meta
+
+    @property
+    def meta(self) -> dict[str, Any]:
+        return self.collect()
 
     @property
     def episodes(self) -> list[Episode]:
         if self._episodes is None:
+            self.collect()
             self._episodes = load_episodes(self.data)
         return self._episodes
 
@@ -471,8 +487,10 @@ class Grid:
 
     def throttled(self, models: list[str], Ts: list[int]) -> None:
         T0 = self.proto.Ts[0]
-        if min(Ts) < T0:
+        if not Ts or min(Ts) < T0:
             raise ValueError(f"T must be >= T0 = {T0} for {self.env}, got {Ts}.")
+        _check_models(models)
+        self.collect()
         # Every model at T0 first: the larger T warm-start from those weights.
         for T in sorted(set(Ts) | {T0}):
             for model in models:
@@ -499,6 +517,8 @@ class Grid:
                     )
 
     def dropped(self, models: list[str], modes: tuple[str, ...] = DROP_MODES) -> None:
+        check_drop_modes(modes)
+        _check_models(models)
         T0 = self.proto.Ts[0]
         self.throttled(models, [T0])
         for model in models:
@@ -564,10 +584,23 @@ def final_summary(members: list[dict[str, float]]) -> dict[str, Any]:
 
 def parse_models(text: str) -> list[str]:
     models = [m.strip() for m in text.split(",") if m.strip()]
+    _check_models(models)
+    return models
+
+
+def check_drop_modes(modes: Sequence[str]) -> None:
+    bad = [m for m in modes if m not in DROP_MODES]
+    if bad or not modes:
+        raise ValueError(
+            f"Unknown drop modes {bad or list(modes)}; expected one or both of "
+            f"{', '.join(DROP_MODES)}."
+        )
+
+
+def _check_models(models: list[str]) -> None:
     bad = [m for m in models if m not in MODELS]
     if bad or not models:
         raise ValueError(f"Unknown models {bad}; expected some of {', '.join(MODELS)}.")
-    return models
 
 
 def machine() -> str:

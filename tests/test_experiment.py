@@ -257,3 +257,14 @@ def test_a_final_evaluation_gives_the_runs_figure(tmp_path):
         f"(s.e. {final['r_max_se']:.3f})"
     )
     assert any(x.startswith("| SB | " + cell) for x in text.splitlines())
+
+
+def test_bad_grid_arguments_are_refused_before_any_collection(tmp_path):
+    g = Grid(tmp_path, "oscillator", get_preset("smoke"), seeds=1, log=lambda s: None)
+    with pytest.raises(ValueError, match="T must be >= T0"):
+        g.throttled(["sb"], [1])
+    with pytest.raises(ValueError, match="Unknown models"):
+        g.throttled(["transformer"], [2])
+    with pytest.raises(ValueError, match="Unknown drop modes"):
+        g.dropped(["sb"], ("sideways",))
+    assert not g.data.exists(), "a refused grid collected data"
