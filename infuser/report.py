@@ -644,6 +644,13 @@ def _stopping(e: Any) -> str:
             + (f", or after {e.max_seconds:.0f} s of training" if e.max_seconds else "")
             + "."
         )
+    if e.anneal:
+        text += (
+            f" The last {e.anneal:.0%} of each run (by steps or by the time budget) "
+            "anneals the rate on a half cosine."
+        )
+    if e.solver:
+        text += f" The CDE takes {e.solver} steps instead of rk4's."
     if e.final_rollouts:
         text += (
             f" Each run's figure is a final evaluation over {e.final_rollouts} "

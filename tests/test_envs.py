@@ -111,6 +111,7 @@ def test_vbic_parameters_vary_within_a_third():
         assert v.min() < nom * 0.72 and v.max() > nom * 1.28
 
 
+@pytest.mark.filterwarnings("ignore:.*Box observation space.*:UserWarning")
 @pytest.mark.parametrize("name", ["bic", "vbic"])
 def test_the_commanded_action_can_ride_in_the_high_rate_stream(name):
     plain = envs.make(name, render=False)
