@@ -165,7 +165,7 @@ def cmd_eval(args) -> dict[str, Any]:
     }
     out = Path(args.out) if args.out else Path(args.checkpoint).parent
     t = time.perf_counter()
-    runs = evaluate_checkpoint(
+    per_member = evaluate_checkpoint(
         args.checkpoint,
         args.env,
         dataclasses.asdict(env_cfg),
@@ -173,7 +173,7 @@ def cmd_eval(args) -> dict[str, Any]:
         drop_mode=args.drop_mode,
         record=args.video,
     )
-    for i, (rolls, frames) in enumerate(runs):
+    for i, (rolls, frames) in enumerate(per_member):
         stats: dict[str, Any] = dict(summarise(rolls, cut))
         stats["per_rollout"] = [r.to_json() for r in rolls]
         result["members"].append(stats)

@@ -362,8 +362,10 @@ class Grid:
         seeds = seed_ranges.seeds(seed_ranges.GRID_EVAL, rollouts)
         cut = envs.success_threshold(self.env)
         cfg = {**self.meta["env_config"], "T": T, "p_drop": p_drop}
-        runs = evaluate_checkpoint(ckpt, self.env, cfg, seeds, drop_mode=drop_mode)
-        return [summarise(rolls, cut) for rolls, _ in runs]
+        per_member = evaluate_checkpoint(
+            ckpt, self.env, cfg, seeds, drop_mode=drop_mode
+        )
+        return [summarise(rolls, cut) for rolls, _ in per_member]
 
     # -- one training run with evaluations along the way ------------------------
 

@@ -78,7 +78,6 @@ class ControllerMachine(RuleBasedStateMachine):
         self.pending: tuple[float, np.ndarray] | None = None
         self.interval: tuple[int, np.ndarray] | None = None  # (start step, image)
         self.last_image_t = -np.inf
-        self.refused = 0
 
     # -- good messages -------------------------------------------------------
 
@@ -212,7 +211,6 @@ class ControllerMachine(RuleBasedStateMachine):
         with pytest.raises(ValueError):
             send[which]()
         assert _same(before, _snapshot(c)), f"refused {which!r} changed the state"
-        self.refused += 1
 
     # -- invariants ----------------------------------------------------------
 

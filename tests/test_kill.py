@@ -16,7 +16,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from infuser import checkpoint as ckpt
 from infuser.data.dataset import complete_indices, read_episode
@@ -75,6 +74,14 @@ def run_with_kills(
     return landed
 
 
+def clean_then_killed(args, out_flag, clean, killed, *, resume=(), **kill_args):
+    """Run `infuser args` uninterrupted into `clean`, then into `killed` under
+    `run_with_kills` (restarted with `resume` appended); the kills that landed."""
+    _run([*INFUSER, *args, out_flag, str(clean)], timeout=600)
+    cmd = [*INFUSER, *args, out_flag, str(killed)]
+    return run_with_kills(cmd, [*cmd, *resume], **kill_args)
+
+
 def _episode_arrays(path: Path, i: int) -> dict[str, np.ndarray]:
     ep, extras = read_episode(path, i)
     return {
@@ -90,12 +97,12 @@ def _episode_arrays(path: Path, i: int) -> dict[str, np.ndarray]:
 def test_collect_survives_sigkill_without_losing_or_duplicating(tmp_path):
     n = 24
     args = ["collect", "--env", "oscillator", "--episodes", str(n), "--workers", "2"]
-    _run([*INFUSER, *args, "--out", str(tmp_path / "clean")])
     out = tmp_path / "killed"
-    cmd = [*INFUSER, *args, "--out", str(out)]
-    landed = run_with_kills(
-        cmd,
-        cmd,
+    landed = clean_then_killed(
+        args,
+        "--out",
+        tmp_path / "clean",
+        out,
         kills=6,
         seed=1,
         started=lambda: (out / "episodes").is_dir(),
@@ -119,13 +126,14 @@ def test_train_resumed_after_sigkill_ends_bit_identical(tmp_path):
     args = ["train", "--data", str(data), "--model", "infuser", "--T", "2"]
     args += ["--steps", "40", "--checkpoint-every", "3", "--eval-every", "5"]
     args += ["--seeds", "2", "--batch-size", "16"]
-    _run([*INFUSER, *args, "--out", str(tmp_path / "clean")])
     out = tmp_path / "killed"
-    cmd = [*INFUSER, *args, "--out", str(out)]
     metrics = out / "metrics.jsonl"
-    landed = run_with_kills(
-        cmd,
-        [*cmd, "--resume"],
+    landed = clean_then_killed(
+        args,
+        "--out",
+        tmp_path / "clean",
+        out,
+        resume=["--resume"],
         kills=5,
         seed=2,
         started=lambda: metrics.exists() and metrics.stat().st_size > 0,
@@ -190,18 +198,17 @@ def test_a_checkpoint_write_killed_midway_leaves_the_previous_one(tmp_path):
     ]
 
 
-@pytest.mark.parametrize("seed", [4])
-def test_the_grid_resumed_after_sigkill_writes_the_same_results(tmp_path, seed):
+def test_the_grid_resumed_after_sigkill_writes_the_same_results(tmp_path):
     args = ["experiment", "throttled", "--env", "oscillator", "--preset", "smoke"]
     args += ["--models", "sb", "--T", "2,4", "--seeds", "2"]
-    _run([*INFUSER, *args, "--root", str(tmp_path / "clean")], timeout=600)
     root = tmp_path / "killed"
-    cmd = [*INFUSER, *args, "--root", str(root)]
-    landed = run_with_kills(
-        cmd,
-        cmd,
+    landed = clean_then_killed(
+        args,
+        "--root",
+        tmp_path / "clean",
+        root,
         kills=3,
-        seed=seed,
+        seed=4,
         started=lambda: (root / "oscillator-smoke" / "throttled").is_dir(),
         window=(0.0, 4.0),
     )
