@@ -93,7 +93,7 @@ def run(
     repeats: int,
     solver: str | None = None,
 ):
-    exp = get_preset(preset_name)
+    exp = get_preset(preset_name).for_env(env)
     proto = protocol(env)
     cfg = envs.default_config(env)
     cfg = type(cfg)(**{**cfg.__dict__, **exp.env_overrides.get(env, {})})

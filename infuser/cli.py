@@ -80,6 +80,7 @@ def _policy_config(args, eps):
         samples_per_step=ep.samples_per_step,
         action=spec,
         interpolation=args.interpolation,
+        memory=args.memory,
     )
     return dataclasses.replace(
         pc, encoder=dataclasses.replace(pc.encoder, pool=args.pool)
@@ -550,6 +551,13 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--preset", default="cpu", choices=("cpu", "paper"))
     t.add_argument(
         "--interpolation", default="cubic", choices=("cubic", "linear", "rectilinear")
+    )
+    t.add_argument(
+        "--memory",
+        type=int,
+        default=0,
+        help="hybrid reset with memory: each interval passes this many numbers of "
+        "its final latent on to the next (0: the paper's reset)",
     )
     t.add_argument("--T", type=int, default=2, help="control steps per image")
     t.add_argument("--batch-size", type=int, default=128)

@@ -114,8 +114,20 @@ class PolicyConfig:
     solver: str = "rk4"
     substeps: int = 1
     ndp: NDPConfig = NDPConfig()
+    # The hybrid reset with memory: at an image arrival the new interval's context
+    # is the image embedding and a `memory`-wide summary of the previous interval's
+    # final latent, so z_o(0) = F_o(z_s, x(0), z_prev). 0 is the paper's reset,
+    # which forgets everything but the new image.
+    memory: int = 0
+
+    @property
+    def context_dim(self) -> int:
+        """What every map of an interval is conditioned on: z_s, then the memory."""
+        return self.encoder.embed + self.memory
 
     def __post_init__(self) -> None:
+        if self.memory < 0:
+            raise ValueError(f"memory must be >= 0, got {self.memory}.")
         if self.model not in MODELS:
             raise ValueError(f"Unknown model {self.model!r}; expected one of {MODELS}.")
         if self.interpolation not in KINDS:

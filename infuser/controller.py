@@ -7,7 +7,9 @@
 control interval at the next action (tau = 0 there). When an image is due (every
 `image_period` control steps) and has not come, "stale" restarts the interval on the
 last image as if it were new (the paper's policy), and "continue" keeps integrating
-the latent from where it is, as a throttled interval would.
+the latent from where it is, as a throttled interval would. With a policy trained
+with memory (`PolicyConfig.memory`), every restart after the first also takes what
+the interval before passes on; `reset` forgets it.
 
 Late sensor samples. On a real loop a sample can arrive after an action later than
 its stamp (sensor latency). Such a sample cannot change the path already integrated,
@@ -32,6 +34,8 @@ from .config import DROP_MODES, DropMode
 from .policies import (
     AbstractPolicy,
     OnlineState,
+    embed,
+    online_memory,
     online_restart,
     online_start,
     online_step,
@@ -94,7 +98,18 @@ class Controller:
         # call passes only the latent and the new samples: a fraction of the
         # dispatch cost of passing the whole module.
         self._start = jax.jit(lambda image, x0: online_start(policy, image, x0))
-        self._restart = jax.jit(lambda z_s, x0: online_restart(policy, z_s, x0))
+        # A later interval begins with the memory the one before passes on (the
+        # hybrid reset with memory; nothing without PolicyConfig.memory).
+        self._next_image = jax.jit(
+            lambda carry, image, x0: online_restart(
+                policy, embed(policy, image), x0, online_memory(policy, carry)
+            )
+        )
+        self._restart = jax.jit(
+            lambda carry, x0: online_restart(
+                policy, carry.z_s, x0, online_memory(policy, carry)
+            )
+        )
         self._step = jax.jit(lambda carry, tau, x: online_step(policy, carry, tau, x))
         self.control_dt = float(control_dt)
         self.image_period = int(image_period)
@@ -167,11 +182,13 @@ class Controller:
 
     def _begin(self, t: float, pixels: np.ndarray | None) -> np.ndarray:
         x0 = jnp.asarray(self._latest_x())
-        if pixels is not None:
+        if pixels is None:
+            assert self._carry is not None
+            self._carry, raw = self._restart(self._carry, x0)
+        elif self._carry is None:
             self._carry, raw = self._start(jnp.asarray(pixels), x0)
         else:
-            assert self._carry is not None
-            self._carry, raw = self._restart(self._carry.z_s, x0)
+            self._carry, raw = self._next_image(self._carry, jnp.asarray(pixels), x0)
         self._interval_t0 = t
         return np.asarray(raw)
 

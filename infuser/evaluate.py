@@ -27,7 +27,14 @@ from .config import DROP_MODES
 from .ensemble import load_policy, member
 from .envs import make
 from .envs.multirate import PhysicsError
-from .policies import AbstractPolicy, embed, online_restart, online_start, online_step
+from .policies import (
+    AbstractPolicy,
+    embed,
+    online_memory,
+    online_restart,
+    online_start,
+    online_step,
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -42,10 +49,15 @@ class Rollout:
         return dataclasses.asdict(self)
 
 
-def _restart_or_step(policy, carry, z_s, restart, tau, x):
+def _restart_or_step(policy, carry, z_s, restart, first, tau, x):
     """One policy call for a batch of environments: restart the ones that begin an
-    interval, step the rest."""
-    fresh, u0 = jax.vmap(lambda z, x0: online_restart(policy, z, x0))(z_s, x[:, -1])
+    interval (with the memory the interval before passes on, none at an episode's
+    `first` step), step the rest."""
+    memory = jax.vmap(lambda c: online_memory(policy, c))(carry)
+    memory = jnp.where(first[:, None], jnp.zeros_like(memory), memory)
+    fresh, u0 = jax.vmap(lambda z, x0, m: online_restart(policy, z, x0, m))(
+        z_s, x[:, -1], memory
+    )
     moved, u = jax.vmap(lambda c, t, xs: online_step(policy, c, t, xs))(carry, tau, x)
 
     # Restarted envs take the fresh branch; their stepped branch (samples stamped
@@ -60,15 +72,15 @@ def _restart_or_step(policy, carry, z_s, restart, tau, x):
 # architecture shares one compiled function, so evaluating during training, or
 # one environment at a time, never recompiles.
 @eqx.filter_jit
-def _with_images(policy, carry, images, new, restart, tau, x):
+def _with_images(policy, carry, images, new, restart, first, tau, x):
     z_new = jax.vmap(lambda im: embed(policy, im))(images)
     z_s = jnp.where(new[:, None], z_new, carry.z_s)
-    return _restart_or_step(policy, carry, z_s, restart, tau, x)
+    return _restart_or_step(policy, carry, z_s, restart, first, tau, x)
 
 
 @eqx.filter_jit
-def _without_images(policy, carry, restart, tau, x):
-    return _restart_or_step(policy, carry, carry.z_s, restart, tau, x)
+def _without_images(policy, carry, restart, first, tau, x):
+    return _restart_or_step(policy, carry, carry.z_s, restart, first, tau, x)
 
 
 @eqx.filter_jit
@@ -123,7 +135,12 @@ def policy_rollouts(
         t0 = np.where(restart, t, t0)
         x = np.stack([o["x"] for o in obs]).reshape(B, -1, n)
         tau = (np.stack([o["x_t"] for o in obs]) - t0[:, None]) / dt
-        args = (jnp.asarray(restart), jnp.asarray(tau, jnp.float32), jnp.asarray(x))
+        args = (
+            jnp.asarray(restart),
+            jnp.full(B, k == 0),
+            jnp.asarray(tau, jnp.float32),
+            jnp.asarray(x),
+        )
         if new.any():
             images = jnp.asarray(np.stack([o["image"] for o in obs]))
             carry, raw = _with_images(policy, carry, images, jnp.asarray(new), *args)

@@ -76,6 +76,7 @@ class ExperimentPreset:
     solver: str | None = None
     encoder_width: int | None = None
     width: int | None = None  # fusion and decoder widths
+    memory: int = 0  # PolicyConfig.memory: the hybrid reset with memory
     # Per environment, the environment config and EnvProtocol fields this preset
     # changes from their defaults.
     env_overrides: Mapping[str, Mapping[str, Any]] = dataclasses.field(
@@ -84,8 +85,19 @@ class ExperimentPreset:
     protocol_overrides: Mapping[str, Mapping[str, Any]] = dataclasses.field(
         default_factory=dict
     )
+    # Per environment, the fields of this preset that its grid replaces (a task
+    # that needs wider policies or a shorter budget), so one preset name serves
+    # every environment; see `for_env`.
+    per_env: Mapping[str, Mapping[str, Any]] = dataclasses.field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        for env, fields in self.per_env.items():
+            bad = set(fields) - {f.name for f in dataclasses.fields(self)}
+            if bad or {"name", "per_env"} & set(fields):
+                raise ValueError(
+                    f"Preset {self.name}: per_env[{env!r}] may replace the preset's "
+                    f"fields except name and per_env; got {sorted(fields)}."
+                )
         if self.window < 1 or self.steps_t0 < self.eval_every * self.window:
             raise ValueError(
                 f"Preset {self.name}: the window ({self.window} evaluations every "
@@ -96,6 +108,13 @@ class ExperimentPreset:
                 f"Preset {self.name}: the window must fit in the "
                 f"{self.steps_finetune} fine-tuning steps."
             )
+
+    def for_env(self, env: str) -> ExperimentPreset:
+        """The preset as the grid of `env` runs it: its per_env fields replaced."""
+        fields = self.per_env.get(env)
+        if not fields:
+            return self
+        return dataclasses.replace(self, **fields, per_env={})
 
 
 # CC's high-rate stream is thinned from 500 to 100 Hz (its T0 window held 180
@@ -170,6 +189,14 @@ _CPU_CONVERGED = dataclasses.replace(
     stop_epochs=20,
     max_seconds=3000.0,
     anneal=0.3,
+    # CC: all four T0 runs within 2 hours (23 minutes of training each, then their
+    # evaluations). Its stream at 50 Hz and the CDE on midpoint steps cut the
+    # InFuser step from 647 to 188 ms (benchmarks.preset_step); fusion and decoder
+    # widths of 128 would make it 2612 ms. DART noise on the executed moves (in
+    # units of the action: 0.2 is 4 mm per control step) shows the way back.
+    env_overrides={"cc": {"sensor_every": 10}},
+    dart={"cc": 0.2},
+    per_env={"cc": {"max_seconds": 1380.0, "solver": "midpoint"}},
 )
 # The first converged preset, kept so its committed results stay reproducible: no
 # anneal, 20000 T0 steps, evaluations every 2000.
@@ -273,7 +300,9 @@ def policy_config(
     encoder = dataclasses.replace(
         pc.encoder, pool=exp.pool, width=exp.encoder_width or pc.encoder.width
     )
-    pc = dataclasses.replace(pc, encoder=encoder, solver=exp.solver or pc.solver)
+    pc = dataclasses.replace(
+        pc, encoder=encoder, solver=exp.solver or pc.solver, memory=exp.memory
+    )
     if exp.width is not None:
         pc = dataclasses.replace(
             pc, fusion_width=exp.width, fusion_out=exp.width, decoder_width=exp.width
@@ -302,6 +331,7 @@ class Grid:
         log: Callable[[str], None] = print,
         workers: int = 2,
     ):
+        exp = exp.for_env(env)
         self.proto = dataclasses.replace(
             protocol(env), **exp.protocol_overrides.get(env, {})
         )

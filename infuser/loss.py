@@ -58,8 +58,10 @@ def window_loss_embedded(
     tau: Float[Array, " K"],
     x: Float[Array, "K n"],
     u: Float[Array, "T m"],
+    memory: Float[Array, " mem"] | None = None,
 ) -> Scalar:
-    """`window_loss` from the window image's embedding."""
+    """`window_loss` from the window image's embedding (and, for a policy with
+    memory, what the interval before passed on)."""
     spec = policy.config.action
     target = policy.norm.u(u)
     T = u.shape[0]
@@ -67,7 +69,9 @@ def window_loss_embedded(
     def integrand(raw, t):
         return pointwise_loss(raw, linear_interpolant(target, t), spec)
 
-    outs, integral = flow_embedded(policy, z_s, tau, x, integrand=integrand)
+    outs, integral = flow_embedded(
+        policy, z_s, tau, x, integrand=integrand, memory=memory
+    )
     if T == 1:
         # The integral over [0, 0] is empty; its limit as an average is l at tau=0.
         return pointwise_loss(outs[0], target[0], spec)
@@ -98,9 +102,12 @@ def batch_loss_embedded(
     u: Float[Array, "B T m"],
     *,
     penalty_weight: float | Array,
+    memory: Float[Array, "B mem"] | None = None,
 ) -> Scalar:
     """`batch_loss` from the images' embeddings."""
-    losses = eqx.filter_vmap(window_loss_embedded, in_axes=(None, 0, 0, 0, 0))(
-        policy, z_s, tau, x, u
+    if memory is None:
+        memory = jnp.zeros((u.shape[0], policy.config.memory), z_s.dtype)
+    losses = eqx.filter_vmap(window_loss_embedded, in_axes=(None, 0, 0, 0, 0, 0))(
+        policy, z_s, tau, x, u, memory
     )
     return jnp.mean(losses) + penalty_weight * policy.penalty()

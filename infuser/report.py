@@ -486,13 +486,22 @@ def build_report(
             continue
         lines += [f"## {env}, preset `{preset_name}`", ""]
         if preset_name in PRESETS:
-            e = PRESETS[preset_name]
+            e = PRESETS[preset_name].for_env(env)
             lines += [
                 f"Scale: {e.episodes} expert episodes, {e.steps_t0} steps at T0 and "
                 f"{e.steps_finetune} per fine-tune, evaluations every "
                 f"{e.eval_every} steps over {e.eval_rollouts} rollouts, the last "
                 f"{e.window} averaged; images pooled {e.pool}x; widths of the "
-                f"`{e.policy}` policy preset."
+                f"`{e.policy}` policy preset"
+                + (f", fusion and decoder {e.width}" if e.width else "")
+                + (f", encoder {e.encoder_width}" if e.encoder_width else "")
+                + "."
+                + (
+                    f" Expert data with DART noise σ = {e.dart[env]} on the executed "
+                    "actions."
+                    if e.dart.get(env)
+                    else ""
+                )
                 + _overrides(e.env_overrides.get(env), "environment config")
                 + _overrides(e.protocol_overrides.get(env), "protocol")
                 + _stopping(e),
@@ -512,7 +521,9 @@ def build_report(
             lines += [f"![test loss {env}]({loss_fig.name})", ""]
         if preset_name in PRESETS:
             learn_fig = out / f"learning_{env}_{preset_name}.png"
-            if _plot_learning(env, grid, PRESETS[preset_name].steps_t0, learn_fig):
+            if _plot_learning(
+                env, grid, PRESETS[preset_name].for_env(env).steps_t0, learn_fig
+            ):
                 lines += [f"![r_max along training {env}]({learn_fig.name})", ""]
         diag = _diagnostics(env, grid, res, losses)
         if diag:

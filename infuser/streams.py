@@ -154,6 +154,9 @@ class Windows:
     tau: Float[np.ndarray, "B K"]
     x: Float[np.ndarray, "B K n"]
     u: Float[np.ndarray, "B T m"]
+    # The index of the window one interval earlier in the same episode (-1 for an
+    # episode's first): what a policy with memory starts from. None: not known.
+    prev: Int[np.ndarray, " B"] | None = None
 
     @property
     def T(self) -> int:
@@ -163,12 +166,22 @@ class Windows:
         return int(self.u.shape[0])
 
     def take(self, idx: np.ndarray) -> Windows:
+        """The windows `idx`; a window whose predecessor is not among them keeps no
+        predecessor (prev -1)."""
+        idx = np.asarray(idx)
+        prev = None
+        if self.prev is not None:
+            where = np.full(len(self), -1, np.int64)
+            where[idx] = np.arange(len(idx))
+            old = self.prev[idx]
+            prev = np.where(old >= 0, where[np.maximum(old, 0)], -1)
         return Windows(
             image=self.image[idx],
             image_age=self.image_age[idx],
             tau=self.tau[idx],
             x=self.x[idx],
             u=self.u[idx],
+            prev=prev,
         )
 
 
@@ -216,7 +229,8 @@ def make_windows(
     ns = sorted({ep.samples_per_step for ep in episodes})
     if len(ns) > 1:
         raise ValueError(_N_MIX.format(ns=ns))
-    images, ages, taus, xs, us = [], [], [], [], []
+    images, ages, taus, xs, prev = [], [], [], [], []
+    us: list[np.ndarray] = []
     for e, ep in enumerate(episodes):
         N = ep.samples_per_step
         starts = np.arange(0, ep.num_steps - T + 1, T)
@@ -244,6 +258,7 @@ def make_windows(
             ages.append(s - img_steps[last_delivered])
             taus.append((t_all[lo:hi] - t0) / ep.control_dt)
             xs.append(x_all[lo:hi])
+            prev.append(len(us) - 1 if w else -1)
             us.append(u_all[s : s + T])
     if not us:
         k = min((ep.num_steps for ep in episodes), default=0)
@@ -254,4 +269,5 @@ def make_windows(
         tau=np.stack(taus).astype(np.float32),
         x=np.stack(xs).astype(np.float32),
         u=np.stack(us).astype(np.float32),
+        prev=np.asarray(prev, np.int64),
     )

@@ -43,7 +43,7 @@ from .ensemble import checked_header, make_ensemble, member, untrained
 from .loss import batch_loss_embedded
 from .nn import pool_images
 from .normalise import Normaliser
-from .policies import AbstractPolicy, embed_batch
+from .policies import AbstractPolicy, embed_batch, passed_memory
 from .streams import Episode, Windows, make_windows
 
 
@@ -107,9 +107,11 @@ class _Arrays:
     tau: np.ndarray
     x: np.ndarray
     u: np.ndarray
+    # Each window's predecessor (Windows.prev), kept for a policy with memory.
+    prev: np.ndarray | None = None
 
     @staticmethod
-    def of(windows: Windows, pool: int) -> _Arrays:
+    def of(windows: Windows, pool: int, *, memory: bool = False) -> _Arrays:
         image = windows.image
         if pool > 1:
             image = np.concatenate(
@@ -118,13 +120,26 @@ class _Arrays:
                     for lo in range(0, len(image), 4096)
                 ]
             )
-        return _Arrays(image, windows.tau, windows.x, windows.u)
+        if memory and windows.prev is None:
+            raise ValueError("A policy with memory needs windows that know `prev`.")
+        prev = windows.prev if memory else None
+        return _Arrays(image, windows.tau, windows.x, windows.u, prev)
+
+    def gather(self, idx: np.ndarray) -> tuple[np.ndarray, ...]:
+        """(image, tau, x, u) at `idx`, then with memory each predecessor's (image,
+        tau, x) and whether it exists (an episode's first window has none and runs
+        with zero memory; its own window stands in, masked)."""
+        out = tuple(a[idx] for a in (self.image, self.tau, self.x, self.u))
+        if self.prev is None:
+            return out
+        p = self.prev[idx]
+        has = p >= 0
+        q = np.where(has, p, idx)
+        return out + (self.image[q], self.tau[q], self.x[q], has)
 
     def batch(self, idx: np.ndarray) -> tuple[jax.Array, ...]:
         """[members, batch] indices -> device arrays, one leading axis per member."""
-        return tuple(
-            jnp.asarray(a[idx]) for a in (self.image, self.tau, self.x, self.u)
-        )
+        return tuple(jnp.asarray(a) for a in self.gather(idx))
 
 
 def split_episodes(
@@ -151,35 +166,61 @@ def ensemble_loss(
     tau: Float[Array, "E B K"],
     x: Float[Array, "E B K n"],
     u: Float[Array, "E B T m"],
-    *,
+    *previous: Array,
     penalty_weight: float | Array,
     pooled: bool = False,
 ) -> tuple[Array, Float[Array, " E"]]:
     """The sum of every member's `batch_loss` on its own batch, and the losses.
-    Members are independent, so the gradient of the sum is each member's own."""
+    Members are independent, so the gradient of the sum is each member's own.
+
+    `previous`, for a policy with memory: each window's predecessor (image, tau, x)
+    and whether it exists (`_Arrays.gather`). The predecessor runs from zero memory
+    and passes its memory on, so the gradient reaches the memory through one
+    interval: truncated backpropagation through time, one interval deep."""
     # The encoder is unrolled over members: vmapping a convolution over weight sets
     # makes XLA:CPU run it as a grouped convolution, about 3x slower than one
     # batched NHWC convolution per member. The rest (small matmuls) is vmapped.
     members = tau.shape[0]
-    z_s = jnp.stack(
-        [
-            embed_batch(member(models, i), image[i], pooled=pooled)
-            for i in range(members)
-        ]
+
+    def embedded(images):
+        return jnp.stack(
+            [
+                embed_batch(member(models, i), images[i], pooled=pooled)
+                for i in range(members)
+            ]
+        )
+
+    z_s = embedded(image)
+    if not previous:
+
+        def one(model, z, t, xx, uu):
+            return batch_loss_embedded(
+                model, z, t, xx, uu, penalty_weight=penalty_weight
+            )
+
+        losses = eqx.filter_vmap(one)(models, z_s, tau, x, u)
+        return jnp.sum(losses), losses
+    prev_image, prev_tau, prev_x, has_prev = previous
+    z_prev = embedded(prev_image)
+
+    def with_memory(model, z, t, xx, uu, zp, tp, xp, has):
+        m = jax.vmap(lambda a, b, c: passed_memory(model, a, b, c))(zp, tp, xp)
+        m = jnp.where(has[:, None], m, 0.0)
+        return batch_loss_embedded(
+            model, z, t, xx, uu, penalty_weight=penalty_weight, memory=m
+        )
+
+    losses = eqx.filter_vmap(with_memory)(
+        models, z_s, tau, x, u, z_prev, prev_tau, prev_x, has_prev
     )
-
-    def one(model, z, t, xx, uu):
-        return batch_loss_embedded(model, z, t, xx, uu, penalty_weight=penalty_weight)
-
-    losses = eqx.filter_vmap(one)(models, z_s, tau, x, u)
     return jnp.sum(losses), losses
 
 
 @eqx.filter_jit
-def _train_step(models, opt_state, lr, penalty_weight, image, tau, x, u):
-    """One step of every member; `image` already pooled by the encoder's factor."""
+def _train_step(models, opt_state, lr, penalty_weight, image, tau, x, u, *previous):
+    """One step of every member; images already pooled by the encoder's factor."""
     (_, loss), grads = eqx.filter_value_and_grad(ensemble_loss, has_aux=True)(
-        models, image, tau, x, u, penalty_weight=penalty_weight, pooled=True
+        models, image, tau, x, u, *previous, penalty_weight=penalty_weight, pooled=True
     )
 
     models, opt_state = eqx.filter_vmap(_update)(models, opt_state, lr, grads)
@@ -194,11 +235,9 @@ def _update(model, state, lr, grads):
 
 
 @eqx.filter_jit
-def _eval_loss(models, image, tau, x, u):
+def _eval_loss(models, *arrays):
     members = jax.tree_util.tree_leaves(models)[0].shape[0]
-    # Every member sees the same windows: pool their images once, not per member.
-    image = pool_images(image, models.encoder.pool)
-    each = [jnp.broadcast_to(a, (members, *a.shape)) for a in (image, tau, x, u)]
+    each = [jnp.broadcast_to(a, (members, *a.shape)) for a in arrays]
     return ensemble_loss(models, *each, penalty_weight=0.0, pooled=True)[1]
 
 
@@ -206,13 +245,23 @@ def evaluate_loss(
     models: AbstractPolicy, windows: Windows, chunk: int = 256
 ) -> np.ndarray:
     """Mean held-out BC loss of every ensemble member."""
+    return _held_out_loss(models, _held_out(models, windows), chunk)
+
+
+def _held_out(models: AbstractPolicy, windows: Windows) -> _Arrays:
+    # Every member sees the same windows: their images are pooled once.
+    return _Arrays.of(windows, models.encoder.pool, memory=models.config.memory > 0)
+
+
+def _held_out_loss(models: AbstractPolicy, arrays: _Arrays, chunk: int) -> np.ndarray:
+    n = len(arrays.u)
     total = None
-    for lo in range(0, len(windows), chunk):
-        w = windows.take(np.arange(lo, min(lo + chunk, len(windows))))
-        part = np.asarray(_eval_loss(models, w.image, w.tau, w.x, w.u)) * len(w)
+    for lo in range(0, n, chunk):
+        idx = np.arange(lo, min(lo + chunk, n))
+        part = np.asarray(_eval_loss(models, *arrays.gather(idx))) * len(idx)
         total = part if total is None else total + part
     assert total is not None
-    return total / len(windows)
+    return total / n
 
 
 ANNEAL_FLOOR = 0.02
@@ -422,6 +471,7 @@ def train(
         )
         runs.write_jsonl(run_dir / runs.METRICS, [])
 
+    test_arrays = None if test_windows is None else _held_out(models, test_windows)
     n = len(base_windows)
     steps_per_epoch = max(1, n // cfg.batch_size)
     pool = policy_cfg.encoder.pool
@@ -435,7 +485,7 @@ def train(
             if cfg.p_drop:
                 rng = np.random.default_rng([cfg.seed, 11, epoch])
                 w = make_windows(train_eps, cfg.T, p_drop=cfg.p_drop, rng=rng)
-            window_cache[key] = _Arrays.of(w, pool)
+            window_cache[key] = _Arrays.of(w, pool, memory=policy_cfg.memory > 0)
         return window_cache[key]
 
     order: dict[int, np.ndarray] = {}
@@ -507,8 +557,8 @@ def train(
                 rate = (step - s_last) / max(now - t_last, 1e-9)
                 t_last, s_last = now, step
                 test = (
-                    evaluate_loss(models, test_windows).tolist()
-                    if test_windows is not None
+                    _held_out_loss(models, test_arrays, 256).tolist()
+                    if test_arrays is not None
                     else None
                 )
                 if cfg.stop_on == "test" and test is not None:

@@ -205,10 +205,13 @@ def test_a_late_sample_is_held_from_the_next_action(getkey):
     np.testing.assert_allclose(late.raw_action(0.06), on_time.raw_action(0.06))
 
 
-@pytest.mark.parametrize("drop_mode", ["stale", "continue"])
-def test_batched_evaluation_matches_the_controller(drop_mode, getkey):
+@pytest.mark.parametrize(
+    ("drop_mode", "memory"), [("stale", 0), ("continue", 0), ("stale", 2)]
+)
+def test_batched_evaluation_matches_the_controller(drop_mode, memory, getkey):
     """The lockstep evaluator and the real-time Controller are independent code
-    paths over the same policy; on the same episodes they must act the same."""
+    paths over the same policy; on the same episodes they must act the same (with
+    memory too: both chain it over restarts, stale ones included)."""
     from infuser import envs
     from infuser.config import ActionSpec
     from infuser.evaluate import policy_rollouts
@@ -220,6 +223,7 @@ def test_batched_evaluation_matches_the_controller(drop_mode, getkey):
         sensor_dim=4,
         samples_per_step=10,
         action=ActionSpec(2),
+        memory=memory,
     )
 
     def make_env():

@@ -149,6 +149,26 @@ def test_a_preset_changes_the_environment_and_protocol_fields_it_names(tmp_path)
     assert run["policy"]["samples_per_step"] == 4
 
 
+def test_a_preset_replaces_its_fields_for_the_environments_it_names(tmp_path):
+    exp = dataclasses.replace(
+        get_preset("smoke"),
+        per_env={"oscillator": {"solver": "midpoint", "width": 6}, "cc": {"pool": 2}},
+    )
+    assert exp.for_env("bic") is exp
+    assert exp.for_env("cc").pool == 2 and exp.for_env("cc").solver is None
+    g = Grid(tmp_path, "oscillator", exp, seeds=1, log=lambda s: None)
+    g.throttled(["infuser"], [2])
+    run = json.loads(
+        (g.dir / "throttled" / "infuser" / "T2" / "config.json").read_text()
+    )
+    assert run["policy"]["solver"] == "midpoint"
+    assert run["policy"]["decoder_width"] == 6
+    with pytest.raises(ValueError, match="per_env"):
+        dataclasses.replace(exp, per_env={"cc": {"name": "other"}})
+    with pytest.raises(ValueError, match="per_env"):
+        dataclasses.replace(exp, per_env={"cc": {"pixels": 2}})
+
+
 def test_final_summary_standard_errors():
     from infuser.experiment import final_summary
 

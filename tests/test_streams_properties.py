@@ -85,6 +85,32 @@ def test_windows_regroup_the_episode_without_new_data(data):
 
 
 @settings(max_examples=100, deadline=None)
+@given(data=st.data())
+def test_each_window_knows_the_one_before_it_in_its_episode(data):
+    N = data.draw(st.integers(1, 3))
+    eps = [e for e, _ in data.draw(st.lists(episodes(N=N), min_size=1, max_size=3))]
+    T = data.draw(st.integers(1, 4))
+    if not any(e.num_steps >= T for e in eps):
+        return
+    w = make_windows(eps, T)
+    # An action's value is its step: a window's predecessor ends one step before
+    # the window starts, in the same episode; a first window has none.
+    first = w.u[:, 0, 0] == 0
+    np.testing.assert_array_equal(w.prev < 0, first)
+    later = np.flatnonzero(~first)
+    np.testing.assert_array_equal(w.u[w.prev[later], -1, 0] + 1, w.u[later, 0, 0])
+    np.testing.assert_array_equal(w.prev[later], later - 1)
+    # A subset keeps a predecessor exactly when it kept that window too.
+    idx = np.asarray(
+        data.draw(st.lists(st.integers(0, len(w) - 1), unique=True)), np.int64
+    )
+    sub = w.take(idx)
+    for j, i in enumerate(idx):
+        kept = np.flatnonzero(idx == w.prev[i])
+        assert sub.prev[j] == (kept[0] if w.prev[i] >= 0 and kept.size else -1)
+
+
+@settings(max_examples=100, deadline=None)
 @given(ep=episodes(max_steps=30), T=st.integers(1, 4), p=st.floats(0.0, 0.95))
 def test_dropped_images_fall_back_to_an_earlier_delivered_one(ep, T, p):
     ep, steps = ep

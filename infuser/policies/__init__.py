@@ -9,13 +9,16 @@ from ..normalise import Normaliser
 from .base import AbstractPolicy as AbstractPolicy
 from .base import OnlineState as OnlineState
 from .base import advance as advance
+from .base import context as context
 from .base import embed as embed
 from .base import embed_batch as embed_batch
 from .base import flow as flow
 from .base import flow_embedded as flow_embedded
+from .base import online_memory as online_memory
 from .base import online_restart as online_restart
 from .base import online_start as online_start
 from .base import online_step as online_step
+from .base import passed_memory as passed_memory
 from .infuser import InFuser as InFuser
 from .masb import MASB as MASB
 from .ndp import NDP as NDP

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, PRNGKeyArray
 
@@ -11,23 +12,40 @@ from ..nn import mlp
 
 
 class Fusion(eqx.Module):
-    """F_o: (z_s, x) -> z_o = [MLP(z_s, x), x], so z_o carries x as a sub-vector."""
+    """F_o: (z_s, x) -> z_o = [MLP(z_s, x), x], so z_o carries x as a sub-vector.
+
+    With `PolicyConfig.memory`, z_s is the context [image embedding, memory] and
+    `remember` maps an interval's final latent z_o to the next interval's memory."""
 
     net: eqx.nn.MLP
+    remember: eqx.nn.Linear | None
 
     def __init__(self, cfg: PolicyConfig, *, key: PRNGKeyArray):
         self.net = mlp(
-            cfg.encoder.embed + cfg.sensor_dim,
+            cfg.context_dim + cfg.sensor_dim,
             cfg.fusion_out,
             cfg.fusion_width,
             cfg.depth,
             key=key,
         )
+        # Its own key folded from F_o's, so a policy without memory initialises
+        # exactly as before the option existed.
+        self.remember = (
+            eqx.nn.Linear(latent_dim(cfg), cfg.memory, key=jax.random.fold_in(key, 1))
+            if cfg.memory
+            else None
+        )
 
     def __call__(
-        self, z_s: Float[Array, " e"], x: Float[Array, " n"]
+        self, z_s: Float[Array, " c"], x: Float[Array, " n"]
     ) -> Float[Array, " d"]:
         return jnp.concatenate([self.net(jnp.concatenate([z_s, x])), x])
+
+    def memory(self, latent: Float[Array, " d"]) -> Float[Array, " mem"]:
+        """The memory an interval passes on (tanh: bounded along a long chain)."""
+        if self.remember is None:
+            return jnp.zeros((0,), latent.dtype)
+        return jnp.tanh(self.remember(latent))
 
 
 def latent_dim(cfg: PolicyConfig) -> int:

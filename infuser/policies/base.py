@@ -6,7 +6,12 @@ A policy is an image encoder plus three maps over a latent `state`:
   first high-rate sample (so u(0) depends on (s, x(0)) only),
 - `drift(z_s, state, X, dX)`: d state / ds, given the control path X = [xhat, tau]
   and its derivative dX/ds at solver time s,
-- `readout(z_s, state, X)`: the raw output u(s).
+- `readout(z_s, state, X)`: the raw output u(s),
+- `latent(z_s, state, X)`: the latent z_o(s) of the paper's shared fusion F_o.
+
+With `PolicyConfig.memory`, "z_s" in these maps is the context [embedding, memory],
+where the memory is `Fusion.memory` of the previous interval's final latent (zeros
+for an episode's first interval): the hybrid reset with memory.
 
 `advance` integrates one control interval piece by piece, one solver step per piece
 (or `substeps`), so no step straddles a kink of the per-interval path. `flow` is
@@ -31,6 +36,7 @@ from ..interpolation import PiecewisePath, interval_path, window_paths
 from ..nn import ImageEncoder
 from ..normalise import Normaliser
 from ..solvers import make_solver
+from ._common import Fusion
 
 State = Any  # a PyTree of arrays; its structure is the policy's own
 # integrand(raw_output, tau) -> running cost density; integrated against dtau.
@@ -41,6 +47,7 @@ class AbstractPolicy(eqx.Module):
     config: eqx.AbstractVar[PolicyConfig]
     encoder: eqx.AbstractVar[ImageEncoder]
     norm: eqx.AbstractVar[Normaliser]
+    fusion: eqx.AbstractVar[Fusion]
 
     @abc.abstractmethod
     def initial_state(self, z_s: Float[Array, " e"], x0: Float[Array, " n"]) -> State:
@@ -63,6 +70,12 @@ class AbstractPolicy(eqx.Module):
         """The raw output (normalised continuous actions, then logit pairs)."""
 
     @abc.abstractmethod
+    def latent(
+        self, z_s: Float[Array, " e"], state: State, X: Float[Array, " n1"]
+    ) -> Float[Array, " d"]:
+        """z_o at X: what the interval passes on through the memory."""
+
+    @abc.abstractmethod
     def penalty(self) -> Scalar:
         """Weight regulariser added to the training loss (l2 of the CDE field)."""
 
@@ -79,6 +92,20 @@ def embed_batch(
     far cheaper on XLA:CPU than `embed` vmapped. `pooled`: the images were already
     average-pooled by the encoder's factor (`nn.pool_images`)."""
     return policy.encoder.batch(policy.norm.image(images), pooled=pooled)
+
+
+def context(
+    policy: AbstractPolicy,
+    z_s: Float[Array, " e"],
+    memory: Float[Array, " mem"] | None = None,
+) -> Float[Array, " c"]:
+    """What the interval's maps condition on: z_s, then the memory (zeros: none)."""
+    m = policy.config.memory
+    if not m:
+        return z_s
+    if memory is None:
+        memory = jnp.zeros((m,), z_s.dtype)
+    return jnp.concatenate([z_s, memory])
 
 
 def _x0_state(policy: AbstractPolicy, z_s: Array, x0: Array) -> tuple[State, Array]:
@@ -140,10 +167,14 @@ def flow(
     x: Float[Array, "K n"],
     *,
     integrand: Integrand | None = None,
+    memory: Float[Array, " mem"] | None = None,
 ) -> tuple[Float[Array, "T out"], Scalar]:
     """Outputs at the T action times of a window, and the integral of `integrand`
-    over [0, T-1]. Raw high-rate samples in, raw outputs out."""
-    return flow_embedded(policy, embed(policy, image), tau, x, integrand=integrand)
+    over [0, T-1]. Raw high-rate samples in, raw outputs out. `memory`: what the
+    previous interval passed on (`passed_memory`); none is an episode's start."""
+    return flow_embedded(
+        policy, embed(policy, image), tau, x, integrand=integrand, memory=memory
+    )
 
 
 def flow_embedded(
@@ -153,8 +184,35 @@ def flow_embedded(
     x: Float[Array, "K n"],
     *,
     integrand: Integrand | None = None,
+    memory: Float[Array, " mem"] | None = None,
 ) -> tuple[Float[Array, "T out"], Scalar]:
     """`flow` from an image embedding (`embed`, `embed_batch`) instead of pixels."""
+    outs, total, _ = _run(policy, context(policy, z_s, memory), tau, x, integrand)
+    return outs, total
+
+
+def passed_memory(
+    policy: AbstractPolicy,
+    z_s: Float[Array, " e"],
+    tau: Float[Array, " K"],
+    x: Float[Array, "K n"],
+    *,
+    memory: Float[Array, " mem"] | None = None,
+) -> Float[Array, " mem"]:
+    """The memory a window passes on to the interval after it: `Fusion.memory` of
+    its latent at its last action."""
+    _, _, latent = _run(policy, context(policy, z_s, memory), tau, x, None)
+    return policy.fusion.memory(latent)
+
+
+def _run(
+    policy: AbstractPolicy,
+    c: Float[Array, " c"],
+    tau: Float[Array, " K"],
+    x: Float[Array, "K n"],
+    integrand: Integrand | None,
+) -> tuple[Float[Array, "T out"], Scalar, Float[Array, " d"]]:
+    """A window from its context: outputs, integral and the latent at its end."""
     cfg = policy.config
     if x.ndim != 2 or x.shape != (tau.shape[0], cfg.sensor_dim):
         raise ValueError(
@@ -175,24 +233,27 @@ def flow_embedded(
         x, ~jnp.all(jnp.isfinite(x)), "`x` must be finite (no NaN or inf)."
     )
     xn = policy.norm.x(x)
-    state, u0 = _x0_state(policy, z_s, xn[0])
+    state, u0 = _x0_state(policy, c, xn[0])
+    X_end = jnp.concatenate([xn[-1], tau[-1:]])
     if tau.shape[0] == 1:
-        return u0[None], jnp.zeros(())
+        return u0[None], jnp.zeros(()), policy.latent(c, state, X_end)
     paths = window_paths(cfg.interpolation, tau, xn, N)  # type: ignore[arg-type]
 
     def interval(carry, path):
         st, total = carry
-        st, cost, u = advance(policy, z_s, st, path, integrand=integrand)
+        st, cost, u = advance(policy, c, st, path, integrand=integrand)
         return (st, total + cost), u
 
-    (_, total), us = jax.lax.scan(interval, (state, jnp.zeros(())), paths)
-    return jnp.concatenate([u0[None], us], axis=0), total
+    (state, total), us = jax.lax.scan(interval, (state, jnp.zeros(())), paths)
+    outs = jnp.concatenate([u0[None], us], axis=0)
+    return outs, total, policy.latent(c, state, X_end)
 
 
 class OnlineState(eqx.Module):
     """What the online form carries between control steps."""
 
     z_s: Float[Array, " e"]
+    memory: Float[Array, " mem"]  # what this interval started with
     state: Any
     last_tau: Scalar
     last_x: Float[Array, " n"]
@@ -201,17 +262,32 @@ class OnlineState(eqx.Module):
 def online_start(
     policy: AbstractPolicy, image: Array, x0: Float[Array, " n"]
 ) -> tuple[OnlineState, Float[Array, " out"]]:
-    """Begin an interval on a new image: the state at tau = 0 and u(0)."""
+    """Begin an episode's first interval on an image: the state at tau = 0, u(0)."""
     return online_restart(policy, embed(policy, image), x0)
 
 
 def online_restart(
-    policy: AbstractPolicy, z_s: Float[Array, " e"], x0: Float[Array, " n"]
+    policy: AbstractPolicy,
+    z_s: Float[Array, " e"],
+    x0: Float[Array, " n"],
+    memory: Float[Array, " mem"] | None = None,
 ) -> tuple[OnlineState, Float[Array, " out"]]:
-    """Begin an interval on an already embedded image (a stale one, after a drop)."""
+    """Begin an interval on an already embedded image (a stale one, after a drop),
+    with the memory the previous interval passed on (`online_memory`; none at an
+    episode's start)."""
+    if memory is None:
+        memory = jnp.zeros((policy.config.memory,), z_s.dtype)
     xn = policy.norm.x(x0)
-    state, u0 = _x0_state(policy, z_s, xn)
-    return OnlineState(z_s, state, jnp.zeros(()), xn), u0
+    state, u0 = _x0_state(policy, context(policy, z_s, memory), xn)
+    return OnlineState(z_s, memory, state, jnp.zeros(()), xn), u0
+
+
+def online_memory(policy: AbstractPolicy, carry: OnlineState) -> Float[Array, " mem"]:
+    """The memory the interval in `carry` passes on, from its latent at the last
+    action it stepped to (as `passed_memory` of the same samples)."""
+    c = context(policy, carry.z_s, carry.memory)
+    X = jnp.concatenate([carry.last_x, carry.last_tau[None]])
+    return policy.fusion.memory(policy.latent(c, carry.state, X))
 
 
 def online_step(
@@ -227,5 +303,6 @@ def online_step(
     taus = jnp.concatenate([carry.last_tau[None], tau])
     xs = jnp.concatenate([carry.last_x[None], xn])
     path = interval_path(policy.config.interpolation, taus, xs)  # type: ignore[arg-type]
-    state, _, u = advance(policy, carry.z_s, carry.state, path)
-    return OnlineState(carry.z_s, state, tau[-1], xn[-1]), u
+    c = context(policy, carry.z_s, carry.memory)
+    state, _, u = advance(policy, c, carry.state, path)
+    return OnlineState(carry.z_s, carry.memory, state, tau[-1], xn[-1]), u

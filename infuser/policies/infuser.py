@@ -33,7 +33,7 @@ class InFuser(AbstractPolicy):
         self.encoder = ImageEncoder(cfg.image_shape[2], cfg.encoder, key=k1)
         self.fusion = Fusion(cfg, key=k2)
         self.field = mlp(
-            cfg.encoder.embed + latent_dim(cfg),
+            cfg.context_dim + latent_dim(cfg),
             cfg.fusion_out * (cfg.sensor_dim + 1),
             cfg.cde_bottleneck,
             2,
@@ -55,6 +55,9 @@ class InFuser(AbstractPolicy):
 
     def readout(self, z_s, state, X):
         return self.decode(state)
+
+    def latent(self, z_s, state, X):
+        return state
 
     def penalty(self) -> Array:
         leaves = jax.tree_util.tree_leaves(eqx.filter(self.field, eqx.is_array))

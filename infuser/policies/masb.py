@@ -43,5 +43,8 @@ class MASB(AbstractPolicy):
     def readout(self, z_s, state, X):
         return self.decode(self.fusion(z_s, state))
 
+    def latent(self, z_s, state, X):
+        return self.fusion(z_s, state)
+
     def penalty(self) -> Array:
         return jnp.zeros(())

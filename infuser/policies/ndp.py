@@ -32,7 +32,7 @@ class NDP(AbstractPolicy):
     def __init__(self, cfg: PolicyConfig, norm: Normaliser, *, key: PRNGKeyArray):
         k1, k2, k3, k4, k5 = jax.random.split(key, 5)
         m = cfg.action.out_dim
-        din = cfg.encoder.embed + cfg.sensor_dim
+        din = cfg.context_dim + cfg.sensor_dim
         self.config = cfg
         self.norm = norm
         self.encoder = ImageEncoder(cfg.image_shape[2], cfg.encoder, key=k1)
@@ -79,6 +79,9 @@ class NDP(AbstractPolicy):
 
     def readout(self, z_s, state, X):
         return state["u"]
+
+    def latent(self, z_s, state, X):
+        return self.fusion(z_s, X[:-1])
 
     def penalty(self) -> Array:
         return jnp.zeros(())

@@ -38,5 +38,8 @@ class SB(AbstractPolicy):
     def readout(self, z_s, state, X):
         return self.decode(self.fusion(z_s, X[:-1]))
 
+    def latent(self, z_s, state, X):
+        return self.fusion(z_s, X[:-1])
+
     def penalty(self) -> Array:
         return jnp.zeros(())
