@@ -480,7 +480,7 @@ def cmd_diagnose_ceiling(args) -> dict[str, Any]:
             args.env, envs.default_config(args.env), args.episodes, data, seed=0
         )
     meta = metadata(data)
-    f, u = dataset_arrays(data, meta["env"])
+    f, u = dataset_arrays(data, meta["env"], previous=args.previous_image)
     spec = ActionSpec(**meta["action"])
     cfg = CeilingConfig(width=args.width, steps=args.steps)
     cut = envs.success_threshold(meta["env"])
@@ -489,7 +489,9 @@ def cmd_diagnose_ceiling(args) -> dict[str, Any]:
     per_seed = []
     for k in range(args.seeds):
         net = train_ceiling(f, u, spec, cfg, seed=k)
-        r_max, r_sum = ceiling_rollouts(net, meta["env"], meta["env_config"], seeds)
+        r_max, r_sum = ceiling_rollouts(
+            net, meta["env"], meta["env_config"], seeds, previous=args.previous_image
+        )
         row = {
             "success": float(np.mean(r_max > cut)),
             "r_max_mean": float(r_max.mean()),
@@ -508,7 +510,14 @@ def cmd_diagnose_ceiling(args) -> dict[str, Any]:
         "env_config": meta["env_config"],
         "data": data,
         "windows": len(f),
-        "features": list(IMAGE_SHOWS[meta["env"]]) + ["x (last interval)", "steps"],
+        "features": list(IMAGE_SHOWS[meta["env"]])
+        + ["x (last interval)", "steps"]
+        + (
+            [f"previous image's {k}" for k in IMAGE_SHOWS[meta["env"]]]
+            if args.previous_image
+            else []
+        ),
+        "previous_image": args.previous_image,
         "config": dataclasses.asdict(cfg),
         "rollouts_per_seed": len(seeds),
         "per_seed": per_seed,
@@ -701,6 +710,12 @@ def build_parser() -> argparse.ArgumentParser:
     dc.add_argument("--rollouts", type=int, default=100, help="per seed")
     dc.add_argument("--steps", type=int, default=5000)
     dc.add_argument("--width", type=int, default=256)
+    dc.add_argument(
+        "--previous-image",
+        action="store_true",
+        help="also what the image before the last showed: the ceiling of a policy "
+        "with memory",
+    )
     dc.add_argument("--out", default=None, help="write the figures as JSON")
     dc.add_argument("--root", default="runs/diagnose", help="where data is collected")
     dc.set_defaults(func=cmd_diagnose_ceiling)

@@ -57,18 +57,32 @@ def _shown(env: str) -> tuple[str, ...]:
 
 
 def features(
-    shown: Sequence[np.ndarray], x_recent: np.ndarray, since_image: np.ndarray
+    shown: Sequence[np.ndarray],
+    x_recent: np.ndarray,
+    since_image: np.ndarray,
+    previous: Sequence[np.ndarray] | None = None,
+    has_previous: np.ndarray | None = None,
 ) -> np.ndarray:
     """[B, f] inputs: the shown positions, the last interval's N high-rate samples
-    (flattened) and the control steps since the image."""
-    parts = [np.asarray(s, np.float32).reshape(len(since_image), -1) for s in shown]
-    parts.append(np.asarray(x_recent, np.float32).reshape(len(since_image), -1))
+    (flattened) and the control steps since the image; with `previous`, also what
+    the image before it showed and whether there was one (the information a policy
+    with memory can keep: two images give the velocity)."""
+    B = len(since_image)
+    parts = [np.asarray(s, np.float32).reshape(B, -1) for s in shown]
+    parts.append(np.asarray(x_recent, np.float32).reshape(B, -1))
     parts.append(np.asarray(since_image, np.float32).reshape(-1, 1))
+    if previous is not None:
+        assert has_previous is not None
+        parts += [np.asarray(s, np.float32).reshape(B, -1) for s in previous]
+        parts.append(np.asarray(has_previous, np.float32).reshape(-1, 1))
     return np.concatenate(parts, axis=1)
 
 
-def dataset_arrays(path: str, env: str) -> tuple[np.ndarray, np.ndarray]:
-    """(inputs, stored actions) for every control step of every episode."""
+def dataset_arrays(
+    path: str, env: str, *, previous: bool = False
+) -> tuple[np.ndarray, np.ndarray]:
+    """(inputs, stored actions) for every control step of every episode;
+    `previous`: with the image before the last (see `features`)."""
     keys = _shown(env)
     xs, us = [], []
     for i in complete_indices(path):
@@ -81,11 +95,21 @@ def dataset_arrays(path: str, env: str) -> tuple[np.ndarray, np.ndarray]:
         x = ep.sensor_values()
         steps = np.arange(K)
         img_steps = ep.image_steps()
-        last = img_steps[np.searchsorted(img_steps, steps, side="right") - 1]
+        which = np.searchsorted(img_steps, steps, side="right") - 1
+        last = img_steps[which]
+        before = img_steps[np.maximum(which - 1, 0)]
         # Step k's last interval: samples (k-1)N+1 .. kN; at k = 0 the environment
         # sends N copies of the sample at rest.
         idx = np.maximum(steps[:, None] * N + np.arange(1 - N, 1)[None, :], 0)
-        xs.append(features([priv[k][last] for k in keys], x[idx], steps - last))
+        xs.append(
+            features(
+                [priv[k][last] for k in keys],
+                x[idx],
+                steps - last,
+                [priv[k][before] for k in keys] if previous else None,
+                which > 0,
+            )
+        )
         us.append(np.asarray(ep.actions.values, np.float32).reshape(K, -1))
     if not xs:
         raise ValueError(f"Dataset {path} has no complete episodes.")
@@ -146,9 +170,15 @@ def _act(net: _Net, f: np.ndarray, spec: ActionSpec) -> np.ndarray:
 
 
 def rollouts(
-    net: _Net, env: str, env_config: dict[str, Any], seeds: Sequence[int]
+    net: _Net,
+    env: str,
+    env_config: dict[str, Any],
+    seeds: Sequence[int],
+    *,
+    previous: bool = False,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """r_max and r_sum of closed-loop rollouts, the environments in lockstep."""
+    """r_max and r_sum of closed-loop rollouts, the environments in lockstep;
+    `previous` as the net was trained (`dataset_arrays`)."""
     keys = _shown(env)
     cfg = dict(env_config)
     if "render" in cfg:
@@ -158,6 +188,8 @@ def rollouts(
     first = [e.reset(seed=int(s)) for e, s in zip(es, seeds, strict=True)]
     obs = [o for o, _ in first]
     shown = [[np.asarray(i["privileged"][k]) for k in keys] for _, i in first]
+    before = [list(sh) for sh in shown]
+    has_before = np.zeros(len(es), bool)
     since = np.zeros(len(es))
     alive = np.ones(len(es), bool)
     rewards: list[list[float]] = [[] for _ in es]
@@ -168,6 +200,10 @@ def rollouts(
             [np.stack([sh[j] for sh in shown]) for j in range(len(keys))],
             np.stack([o["x"] for o in obs]),
             since,
+            [np.stack([sh[j] for sh in before]) for j in range(len(keys))]
+            if previous
+            else None,
+            has_before,
         )
         acts = spec.for_env(_act(net, f, spec))
         for b in np.flatnonzero(alive):
@@ -176,6 +212,7 @@ def rollouts(
             rewards[b].append(float(r))
             since[b] += 1
             if obs[b]["image_new"]:
+                before[b], has_before[b] = shown[b], True
                 shown[b] = [np.asarray(info["privileged"][k]) for k in keys]
                 since[b] = 0
             if term or trunc:

@@ -41,6 +41,10 @@ from .evaluate import evaluate_checkpoint, summarise
 from .streams import Episode
 from .train import TrainConfig, stop_reason, train
 
+# Environment options that change what a policy observes: a preset that sets one
+# runs a variant of the task, not just a smaller or faster version of it.
+OBSERVATION_OPTIONS = ("action_in_stream",)
+
 
 @dataclasses.dataclass(frozen=True)
 class ExperimentPreset:
@@ -108,6 +112,15 @@ class ExperimentPreset:
                 f"Preset {self.name}: the window must fit in the "
                 f"{self.steps_finetune} fine-tuning steps."
             )
+
+    def variant(self, env: str) -> str:
+        """What this preset changes in the task's observation or the policy's
+        reset, as summary.json names it ("default": the paper's)."""
+        e = self.for_env(env)
+        parts = [k for k in OBSERVATION_OPTIONS if e.env_overrides.get(env, {}).get(k)]
+        if e.memory:
+            parts.append(f"memory={e.memory}")
+        return "+".join(parts) or "default"
 
     def for_env(self, env: str) -> ExperimentPreset:
         """The preset as the grid of `env` runs it: its per_env fields replaced."""
@@ -214,6 +227,23 @@ _CPU_CONVERGED_MIDPOINT = dataclasses.replace(
     _CPU_CONVERGED, name="cpu-converged-midpoint", solver="midpoint"
 )
 
+# vBiC's observability variants (issue notes and results/ceiling): the paper's
+# force-torque stream holds no velocity. `-action` adds the commanded action to
+# every high-rate sample; `-memory` passes 16 numbers of each interval's final
+# latent on to the next (the hybrid reset with memory); `-action-memory` both.
+_VBIC_ACTION = {"vbic": {"action_in_stream": True}}
+_CPU_CONVERGED_ACTION = dataclasses.replace(
+    _CPU_CONVERGED,
+    name="cpu-converged-action",
+    env_overrides={**_CPU_CONVERGED.env_overrides, **_VBIC_ACTION},
+)
+_CPU_CONVERGED_MEMORY = dataclasses.replace(
+    _CPU_CONVERGED, name="cpu-converged-memory", memory=16
+)
+_CPU_CONVERGED_ACTION_MEMORY = dataclasses.replace(
+    _CPU_CONVERGED_ACTION, name="cpu-converged-action-memory", memory=16
+)
+
 PRESETS = {
     p.name: p
     for p in (
@@ -223,6 +253,9 @@ PRESETS = {
         _CPU_CONVERGED,
         _CPU_CONVERGED_RK4,
         _CPU_CONVERGED_MIDPOINT,
+        _CPU_CONVERGED_ACTION,
+        _CPU_CONVERGED_MEMORY,
+        _CPU_CONVERGED_ACTION_MEMORY,
         # The image-resolution ablation: `cpu` on the full 64 px images.
         dataclasses.replace(_CPU, name="cpu-fullres", pool=1),
         # The data-size ablation: `cpu-long` on the paper's 1000 episodes, where

@@ -142,7 +142,8 @@ def summary_records(root: Path) -> list[dict[str, Any]]:
 
 
 def _grid_records(grid: Path, env: str, preset_name: str, res, drop) -> list[Any]:
-    base = {"env": env, "variant": "default", "preset": preset_name}
+    variant = PRESETS[preset_name].variant(env) if preset_name in PRESETS else "default"
+    base = {"env": env, "variant": variant, "preset": preset_name}
     records = []
     for model, byT in res.items():
         for T, r in sorted(byT.items()):

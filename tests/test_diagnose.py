@@ -2,6 +2,7 @@
 sees, and on a task whose image shows everything it reaches the expert."""
 
 import numpy as np
+import pytest
 
 from infuser import envs
 from infuser.data import collect_to_store
@@ -20,9 +21,10 @@ from infuser.experts import make_expert
 ENV = OscillatorConfig(image_size=16, N=5, max_steps=30, T=3)
 
 
-def test_dataset_inputs_are_what_a_live_rollout_sees(tmp_path):
+@pytest.mark.parametrize("previous", [False, True])
+def test_dataset_inputs_are_what_a_live_rollout_sees(tmp_path, previous):
     collect_to_store("oscillator", ENV, 2, tmp_path / "d", seed=0, progress=False)
-    f, u = dataset_arrays(str(tmp_path / "d"), "oscillator")
+    f, u = dataset_arrays(str(tmp_path / "d"), "oscillator", previous=previous)
     env = envs.make("oscillator", **ENV.__dict__)
     expert = make_expert("oscillator", env)
     keys = IMAGE_SHOWS["oscillator"]
@@ -30,19 +32,30 @@ def test_dataset_inputs_are_what_a_live_rollout_sees(tmp_path):
     for i in range(2):
         obs, info = env.reset(seed=episode_seed(0, i))
         shown, since = [info["privileged"][k] for k in keys], 0
+        before, has = shown, False
         while True:
-            rows.append(features([s[None] for s in shown], obs["x"][None], [since]))
+            rows.append(
+                features(
+                    [s[None] for s in shown],
+                    obs["x"][None],
+                    [since],
+                    [s[None] for s in before] if previous else None,
+                    np.array([has]),
+                )
+            )
             a = expert(info)
             acts.append(a)
             obs, _, term, trunc, info = env.step(a)
             since += 1
             if obs["image_new"]:
+                before, has = shown, True
                 shown, since = [info["privileged"][k] for k in keys], 0
             if term or trunc:
                 break
     np.testing.assert_allclose(f, np.concatenate(rows), rtol=1e-6, atol=1e-6)
     np.testing.assert_allclose(u, np.stack(acts), rtol=1e-6)
-    assert f[:, -1].max() == ENV.T - 1  # steps since the image
+    steps_col = f.shape[1] - 1 - (2 * 2 + 1 if previous else 0)
+    assert f[:, steps_col].max() == ENV.T - 1  # steps since the image
 
 
 def test_ceiling_of_the_oscillator_reaches_the_expert(tmp_path):

@@ -169,6 +169,14 @@ def test_a_preset_replaces_its_fields_for_the_environments_it_names(tmp_path):
         dataclasses.replace(exp, per_env={"cc": {"pixels": 2}})
 
 
+def test_a_presets_variant_names_what_it_changes_in_the_observation():
+    assert get_preset("cpu-converged").variant("vbic") == "default"
+    assert get_preset("cpu-converged-action").variant("bic") == "default"
+    both = get_preset("cpu-converged-action-memory")
+    assert both.variant("vbic") == "action_in_stream+memory=16"
+    assert both.variant("bic") == "memory=16"
+
+
 def test_final_summary_standard_errors():
     from infuser.experiment import final_summary
 
