@@ -100,6 +100,7 @@ def cmd_train(args) -> dict[str, Any]:
         checkpoint_every=args.checkpoint_every,
         seeds=args.seeds,
         seed=args.seed,
+        devices=args.devices,
         p_drop=args.p_drop,
         stall_epochs=args.stall_epochs,
         stop_epochs=args.stop_epochs,
@@ -576,6 +577,12 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--eval-every", type=int, default=200)
     t.add_argument("--checkpoint-every", type=int, default=500)
     t.add_argument("--seeds", type=int, default=3, help="ensemble members")
+    t.add_argument(
+        "--devices",
+        type=int,
+        default=1,
+        help="split the ensemble and the batch over this many devices",
+    )
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--p-drop", type=float, default=0.0)
     t.add_argument("--stall-epochs", type=int, default=50)

@@ -44,6 +44,7 @@ from .loss import batch_loss_embedded
 from .nn import pool_images
 from .normalise import Normaliser
 from .policies import AbstractPolicy, embed_batch, passed_memory
+from .sharding import make_mesh, put_batch, put_members
 from .streams import Episode, Windows, make_windows
 
 
@@ -77,9 +78,13 @@ class TrainConfig:
     penalty_weight: float = 1e-4
     p_drop: float = 0.0
     test_fraction: float = 0.1
+    # Devices to split the ensemble and the batch over (infuser.sharding); the
+    # weights agree with one device's to float round-off.
+    devices: int = 1
 
     def __post_init__(self) -> None:
         checks = {
+            "devices >= 1": self.devices >= 1,
             "T >= 1": self.T >= 1,
             "batch_size >= 1": self.batch_size >= 1,
             "seeds >= 1": self.seeds >= 1,
@@ -471,6 +476,10 @@ def train(
         )
         runs.write_jsonl(run_dir / runs.METRICS, [])
 
+    mesh = None
+    if cfg.devices > 1:
+        mesh = make_mesh(cfg.devices, E, min(cfg.batch_size, len(base_windows)))
+        models, opt_state = put_members((models, opt_state), mesh)
     test_arrays = None if test_windows is None else _held_out(models, test_windows)
     n = len(base_windows)
     steps_per_epoch = max(1, n // cfg.batch_size)
@@ -495,7 +504,10 @@ def train(
         if epoch not in order:
             order.clear()
             order[epoch] = _batches(n, cfg.batch_size, cfg.seed, E, epoch)
-        return epoch_arrays(epoch).batch(order[epoch][within])
+        arrays = epoch_arrays(epoch)
+        if mesh is not None:
+            return put_batch(arrays.gather(order[epoch][within]), mesh)
+        return arrays.batch(order[epoch][within])
 
     bar = Progress(
         TextColumn("[bold]{task.description}"),
@@ -528,10 +540,11 @@ def train(
             t_step = time.perf_counter()
             lr = _lr(cfg, step, steps_per_epoch, schedule.max_lr, schedule.seconds)
             lr = np.where(schedule.stopped, 0.0, lr)
+            lr_in = np.asarray(lr, np.float32)
             models, opt_state, loss = _train_step(
                 models,
                 opt_state,
-                jnp.asarray(lr, jnp.float32),
+                jnp.asarray(lr_in) if mesh is None else put_members(lr_in, mesh),
                 cfg.penalty_weight,
                 *batch,
             )
