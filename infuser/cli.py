@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import errno
 import sys
 import time
 from pathlib import Path
@@ -747,6 +748,13 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         console.print(f"[red]error:[/red] {e}")
         return 2
+    except OSError as e:
+        # A full disk or a lost mount: our writers name the file and what is
+        # intact; a traceback would bury that.
+        if e.errno not in (errno.ENOSPC, errno.EDQUOT, errno.EIO, errno.EROFS):
+            raise
+        console.print(f"[red]error:[/red] {e}")
+        return 3
     return 0
 
 
