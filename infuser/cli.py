@@ -289,6 +289,11 @@ def cmd_expert_eval(args) -> dict[str, Any]:
         f"{stats['r_max_mean']:.3f}, {stats['mean_steps']:.1f} steps/episode "
         f"(max {cfg.max_steps})"
     )
+    if args.out:
+        write_json_atomic(
+            Path(args.out),
+            {"env": args.env, "env_config": dataclasses.asdict(cfg), **stats},
+        )
     return stats
 
 
@@ -668,6 +673,7 @@ def build_parser() -> argparse.ArgumentParser:
     xe = xs.add_parser("eval", help="success and r_sum on held-out episodes")
     xe.add_argument("--env", required=True, choices=envs.names())
     xe.add_argument("--episodes", type=int, default=500)
+    xe.add_argument("--out", default=None, help="write the figures as JSON")
     xe.set_defaults(func=cmd_expert_eval)
 
     ex = sub.add_parser(

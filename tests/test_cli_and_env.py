@@ -96,3 +96,28 @@ def test_demo_runs_end_to_end(tmp_path):
     t4 = json.loads((out / "eval_T4" / "eval.json").read_text())
     assert t4["checkpoint"].endswith("finetune_T4/checkpoint.ckpt")
     assert (out / "eval_T2" / "rollouts.gif").is_file()
+
+
+def test_expert_eval_writes_its_figures(tmp_path, capsys):
+    from infuser.cli import main
+
+    out = tmp_path / "expert.json"
+    assert (
+        main(
+            [
+                "expert",
+                "eval",
+                "--env",
+                "oscillator",
+                "--episodes",
+                "3",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
+    got = json.loads(out.read_text())
+    assert got["env"] == "oscillator" and got["rollouts"] == 3
+    assert 0.0 <= got["success"] <= 1.0
+    assert f"success {got['success']:.3f}" in capsys.readouterr().out
