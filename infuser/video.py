@@ -76,3 +76,27 @@ def write_frames(path: str | Path, frames: list[tuple[str, np.ndarray]]) -> Path
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return path
+
+
+def checkpoint_gif(
+    path: str | Path,
+    checkpoint: str | Path,
+    env: str,
+    env_config: dict[str, Any],
+    rollouts: int,
+) -> Path:
+    """Roll out the first member of a checkpoint on the video seeds and write the
+    GIF: evaluation and video in one call, for reports and the CLI."""
+    from . import seeds as seed_ranges
+    from .envs import make
+    from .evaluate import evaluate_checkpoint
+
+    [(_, frames)] = evaluate_checkpoint(
+        checkpoint,
+        env,
+        env_config,
+        seed_ranges.seeds(seed_ranges.VIDEO, rollouts),
+        members=[0],
+        record=rollouts,
+    )
+    return write_video(path, frames, make(env, **env_config).config.control_dt)

@@ -1,0 +1,160 @@
+"""The experiment report: Markdown tables in the layout of the paper's Table
+"all-stats" beside the paper's own numbers, Throttled-BC and Dropped-BC plots,
+test-loss curves and a few rollout GIFs, all built from the grid's run
+directories. The paper's numbers are in `paper`, reading results in `results`,
+the Markdown in `tables` and the figures in `plots`."""
+
+from __future__ import annotations
+
+import shutil
+import time
+from pathlib import Path
+from typing import Any
+
+from .. import runs
+from ..checkpoint import write_json_atomic
+from ..config import MODEL_NAMES, MODELS
+from ..data.dataset import metadata
+from ..experiment import PRESETS, PROTOCOLS, machine
+from ..video import checkpoint_gif
+from .paper import PAPER as PAPER
+from .plots import plot_dropped, plot_learning, plot_loss, plot_throttled
+from .results import LossRows, dropped_results, grid_records, load_json, loss_rows
+from .results import summary_records as summary_records
+from .results import throttled_results as throttled_results
+from .tables import (
+    claim,
+    diagnostics,
+    dropped_table,
+    preset_tables,
+    scale_line,
+    throttled_tables,
+)
+
+
+def build_report(
+    root: str | Path, out: str | Path, *, command: str, gifs: int = 2
+) -> Path:
+    """Write `out/report.md` and its figures from every grid found under `root`;
+    copy each run's evaluation JSON next to it."""
+    root, out = Path(root), Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    lines = [
+        "# Throttled-BC and Dropped-BC",
+        "",
+        f"- command: `{command}`",
+        f"- built: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}",
+        f"- machine: {machine()}",
+        "",
+        "Each cell is mean ± σ across seeds of each seed's mean over the last "
+        "evaluations of its run (see the preset); the paper's numbers sit beside "
+        "ours. – marks a run that has not finished.",
+        "",
+    ]
+    # A grid whose checkpoints are gone keeps the GIF an earlier build recorded.
+    captions_path = out / "rollouts.json"
+    captions: dict[str, str] = load_json(captions_path) or {}
+    grids = sorted(p for p in root.iterdir() if p.is_dir() and "-" in p.name)
+    # env -> preset -> (Throttled results, T0 loss rows per model)
+    by_env: dict[str, dict[str, tuple[Any, LossRows]]] = {}
+    records: list[dict[str, Any]] = []  # summary.json
+    for grid in grids:
+        env, preset_name = grid.name.split("-", 1)
+        if env not in PROTOCOLS:
+            continue
+        lines += [f"## {env}, preset `{preset_name}`", ""]
+        if preset_name in PRESETS:
+            lines += [scale_line(PRESETS[preset_name].for_env(env), env), ""]
+        res = throttled_results(grid, env)
+        T0 = PROTOCOLS[env].Ts[0]
+        losses = {m: loss_rows(grid, m, T0) for m in MODELS}
+        by_env.setdefault(env, {})[preset_name] = (res, losses)
+        lines += ["### Throttled-BC", ""]
+        lines += throttled_tables(env, res)
+        fig = out / f"throttled_{env}_{preset_name}.png"
+        plot_throttled(env, res, fig)
+        lines += [f"![Throttled-BC {env}]({fig.name})", ""]
+        loss_fig = out / f"loss_{env}_{preset_name}.png"
+        if plot_loss(env, grid, loss_fig):
+            lines += [f"![test loss {env}]({loss_fig.name})", ""]
+        if preset_name in PRESETS:
+            learn_fig = out / f"learning_{env}_{preset_name}.png"
+            if plot_learning(
+                env, grid, PRESETS[preset_name].for_env(env).steps_t0, learn_fig
+            ):
+                lines += [f"![r_max along training {env}]({learn_fig.name})", ""]
+        diag = diagnostics(env, grid, res, losses)
+        if diag:
+            lines += ["What limits the T0 runs, measured:", ""] + diag
+        if env in ("bic", "vbic"):
+            lines += ["InFuser ahead of every baseline by more than one σ?", ""]
+            lines += claim(env, res) + [""]
+        if env == "cc":
+            near = [
+                f"{MODEL_NAMES[m]} T={T}: {r['r_max_mean']:.3f}"
+                for m, byT in res.items()
+                for T, r in byT.items()
+            ]
+            ok = all(
+                r["r_max_mean"] >= 0.95 for byT in res.values() for r in byT.values()
+            )
+            if near:
+                lines += [
+                    f"All models near r_max ≈ 0.99 (≥ 0.95): "
+                    f"**{'yes' if ok else 'no'}** ({', '.join(near)})",
+                    "",
+                ]
+            else:
+                lines += ["All models near r_max ≈ 0.99: no runs yet.", ""]
+        drop = dropped_results(grid)
+        records += grid_records(grid, env, preset_name, res, drop)
+        lines += ["### Dropped-BC", ""]
+        if drop:
+            fig = out / f"dropped_{env}_{preset_name}.png"
+            plot_dropped(env, drop, fig)
+            lines += [f"![Dropped-BC {env}]({fig.name})", ""]
+            lines += dropped_table(drop)
+        else:
+            lines += ["No Dropped-BC runs yet.", ""]
+        if gifs:
+            gif = out / f"rollouts_{env}_{preset_name}.gif"
+            what = _rollouts_gif(env, grid, gif, gifs)
+            if what:
+                captions[gif.name] = f"{what}, recorded {time.strftime('%Y-%m-%d')}"
+            if gif.exists() and gif.name in captions:
+                caption = captions[gif.name]
+                lines += [f"Rollouts: {caption}: ![rollouts]({gif.name})", ""]
+        copy_evaluations(grid, out / "runs" / grid.name)
+    lines += preset_tables(by_env)
+    write_json_atomic(captions_path, captions)
+    write_json_atomic(out / "summary.json", records)
+    path = out / "report.md"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def _rollouts_gif(env: str, grid: Path, path: Path, rollouts: int) -> str | None:
+    """Rollouts of InFuser at the largest T it finished; its caption."""
+    for T in reversed(PROTOCOLS[env].Ts):
+        ckpt = runs.throttled(grid, "infuser", T) / runs.CHECKPOINT
+        if (ckpt.parent / runs.RESULT).exists():
+            if not ckpt.exists():
+                # Results restored from the committed JSON keep no checkpoint.
+                return None
+            cfg = {**metadata(runs.data_dir(grid))["env_config"], "T": T}
+            checkpoint_gif(path, ckpt, env, cfg, rollouts)
+            return f"InFuser (seed 0) at T = {T}"
+    return None
+
+
+def copy_evaluations(grid: Path, dest: Path) -> None:
+    """The per-run evaluation JSON (not checkpoints or datasets). `dest` mirrors the
+    grid: a run removed from the grid leaves no stale copy behind."""
+    shutil.rmtree(dest, ignore_errors=True)
+    # Not into data/: a collection in progress there renames its temporary folders.
+    for phase in (p for p in grid.iterdir() if p.is_dir() and p.name != "data"):
+        for p in phase.rglob("*.json*"):
+            if p.suffix in (".json", ".jsonl"):
+                target = dest / p.relative_to(grid)
+                target.parent.mkdir(parents=True, exist_ok=True)
+                target.write_text(p.read_text())

@@ -1,0 +1,138 @@
+"""The report's figures: Throttled-BC and Dropped-BC against the paper, test
+loss and closed-loop r_max along training."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from .. import runs  # noqa: E402
+from ..config import DROP_MODES, MODEL_NAMES, MODELS  # noqa: E402
+from ..experiment import PROTOCOLS  # noqa: E402
+from .paper import METRICS, PAPER  # noqa: E402
+
+
+def save(fig: Any, title: str, path: Path) -> None:
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_throttled(env: str, res, path: Path) -> None:
+    Ts = PROTOCOLS[env].Ts
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.4))
+    for ax, (key, label) in zip(axes, METRICS.items(), strict=True):
+        for i, m in enumerate(MODELS):
+            colour = f"C{i}"
+            have = [T for T in Ts if T in res.get(m, {})]
+            if have:
+                mu = np.array([res[m][T][f"{key}_mean"] for T in have])
+                sd = np.array([res[m][T][f"{key}_std"] for T in have])
+                ax.errorbar(
+                    have,
+                    mu,
+                    sd,
+                    color=colour,
+                    marker="o",
+                    capsize=3,
+                    label=f"{MODEL_NAMES[m]} (ours)",
+                )
+            if env in PAPER:
+                pm = np.array([v[0] for v in PAPER[env][key][m]])
+                ax.plot(
+                    Ts,
+                    pm,
+                    color=colour,
+                    ls="--",
+                    alpha=0.5,
+                    label=f"{MODEL_NAMES[m]} (paper)",
+                )
+        ax.set_xlabel("T (control steps per image)")
+        ax.set_ylabel(label)
+        ax.set_xticks(Ts)
+    axes[0].legend(fontsize=6, ncol=2)
+    save(fig, f"Throttled-BC, {env}", path)
+
+
+def plot_dropped(env: str, res, path: Path) -> None:
+    fig, axes = plt.subplots(2, 2, figsize=(9, 6), squeeze=False)
+    for r, mode in enumerate(DROP_MODES):
+        for c, (key, label) in enumerate(METRICS.items()):
+            ax = axes[r][c]
+            for i, m in enumerate(MODELS):
+                rows = res.get(m, {}).get(mode)
+                if not rows:
+                    continue
+                p = np.array([row["p_drop"] for row in rows])
+                vals = np.array(
+                    [[mm[f"{key}_mean"] for mm in row["members"]] for row in rows]
+                )
+                mu, sd = vals.mean(1), vals.std(1)
+                ax.plot(p, mu, marker="o", color=f"C{i}", label=MODEL_NAMES[m])
+                ax.fill_between(p, mu - sd, mu + sd, color=f"C{i}", alpha=0.2)
+            ax.set_xlabel("p_drop")
+            ax.set_ylabel(label)
+            ax.set_title(f"drop mode {mode}", fontsize=9)
+    axes[0][0].legend(fontsize=7)
+    save(fig, f"Dropped-BC, {env}", path)
+
+
+def plot_loss(env: str, grid: Path, path: Path) -> bool:
+    Ts = PROTOCOLS[env].Ts
+    fig, axes = plt.subplots(1, len(Ts), figsize=(3.2 * len(Ts), 3), squeeze=False)
+    drew = False
+    for ax, T in zip(axes[0], Ts, strict=True):
+        for i, m in enumerate(MODELS):
+            rows = runs.read_jsonl(runs.throttled(grid, m, T) / runs.METRICS)
+            rows = [r for r in rows if r.get("test_loss")]
+            if not rows:
+                continue
+            steps = [r["step"] for r in rows]
+            loss = np.array([r["test_loss"] for r in rows])
+            ax.plot(steps, loss.mean(1), color=f"C{i}", label=MODEL_NAMES[m])
+            drew = True
+        ax.set_title(f"T = {T}", fontsize=9)
+        ax.set_xlabel("training step")
+        ax.set_yscale("log")
+    axes[0][0].set_ylabel("test loss (mean over seeds)")
+    if drew:
+        axes[0][0].legend(fontsize=7)
+    save(fig, f"Throttled-BC test loss, {env}", path)
+    return drew
+
+
+def plot_learning(env: str, grid: Path, steps_t0: int, path: Path) -> bool:
+    """Closed-loop r_max along training: the T0 run, then each fine-tune placed
+    after the T0 steps it starts from, so training length is on the x axis."""
+    Ts = PROTOCOLS[env].Ts
+    fig, axes = plt.subplots(
+        1, len(Ts), figsize=(3.2 * len(Ts), 3), squeeze=False, sharey=True
+    )
+    drew = False
+    for ax, T in zip(axes[0], Ts, strict=True):
+        offset = 0 if T == Ts[0] else steps_t0
+        for i, m in enumerate(MODELS):
+            rows = runs.read_jsonl(runs.throttled(grid, m, T) / runs.EVALS)
+            if not rows:
+                continue
+            rows = sorted(rows, key=lambda r: r["step"])
+            steps = np.array([r["step"] + offset for r in rows])
+            vals = np.array([[mm["r_max_mean"] for mm in r["members"]] for r in rows])
+            mu, sd = vals.mean(1), vals.std(1)
+            ax.plot(steps, mu, marker=".", color=f"C{i}", label=MODEL_NAMES[m])
+            ax.fill_between(steps, mu - sd, mu + sd, color=f"C{i}", alpha=0.15)
+            drew = True
+        ax.set_title(f"T = {T}", fontsize=9)
+        ax.set_xlabel("training steps (T0 + fine-tune)")
+    axes[0][0].set_ylabel("r_max (mean ± σ over seeds)")
+    if drew:
+        axes[0][0].legend(fontsize=7)
+    save(fig, f"Throttled-BC closed-loop r_max along training, {env}", path)
+    return drew

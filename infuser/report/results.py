@@ -1,0 +1,150 @@
+"""A grid's results as the report reads them: per-run JSON under the run layout
+of `infuser.runs`, and the records of `summary.json`."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .. import runs
+from ..config import DROP_MODES, MODELS
+from ..experiment import PRESETS, PROTOCOLS
+
+# Per model, the metrics rows of its T0 run that carry a test loss.
+LossRows = Mapping[str, list[dict[str, Any]]]
+
+
+def load_json(path: Path) -> dict[str, Any] | None:
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def figures(res: dict[str, Any]) -> dict[str, Any]:
+    """A run's result with its figures from the final evaluation where it has one
+    (mean and sigma across seeds, and the standard error)."""
+    final = res.get("final")
+    if final is None:
+        return res
+    keys = [f"{k}_{s}" for k in ("r_max", "r_sum") for s in ("mean", "std", "se")]
+    return {**res, **{k: final[k] for k in keys}}
+
+
+def throttled_results(grid: Path, env: str) -> dict[str, dict[int, dict[str, Any]]]:
+    out: dict[str, dict[int, dict[str, Any]]] = {}
+    for model in MODELS:
+        for T in PROTOCOLS[env].Ts:
+            res = load_json(runs.throttled(grid, model, T) / runs.RESULT)
+            if res is not None:
+                out.setdefault(model, {})[T] = figures(res)
+    return out
+
+
+def dropped_results(grid: Path) -> dict[str, dict[str, list[dict[str, Any]]]]:
+    out: dict[str, dict[str, list[dict[str, Any]]]] = {}
+    for model in MODELS:
+        for mode in DROP_MODES:
+            rows = [
+                json.loads(p.read_text())
+                for p in runs.dropped_results(grid, model, mode)
+            ]
+            if rows:
+                out.setdefault(model, {})[mode] = sorted(
+                    rows, key=lambda r: r["p_drop"]
+                )
+    return out
+
+
+def summary_records(root: Path) -> list[dict[str, Any]]:
+    """One record per finished grid cell under `root`, from the per-run JSON: a
+    Throttled-BC run's figure (its final evaluation where the preset has one,
+    else its last evaluations' mean), or one Dropped-BC (mode, p_drop) point."""
+    records = []
+    for grid in sorted(p for p in Path(root).iterdir() if p.is_dir() and "-" in p.name):
+        env, preset_name = grid.name.split("-", 1)
+        if env in PROTOCOLS:
+            records += grid_records(
+                grid,
+                env,
+                preset_name,
+                throttled_results(grid, env),
+                dropped_results(grid),
+            )
+    return records
+
+
+def grid_records(grid: Path, env: str, preset_name: str, res, drop) -> list[Any]:
+    variant = PRESETS[preset_name].variant(env) if preset_name in PRESETS else "default"
+    base = {"env": env, "variant": variant, "preset": preset_name}
+    records = []
+    for model, byT in res.items():
+        for T, r in sorted(byT.items()):
+            records.append(
+                {
+                    **base,
+                    "protocol": "throttled",
+                    "model": model,
+                    "T": T,
+                    "p_drop": 0.0,
+                    "drop_mode": None,
+                    **run_figures(runs.throttled(grid, model, T), r),
+                }
+            )
+    T0 = PROTOCOLS[env].Ts[0]
+    for model, by_mode in drop.items():
+        for mode, rows in by_mode.items():
+            for row in rows:
+                ms = row["members"]
+                records.append(
+                    {
+                        **base,
+                        "protocol": "dropped",
+                        "model": model,
+                        "T": T0,
+                        "p_drop": row["p_drop"],
+                        "drop_mode": mode,
+                        "seeds": len(ms),
+                        "rollouts_per_seed": ms[0]["rollouts"],
+                        **{
+                            f"{k}_{s}": float(
+                                getattr(np, s)([m[f"{k}_mean"] for m in ms])
+                            )
+                            for k in ("r_max", "r_sum")
+                            for s in ("mean", "std")
+                        },
+                    }
+                )
+    return records
+
+
+def run_figures(run: Path, res: dict[str, Any]) -> dict[str, Any]:
+    """Seeds, rollouts per seed and the figures of a run (`figures` applied)."""
+    final = res.get("final")
+    if final is not None:
+        rollouts = final["rollouts_per_seed"]
+    else:
+        window = set(res["window_steps"])
+        evals = runs.read_jsonl(run / runs.EVALS)
+        rollouts = sum(
+            r["members"][0]["rollouts"] for r in evals if r["step"] in window
+        )
+    keys = [f"{k}_{s}" for k in ("r_max", "r_sum") for s in ("mean", "std", "se")]
+    return {
+        "seeds": len(res["per_seed"]["r_max"]),
+        "rollouts_per_seed": rollouts,
+        **{k: res[k] for k in keys if k in res},
+    }
+
+
+def loss_rows(grid: Path, model: str, T: int) -> list[dict[str, Any]]:
+    """A run's metrics rows with a test loss (none without a test split)."""
+    rows = runs.read_jsonl(runs.throttled(grid, model, T) / runs.METRICS)
+    return [r for r in rows if r.get("test_loss") and r.get("train_loss")]
+
+
+def end_losses(row: Mapping[str, Any]) -> tuple[float, float]:
+    """Test loss and train − test gap of one metrics row, mean across seeds."""
+    test = float(np.mean(row["test_loss"]))
+    return test, float(np.mean(row["train_loss"])) - test
