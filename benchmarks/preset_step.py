@@ -37,10 +37,10 @@ import numpy as np  # noqa: E402
 from infuser import envs  # noqa: E402
 from infuser.data import collect_episodes  # noqa: E402
 from infuser.ensemble import make_ensemble, member  # noqa: E402
-from infuser.experiment import get_preset, policy_config, protocol  # noqa: E402
 from infuser.loss import batch_loss_embedded  # noqa: E402
 from infuser.normalise import Normaliser  # noqa: E402
 from infuser.policies import embed_batch  # noqa: E402
+from infuser.presets import get_preset, policy_config, protocol  # noqa: E402
 from infuser.streams import make_windows  # noqa: E402
 from infuser.train import (  # noqa: E402
     _Arrays,

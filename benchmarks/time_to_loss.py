@@ -31,7 +31,8 @@ REPO = Path(__file__).resolve().parent.parent
 _DRIVER = r"""
 import dataclasses, json, sys
 import infuser
-from infuser.experiment import Grid, get_preset
+from infuser.experiment import Grid
+from infuser.presets import get_preset
 from infuser.train import TrainConfig, train
 
 a = json.loads(sys.argv[1])

@@ -23,8 +23,8 @@ from .diagnose import IMAGE_SHOWS, CeilingConfig, dataset_arrays, train_ceiling
 from .diagnose import rollouts as ceiling_rollouts
 from .ensemble import load_policy
 from .evaluate import evaluate_checkpoint, expert_rollouts, summarise
-from .experiment import PRESETS
 from .experts import make_expert
+from .presets import PRESETS
 from .train import TrainConfig, train
 from .video import write_video
 
@@ -427,7 +427,8 @@ def cmd_demo(args) -> None:
 
 
 def _grid(args):
-    from .experiment import Grid, get_preset, parse_models
+    from .experiment import Grid, parse_models
+    from .presets import get_preset
 
     try:
         exp = get_preset(args.preset)

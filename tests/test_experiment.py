@@ -8,7 +8,8 @@ import shutil
 import numpy as np
 import pytest
 
-from infuser.experiment import Grid, get_preset, parse_models
+from infuser.experiment import Grid, parse_models
+from infuser.presets import get_preset
 from infuser.report import build_report
 
 

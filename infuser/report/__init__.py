@@ -15,7 +15,8 @@ from .. import runs
 from ..checkpoint import write_json_atomic
 from ..config import MODEL_NAMES, MODELS
 from ..data.dataset import metadata
-from ..experiment import PRESETS, PROTOCOLS, machine
+from ..experiment import machine
+from ..presets import PRESETS, PROTOCOLS
 from ..video import checkpoint_gif
 from .paper import PAPER as PAPER
 from .plots import plot_dropped, plot_learning, plot_loss, plot_throttled

@@ -14,7 +14,7 @@ import numpy as np  # noqa: E402
 
 from .. import runs  # noqa: E402
 from ..config import DROP_MODES, MODEL_NAMES, MODELS  # noqa: E402
-from ..experiment import PROTOCOLS  # noqa: E402
+from ..presets import PROTOCOLS  # noqa: E402
 from .paper import METRICS, PAPER  # noqa: E402
 
 

@@ -12,7 +12,7 @@ import numpy as np
 
 from .. import runs
 from ..config import DROP_MODES, MODELS
-from ..experiment import PRESETS, PROTOCOLS
+from ..presets import PRESETS, PROTOCOLS
 
 # Per model, the metrics rows of its T0 run that carry a test loss.
 LossRows = Mapping[str, list[dict[str, Any]]]

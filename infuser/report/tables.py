@@ -11,7 +11,7 @@ import numpy as np
 
 from .. import runs
 from ..config import DROP_MODES, MODEL_NAMES, MODELS
-from ..experiment import PROTOCOLS
+from ..presets import PROTOCOLS
 from .paper import METRICS, PAPER
 from .results import LossRows, end_losses
 

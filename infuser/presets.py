@@ -1,0 +1,312 @@
+"""Grid presets (how big a grid runs, per environment) and the paper's
+per-environment protocols: the settings `experiment.Grid` reads."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from typing import Any
+
+from .config import ActionSpec, PolicyConfig, preset
+from .streams import Episode
+
+# Environment options that change what a policy observes: a preset that sets one
+# runs a variant of the task, not just a smaller or faster version of it.
+OBSERVATION_OPTIONS = ("action_in_stream",)
+
+
+@dataclasses.dataclass(frozen=True)
+class ExperimentPreset:
+    """How big a grid runs. `paper` is the published scale (for a GPU); `cpu` is
+    sized for a 2-core machine; `smoke` is for tests."""
+
+    name: str
+    episodes: int
+    policy: str  # the policy-width preset: "cpu" or "paper"
+    pool: int  # average-pool input images by this factor (1: full resolution)
+    steps_t0: int
+    steps_finetune: int
+    eval_every: int
+    eval_rollouts: int
+    window: int  # evaluations averaged at the end of each run
+    drop_rollouts: int
+    drop_grid: tuple[float, ...] = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5)
+    # Rollouts per seed of the final evaluation of each run, on fixed held-out
+    # seeds; 0: a run's figure is the mean of its last `window` evaluations.
+    final_rollouts: int = 0
+    # The stall/stop rule (TrainConfig's fields of the same names) and a wall-clock
+    # budget per training run.
+    stop_on: str = "train"
+    stall_epochs: int = 50
+    stop_epochs: int = 100
+    max_seconds: float | None = None
+    # Per environment, the DART noise of the expert's executed actions when the
+    # grid's data are collected (data.collect.expert_episode).
+    dart: Mapping[str, float] = dataclasses.field(default_factory=dict)
+    # TrainConfig.anneal for every run of the grid.
+    anneal: float = 0.0
+    # The CDE solver, instead of the policy preset's (the paper's rk4).
+    solver: str | None = None
+    encoder_width: int | None = None
+    width: int | None = None  # fusion and decoder widths
+    memory: int = 0  # PolicyConfig.memory: the hybrid reset with memory
+    # Per environment, the environment config and EnvProtocol fields this preset
+    # changes from their defaults.
+    env_overrides: Mapping[str, Mapping[str, Any]] = dataclasses.field(
+        default_factory=dict
+    )
+    protocol_overrides: Mapping[str, Mapping[str, Any]] = dataclasses.field(
+        default_factory=dict
+    )
+    # Per environment, the fields of this preset that its grid replaces (a task
+    # that needs wider policies or a shorter budget), so one preset name serves
+    # every environment; see `for_env`.
+    per_env: Mapping[str, Mapping[str, Any]] = dataclasses.field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        for env, fields in self.per_env.items():
+            bad = set(fields) - {f.name for f in dataclasses.fields(self)}
+            if bad or {"name", "per_env"} & set(fields):
+                raise ValueError(
+                    f"Preset {self.name}: per_env[{env!r}] may replace the preset's "
+                    f"fields except name and per_env; got {sorted(fields)}."
+                )
+        if self.window < 1 or self.steps_t0 < self.eval_every * self.window:
+            raise ValueError(
+                f"Preset {self.name}: the window ({self.window} evaluations every "
+                f"{self.eval_every} steps) must fit in {self.steps_t0} T0 steps."
+            )
+        if self.steps_finetune < self.eval_every * self.window:
+            raise ValueError(
+                f"Preset {self.name}: the window must fit in the "
+                f"{self.steps_finetune} fine-tuning steps."
+            )
+
+    def variant(self, env: str) -> str:
+        """What this preset changes in the task's observation or the policy's
+        reset, as summary.json names it ("default": the paper's)."""
+        e = self.for_env(env)
+        parts = [k for k in OBSERVATION_OPTIONS if e.env_overrides.get(env, {}).get(k)]
+        if e.memory:
+            parts.append(f"memory={e.memory}")
+        return "+".join(parts) or "default"
+
+    def for_env(self, env: str) -> ExperimentPreset:
+        """The preset as the grid of `env` runs it: its per_env fields replaced."""
+        fields = self.per_env.get(env)
+        if not fields:
+            return self
+        return dataclasses.replace(self, **fields, per_env={})
+
+
+# CC's high-rate stream is thinned from 500 to 100 Hz (its T0 window held 180
+# samples of 28 channels and trained at 0.36 steps/s), and its T0 learning rate
+# raised to BiC's constant 1e-3: at the paper's 1e-4, 500 steps had not learnt to
+# close the gripper.
+_CPU_ENV = {"cc": {"sensor_every": 5}}
+_CPU_PROTOCOL = {"cc": {"lr_t0": 1e-3, "constant_lr_t0": True}}
+
+_PAPER = ExperimentPreset(
+    "paper",
+    episodes=1000,
+    policy="paper",
+    pool=1,
+    steps_t0=20_000,
+    steps_finetune=10_000,
+    eval_every=1000,
+    eval_rollouts=15,
+    window=5,
+    drop_rollouts=100,
+)
+# Reduced from `paper`: 200 episodes, widths of the cpu policy preset, images pooled
+# 64 -> 32, 1000 T0 steps and 500 fine-tuning steps, so the BiC Throttled grid
+# (4 models x 4 T x 3 seeds) takes about 5 hours on 2 cores. CC also changes, see
+# _CPU_ENV.
+_CPU = ExperimentPreset(
+    "cpu",
+    episodes=200,
+    policy="cpu",
+    pool=2,
+    steps_t0=1000,
+    steps_finetune=500,
+    eval_every=250,
+    eval_rollouts=15,
+    window=2,
+    drop_rollouts=100,
+    env_overrides=_CPU_ENV,
+    protocol_overrides=_CPU_PROTOCOL,
+)
+# `cpu` trained four times longer, averaged over the last 1000 steps: the ablation
+# that measures how much of the gap to the paper is training length. Its
+# evaluations up to step 1000 land where `cpu`'s do, on the same data.
+_CPU_LONG = dataclasses.replace(
+    _CPU, name="cpu-long", steps_t0=4000, steps_finetune=2000, window=4
+)
+
+# Trained to convergence on 2 cores: the paper's 1000 episodes; each run stops when
+# its held-out loss has gone 20 epochs without a new best (the paper's stall/stop
+# rule, on held-out rather than training loss), at its step limit, or after 50
+# minutes of training; its figure is a final evaluation over 100 rollouts per seed
+# on fixed held-out seeds. The periodic evaluations only draw the learning curves.
+# BiC's T0 rate is the paper's triangular cycle between 2e-4 and 1e-3 instead of a
+# constant 1e-3, so that a held-out stall cuts it (to 2e-4) before the run stops.
+# The last 30% of each run (by steps or by the time budget) anneals the rate: the
+# first converged run (now `cpu-converged-rk4`) stopped on its budget mid-cycle,
+# its held-out loss lowest wherever the cycle had been low.
+_CPU_CONVERGED = dataclasses.replace(
+    _CPU,
+    name="cpu-converged",
+    protocol_overrides={
+        **_CPU_PROTOCOL,
+        "bic": {"lr_t0": 2e-4, "constant_lr_t0": False},
+    },
+    episodes=1000,
+    steps_t0=24_000,
+    steps_finetune=6000,
+    eval_every=3000,
+    window=2,
+    final_rollouts=100,
+    stop_on="test",
+    stall_epochs=10,
+    stop_epochs=20,
+    max_seconds=3000.0,
+    anneal=0.3,
+    # CC: all four T0 runs within 2 hours (23 minutes of training each, then their
+    # evaluations). Its stream at 50 Hz and the CDE on midpoint steps cut the
+    # InFuser step from 647 to 188 ms (benchmarks.preset_step); fusion and decoder
+    # widths of 128 would make it 2612 ms. DART noise on the executed moves (in
+    # units of the action: 0.2 is 4 mm per control step) shows the way back.
+    env_overrides={"cc": {"sensor_every": 10}},
+    dart={"cc": 0.2},
+    per_env={"cc": {"max_seconds": 1380.0, "solver": "midpoint"}},
+)
+# The first converged preset, kept so its committed results stay reproducible: no
+# anneal, 20000 T0 steps, evaluations every 2000.
+_CPU_CONVERGED_RK4 = dataclasses.replace(
+    _CPU_CONVERGED,
+    name="cpu-converged-rk4",
+    steps_t0=20_000,
+    eval_every=2000,
+    anneal=0.0,
+)
+# `cpu-converged` with the CDE on midpoint steps (half rk4's vector-field
+# evaluations, 17% off the step): the same held-out loss at the same step
+# (results/bench), but its final r_max is measured against rk4's, not assumed.
+_CPU_CONVERGED_MIDPOINT = dataclasses.replace(
+    _CPU_CONVERGED, name="cpu-converged-midpoint", solver="midpoint"
+)
+
+# vBiC's observability variants (issue notes and results/ceiling): the paper's
+# force-torque stream holds no velocity. `-action` adds the commanded action to
+# every high-rate sample; `-memory` passes 16 numbers of each interval's final
+# latent on to the next (the hybrid reset with memory); `-action-memory` both.
+_VBIC_ACTION = {"vbic": {"action_in_stream": True}}
+_CPU_CONVERGED_ACTION = dataclasses.replace(
+    _CPU_CONVERGED,
+    name="cpu-converged-action",
+    env_overrides={**_CPU_CONVERGED.env_overrides, **_VBIC_ACTION},
+)
+_CPU_CONVERGED_MEMORY = dataclasses.replace(
+    _CPU_CONVERGED, name="cpu-converged-memory", memory=16
+)
+_CPU_CONVERGED_ACTION_MEMORY = dataclasses.replace(
+    _CPU_CONVERGED_ACTION, name="cpu-converged-action-memory", memory=16
+)
+
+PRESETS = {
+    p.name: p
+    for p in (
+        _PAPER,
+        _CPU,
+        _CPU_LONG,
+        _CPU_CONVERGED,
+        _CPU_CONVERGED_RK4,
+        _CPU_CONVERGED_MIDPOINT,
+        _CPU_CONVERGED_ACTION,
+        _CPU_CONVERGED_MEMORY,
+        _CPU_CONVERGED_ACTION_MEMORY,
+        # The image-resolution ablation: `cpu` on the full 64 px images.
+        dataclasses.replace(_CPU, name="cpu-fullres", pool=1),
+        # The data-size ablation: `cpu-long` on the paper's 1000 episodes, where
+        # the 200-episode run's train and test losses had parted. The first 200
+        # episodes are `cpu`'s (collection seeds run in order).
+        dataclasses.replace(_CPU_LONG, name="cpu-long-1000ep", episodes=1000),
+        ExperimentPreset(
+            "smoke",
+            episodes=6,
+            policy="cpu",
+            pool=1,
+            steps_t0=4,
+            steps_finetune=2,
+            eval_every=2,
+            eval_rollouts=2,
+            window=1,
+            drop_rollouts=2,
+            drop_grid=(0.0, 0.5),
+            encoder_width=4,
+            width=8,
+        ),
+    )
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvProtocol:
+    """Per-environment settings from the paper's appendix."""
+
+    Ts: tuple[int, ...]
+    batch_size: int
+    lr_t0: float
+    constant_lr_t0: bool
+    lr_finetune: float
+
+
+PROTOCOLS = {
+    "bic": EnvProtocol((2, 4, 6, 8), 128, 1e-3, True, 1e-4),
+    "vbic": EnvProtocol((2, 4, 6, 8), 128, 5e-4, False, 1e-4),
+    "cc": EnvProtocol((10, 20, 30), 64, 1e-4, False, 5e-5),
+    "oscillator": EnvProtocol((2, 4), 32, 1e-3, False, 1e-4),
+}
+
+
+def protocol(env: str) -> EnvProtocol:
+    try:
+        return PROTOCOLS[env]
+    except KeyError:
+        raise ValueError(
+            f"No experiment protocol for {env!r}; have {', '.join(sorted(PROTOCOLS))}."
+        ) from None
+
+
+def get_preset(name: str) -> ExperimentPreset:
+    try:
+        return PRESETS[name]
+    except KeyError:
+        raise ValueError(
+            f"Unknown experiment preset {name!r}; have {', '.join(PRESETS)}."
+        ) from None
+
+
+def policy_config(
+    exp: ExperimentPreset, model: str, episode: Episode, action: ActionSpec
+) -> PolicyConfig:
+    """The policy a grid at preset `exp` trains on data shaped like `episode`."""
+    pc = preset(
+        exp.policy,
+        model=model,
+        image_shape=tuple(episode.images.values.shape[1:]),
+        sensor_dim=episode.sensor_values().shape[1],
+        samples_per_step=episode.samples_per_step,
+        action=action,
+    )
+    encoder = dataclasses.replace(
+        pc.encoder, pool=exp.pool, width=exp.encoder_width or pc.encoder.width
+    )
+    pc = dataclasses.replace(
+        pc, encoder=encoder, solver=exp.solver or pc.solver, memory=exp.memory
+    )
+    if exp.width is not None:
+        pc = dataclasses.replace(
+            pc, fusion_width=exp.width, fusion_out=exp.width, decoder_width=exp.width
+        )
+    return pc
