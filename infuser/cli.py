@@ -547,7 +547,17 @@ def cmd_diagnose_ceiling(args) -> dict[str, Any]:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="infuser", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
+    _add_train(sub)
+    _add_collect(sub)
+    _add_eval(sub)
+    _add_expert(sub)
+    _add_experiment(sub)
+    _add_diagnose(sub)
+    _add_demo(sub)
+    return p
 
+
+def _add_train(sub: Any) -> None:
     t = sub.add_parser("train", help="behaviour-clone a policy on expert data")
     t.add_argument("--data", default=None, help="dataset written by `collect`")
     t.add_argument(
@@ -599,6 +609,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--init-from", default=None, help="checkpoint to warm-start from")
     t.set_defaults(func=cmd_train)
 
+
+def _add_collect(sub: Any) -> None:
     c = sub.add_parser("collect", help="write expert demonstrations to a dataset")
     c.add_argument("--env", required=True, choices=envs.names())
     c.add_argument("--episodes", type=int, default=1000)
@@ -621,6 +633,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     c.set_defaults(func=cmd_collect)
 
+
+def _add_eval(sub: Any) -> None:
     e = sub.add_parser("eval", help="closed-loop rollouts of a checkpoint")
     e.add_argument("--checkpoint", required=True)
     e.add_argument("--env", default="oscillator", choices=envs.names())
@@ -639,6 +653,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     e.set_defaults(func=cmd_eval)
 
+
+def _add_expert(sub: Any) -> None:
     x = sub.add_parser("expert", help="train or evaluate a privileged expert")
     xs = x.add_subparsers(dest="expert_command", required=True)
     xt = xs.add_parser("train", help="evolution strategy on privileged state")
@@ -676,7 +692,15 @@ def build_parser() -> argparse.ArgumentParser:
     xe.add_argument("--episodes", type=int, default=500)
     xe.add_argument("--out", default=None, help="write the figures as JSON")
     xe.set_defaults(func=cmd_expert_eval)
+    xf = xs.add_parser("frames", help="a PNG of one expert episode's key frames")
+    xf.add_argument("--env", required=True, choices=envs.names())
+    xf.add_argument("--seed", type=int, default=0)
+    xf.add_argument("--size", type=int, default=256, help="image side in pixels")
+    xf.add_argument("--out", required=True)
+    xf.set_defaults(func=cmd_expert_frames)
 
+
+def _add_experiment(sub: Any) -> None:
     ex = sub.add_parser(
         "experiment", help="the paper's Throttled-BC / Dropped-BC grids and report"
     )
@@ -704,13 +728,9 @@ def build_parser() -> argparse.ArgumentParser:
     er.add_argument("--out", default="results/experiments")
     er.add_argument("--gifs", type=int, default=2, help="rollouts per GIF (0: none)")
     er.set_defaults(func=cmd_experiment_report)
-    xf = xs.add_parser("frames", help="a PNG of one expert episode's key frames")
-    xf.add_argument("--env", required=True, choices=envs.names())
-    xf.add_argument("--seed", type=int, default=0)
-    xf.add_argument("--size", type=int, default=256, help="image side in pixels")
-    xf.add_argument("--out", required=True)
-    xf.set_defaults(func=cmd_expert_frames)
 
+
+def _add_diagnose(sub: Any) -> None:
     dg = sub.add_parser("diagnose", help="what limits a task, measured")
     ds = dg.add_subparsers(dest="diagnose_command", required=True)
     dc = ds.add_parser(
@@ -735,6 +755,8 @@ def build_parser() -> argparse.ArgumentParser:
     dc.add_argument("--root", default="runs/diagnose", help="where data is collected")
     dc.set_defaults(func=cmd_diagnose_ceiling)
 
+
+def _add_demo(sub: Any) -> None:
     d = sub.add_parser("demo", help="collect, train and evaluate end to end")
     d.add_argument("--out", default="runs/demo")
     d.add_argument("--env", default="bic", choices=("bic", "oscillator"))
@@ -745,7 +767,6 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--finetune-steps", type=int, default=500)
     d.add_argument("--rollouts", type=int, default=20)
     d.set_defaults(func=cmd_demo)
-    return p
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -434,80 +434,21 @@ def train(
         )
     base_windows = make_windows(train_eps, cfg.T)
     test_windows = make_windows(test_eps, cfg.T) if test_eps else None
-    E = cfg.seeds
 
-    step = 0
     if resume and (run_dir / runs.CHECKPOINT).exists():
-        header, models, opt_state = load_train_state(run_dir / runs.CHECKPOINT)
-        saved = PolicyConfig.from_json(header["policy"])
-        if saved != policy_cfg or header["ensemble"] != E:
-            raise ValueError(
-                f"Cannot resume {run_dir}: its checkpoint has {header['ensemble']} "
-                f"members of {saved}, this run asks for {E} of {policy_cfg}."
-            )
-        step = int(header["step"])
-        schedule = _Schedule.from_json(header["schedule"])
-        # Rows logged after the checkpoint are redone from it.
-        runs.keep_jsonl(run_dir / runs.METRICS, lambda r: r["step"] <= step)
+        models, opt_state, step, schedule = _resumed(run_dir, policy_cfg, cfg)
     else:
-        if init_from is not None:
-            _, models, _ = load_train_state(init_from)
-            got = jax.tree_util.tree_leaves(models)[0].shape[0]
-            if got != E:
-                raise ValueError(
-                    f"Warm start from {init_from}: it has {got} members, "
-                    f"this run trains {E}."
-                )
-        else:
-            norm = Normaliser.fit(base_windows, policy_cfg.action)
-            models = make_ensemble(policy_cfg, norm, E, cfg.seed)
-        opt_state = eqx.filter_vmap(_optimiser.init)(eqx.filter(models, eqx.is_array))
-        schedule = _Schedule(
-            max_lr=np.full(E, cfg.min_lr * cfg.lr_ratio),
-            best=np.full(E, np.inf),
-            since_best=np.zeros(E, np.int64),
-            stopped=np.zeros(E, bool),
-            epoch_sum=np.zeros(E),
-            epoch_steps=0,
+        models, opt_state, schedule = _fresh(
+            run_dir, policy_cfg, cfg, base_windows, init_from
         )
-        ckpt.write_json_atomic(
-            run_dir / runs.CONFIG,
-            {"policy": policy_cfg.to_json(), "train": dataclasses.asdict(cfg)},
-        )
-        runs.write_jsonl(run_dir / runs.METRICS, [])
-
+        step = 0
     mesh = None
     if cfg.devices > 1:
-        mesh = make_mesh(cfg.devices, E, min(cfg.batch_size, len(base_windows)))
+        mesh = make_mesh(cfg.devices, cfg.seeds, min(cfg.batch_size, len(base_windows)))
         models, opt_state = put_members((models, opt_state), mesh)
     test_arrays = None if test_windows is None else _held_out(models, test_windows)
-    n = len(base_windows)
-    steps_per_epoch = max(1, n // cfg.batch_size)
-    pool = policy_cfg.encoder.pool
-    window_cache: dict[int, _Arrays] = {}
-
-    def epoch_arrays(epoch: int) -> _Arrays:
-        key = epoch if cfg.p_drop else 0
-        if key not in window_cache:
-            window_cache.clear()
-            w = base_windows
-            if cfg.p_drop:
-                rng = np.random.default_rng([cfg.seed, 11, epoch])
-                w = make_windows(train_eps, cfg.T, p_drop=cfg.p_drop, rng=rng)
-            window_cache[key] = _Arrays.of(w, pool, memory=policy_cfg.memory > 0)
-        return window_cache[key]
-
-    order: dict[int, np.ndarray] = {}
-
-    def batch_at(at: int) -> tuple[jax.Array, ...]:
-        epoch, within = divmod(at, steps_per_epoch)
-        if epoch not in order:
-            order.clear()
-            order[epoch] = _batches(n, cfg.batch_size, cfg.seed, E, epoch)
-        arrays = epoch_arrays(epoch)
-        if mesh is not None:
-            return put_batch(arrays.gather(order[epoch][within]), mesh)
-        return arrays.batch(order[epoch][within])
+    feed = _Feed(cfg, policy_cfg, train_eps, base_windows, mesh)
+    steps_per_epoch = feed.steps_per_epoch
 
     bar = Progress(
         TextColumn("[bold]{task.description}"),
@@ -535,7 +476,7 @@ def train(
             _in_evaluations(cfg.stall_epochs, steps_per_epoch, cfg.eval_every),
             _in_evaluations(cfg.stop_epochs, steps_per_epoch, cfg.eval_every),
         )
-        batch = batch_at(step)
+        batch = feed.batch(step)
         while _why_stopped(cfg, schedule, step) is None and step < cfg.max_steps:
             t_step = time.perf_counter()
             lr = _lr(cfg, step, steps_per_epoch, schedule.max_lr, schedule.seconds)
@@ -550,7 +491,7 @@ def train(
             )
             # The step runs asynchronously: gather the next batch meanwhile.
             if step + 1 < cfg.max_steps:
-                batch = batch_at(step + 1)
+                batch = feed.batch(step + 1)
             loss = np.asarray(loss, np.float64)
             if not np.all(np.isfinite(loss)):
                 raise FloatingPointError(
@@ -597,3 +538,106 @@ def train(
                 lr=f"{float(np.mean(lr)):.2g}",
             )
     return models
+
+
+def _resumed(
+    run_dir: Path, policy_cfg: PolicyConfig, cfg: TrainConfig
+) -> tuple[AbstractPolicy, Any, int, _Schedule]:
+    """Weights, optimiser, step and schedule from the run's own checkpoint."""
+    header, models, opt_state = load_train_state(run_dir / runs.CHECKPOINT)
+    saved = PolicyConfig.from_json(header["policy"])
+    if saved != policy_cfg or header["ensemble"] != cfg.seeds:
+        raise ValueError(
+            f"Cannot resume {run_dir}: its checkpoint has {header['ensemble']} "
+            f"members of {saved}, this run asks for {cfg.seeds} of {policy_cfg}."
+        )
+    step = int(header["step"])
+    # Rows logged after the checkpoint are redone from it.
+    runs.keep_jsonl(run_dir / runs.METRICS, lambda r: r["step"] <= step)
+    return models, opt_state, step, _Schedule.from_json(header["schedule"])
+
+
+def _fresh(
+    run_dir: Path,
+    policy_cfg: PolicyConfig,
+    cfg: TrainConfig,
+    windows: Windows,
+    init_from: str | Path | None,
+) -> tuple[AbstractPolicy, Any, _Schedule]:
+    """A new run: new or warm-started weights, a fresh optimiser and schedule, and
+    the run's config and empty metrics written."""
+    E = cfg.seeds
+    if init_from is not None:
+        _, models, _ = load_train_state(init_from)
+        got = jax.tree_util.tree_leaves(models)[0].shape[0]
+        if got != E:
+            raise ValueError(
+                f"Warm start from {init_from}: it has {got} members, "
+                f"this run trains {E}."
+            )
+    else:
+        models = make_ensemble(
+            policy_cfg, Normaliser.fit(windows, policy_cfg.action), E, cfg.seed
+        )
+    opt_state = eqx.filter_vmap(_optimiser.init)(eqx.filter(models, eqx.is_array))
+    schedule = _Schedule(
+        max_lr=np.full(E, cfg.min_lr * cfg.lr_ratio),
+        best=np.full(E, np.inf),
+        since_best=np.zeros(E, np.int64),
+        stopped=np.zeros(E, bool),
+        epoch_sum=np.zeros(E),
+        epoch_steps=0,
+    )
+    ckpt.write_json_atomic(
+        run_dir / runs.CONFIG,
+        {"policy": policy_cfg.to_json(), "train": dataclasses.asdict(cfg)},
+    )
+    runs.write_jsonl(run_dir / runs.METRICS, [])
+    return models, opt_state, schedule
+
+
+class _Feed:
+    """The batches of a run: each epoch's windows (re-drawn per epoch with image
+    drops), each member's own shuffle of them, gathered on the host and placed on
+    the devices. One epoch's arrays and order are kept at a time."""
+
+    def __init__(
+        self,
+        cfg: TrainConfig,
+        policy_cfg: PolicyConfig,
+        episodes: Sequence[Episode],
+        windows: Windows,
+        mesh: Any,
+    ):
+        self.cfg, self.episodes, self.windows, self.mesh = cfg, episodes, windows, mesh
+        self.pool = policy_cfg.encoder.pool
+        self.memory = policy_cfg.memory > 0
+        self.steps_per_epoch = max(1, len(windows) // cfg.batch_size)
+        self._arrays: dict[int, _Arrays] = {}
+        self._order: dict[int, np.ndarray] = {}
+
+    def _epoch_arrays(self, epoch: int) -> _Arrays:
+        cfg = self.cfg
+        key = epoch if cfg.p_drop else 0
+        if key not in self._arrays:
+            self._arrays.clear()
+            w = self.windows
+            if cfg.p_drop:
+                rng = np.random.default_rng([cfg.seed, 11, epoch])
+                w = make_windows(self.episodes, cfg.T, p_drop=cfg.p_drop, rng=rng)
+            self._arrays[key] = _Arrays.of(w, self.pool, memory=self.memory)
+        return self._arrays[key]
+
+    def batch(self, step: int) -> tuple[jax.Array, ...]:
+        cfg = self.cfg
+        epoch, within = divmod(step, self.steps_per_epoch)
+        if epoch not in self._order:
+            self._order.clear()
+            self._order[epoch] = _batches(
+                len(self.windows), cfg.batch_size, cfg.seed, cfg.seeds, epoch
+            )
+        arrays = self._epoch_arrays(epoch)
+        idx = self._order[epoch][within]
+        if self.mesh is not None:
+            return put_batch(arrays.gather(idx), self.mesh)
+        return arrays.batch(idx)
