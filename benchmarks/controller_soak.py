@@ -24,7 +24,7 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from infuser.config import ActionSpec, preset  # noqa: E402
+from infuser.config import ActionSpec, policy_preset  # noqa: E402
 from infuser.controller import Controller  # noqa: E402
 from infuser.policies import make_policy  # noqa: E402
 
@@ -37,7 +37,7 @@ def _rss_mb() -> float:
 
 def soak(messages: int, T: int, p_drop: float, p_late: float, seed: int) -> None:
     N, dt, n = 10, 0.02, 4
-    cfg = preset(
+    cfg = policy_preset(
         "cpu",
         model="infuser",
         image_shape=(64, 64, 3),

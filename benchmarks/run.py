@@ -42,7 +42,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from infuser import ActionSpec, Controller, make_policy, preset  # noqa: E402
+from infuser import ActionSpec, Controller, make_policy, policy_preset  # noqa: E402
 from infuser.data import collect_episodes  # noqa: E402
 from infuser.ensemble import make_ensemble  # noqa: E402
 from infuser.envs import OscillatorConfig  # noqa: E402
@@ -65,7 +65,7 @@ def _have_reference() -> bool:
 
 
 def _config(model: str, image: int = 16, N: int = 10, latent: int = 32):
-    return preset(
+    return policy_preset(
         "cpu",
         model=model,
         image_shape=(image, image, 3),
@@ -128,7 +128,7 @@ def online_latency(model: str, reps: int, N: int = 10, latent: int = 32) -> dict
 
 
 def encoder_latency(reps: int) -> tuple[float, float]:
-    cfg = preset(
+    cfg = policy_preset(
         "cpu",
         model="infuser",
         image_shape=(64, 64, 3),
@@ -370,7 +370,7 @@ def env_report(steps: int, rollouts: int) -> None:
 
     cfg = envs.default_config("bic")
     policy = make_policy(
-        preset(
+        policy_preset(
             "cpu",
             model="infuser",
             image_shape=(cfg.image_size, cfg.image_size, 3),

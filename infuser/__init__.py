@@ -5,7 +5,7 @@ from .config import ActionSpec as ActionSpec
 from .config import EncoderConfig as EncoderConfig
 from .config import NDPConfig as NDPConfig
 from .config import PolicyConfig as PolicyConfig
-from .config import preset as preset
+from .config import policy_preset as policy_preset
 from .controller import Controller as Controller
 from .ensemble import load_policy as load_policy
 from .ensemble import member as member

@@ -16,7 +16,7 @@ from rich.console import Console
 from . import envs, runs
 from . import seeds as seed_ranges
 from .checkpoint import CheckpointError, write_json_atomic
-from .config import DROP_MODES, MODELS, ActionSpec, preset
+from .config import DROP_MODES, MODELS, ActionSpec, policy_preset
 from .data import DatasetError, collect_episodes, collect_to_store, load_episodes
 from .data.dataset import metadata
 from .diagnose import IMAGE_SHOWS, CeilingConfig, dataset_arrays, train_ceiling
@@ -73,8 +73,8 @@ def _policy_config(args, eps):
                 f"Dataset {args.data} says actions have {spec.dim} dims, its "
                 f"episodes have {dims}."
             )
-    pc = preset(
-        args.preset,
+    pc = policy_preset(
+        args.widths,
         model=args.model,
         image_shape=tuple(ep.images.values.shape[1:]),
         sensor_dim=ep.sensor_values().shape[1],
@@ -575,7 +575,14 @@ def _add_train(sub: Any) -> None:
         default=1,
         help="average-pool images by this factor inside the encoder (2: 64 -> 32 px)",
     )
-    t.add_argument("--preset", default="cpu", choices=("cpu", "paper"))
+    t.add_argument(
+        "--widths",
+        "--preset",  # its old name, which the experiment presets also used
+        dest="widths",
+        default="cpu",
+        choices=("cpu", "paper"),
+        help="the policy's widths: sized for 2 cores, or the paper's",
+    )
     t.add_argument(
         "--interpolation", default="cubic", choices=("cubic", "linear", "rectilinear")
     )

@@ -108,7 +108,7 @@ class PolicyConfig:
     fusion_width: int = 32
     fusion_out: int = 32
     decoder_width: int = 32
-    depth: int = 4
+    layers: int = 4  # weight layers of each fusion and decoder MLP
     cde_bottleneck: int = 16
     interpolation: str = "cubic"
     solver: str = "rk4"
@@ -156,10 +156,12 @@ class PolicyConfig:
         d["action"] = ActionSpec(**d["action"])
         d["encoder"] = EncoderConfig(**d["encoder"])
         d["ndp"] = NDPConfig(**d["ndp"])
+        if "depth" in d:  # its name before equinox's `depth` (layers - 1) clashed
+            d["layers"] = d.pop("depth")
         return cls(**d)
 
 
-def preset(name: str, **fields: Any) -> PolicyConfig:
+def policy_preset(name: str, **fields: Any) -> PolicyConfig:
     """`cpu`: widths sized for 2-core training; `paper`: the published widths
     (ResNet width 128, image embedding 64, fusion 32)."""
     if name == "cpu":

@@ -7,7 +7,7 @@ import dataclasses
 from collections.abc import Mapping
 from typing import Any
 
-from .config import ActionSpec, PolicyConfig, preset
+from .config import ActionSpec, PolicyConfig, policy_preset
 from .streams import Episode
 
 # Environment options that change what a policy observes: a preset that sets one
@@ -22,7 +22,7 @@ class ExperimentPreset:
 
     name: str
     episodes: int
-    policy: str  # the policy-width preset: "cpu" or "paper"
+    widths: str  # the policy's widths (config.policy_preset): "cpu" or "paper"
     pool: int  # average-pool input images by this factor (1: full resolution)
     steps_t0: int
     steps_finetune: int
@@ -109,7 +109,7 @@ _CPU_PROTOCOL = {"cc": {"lr_t0": 1e-3, "constant_lr_t0": True}}
 _PAPER = ExperimentPreset(
     "paper",
     episodes=1000,
-    policy="paper",
+    widths="paper",
     pool=1,
     steps_t0=20_000,
     steps_finetune=10_000,
@@ -125,7 +125,7 @@ _PAPER = ExperimentPreset(
 _CPU = ExperimentPreset(
     "cpu",
     episodes=200,
-    policy="cpu",
+    widths="cpu",
     pool=2,
     steps_t0=1000,
     steps_finetune=500,
@@ -234,7 +234,7 @@ PRESETS = {
         ExperimentPreset(
             "smoke",
             episodes=6,
-            policy="cpu",
+            widths="cpu",
             pool=1,
             steps_t0=4,
             steps_finetune=2,
@@ -291,8 +291,8 @@ def policy_config(
     exp: ExperimentPreset, model: str, episode: Episode, action: ActionSpec
 ) -> PolicyConfig:
     """The policy a grid at preset `exp` trains on data shaped like `episode`."""
-    pc = preset(
-        exp.policy,
+    pc = policy_preset(
+        exp.widths,
         model=model,
         image_shape=tuple(episode.images.values.shape[1:]),
         sensor_dim=episode.sensor_values().shape[1],

@@ -315,3 +315,15 @@ def test_wall_clock_budget_stops_the_run(episodes, tmp_path):
             episodes,
             progress=False,
         )
+
+
+def test_a_checkpoint_written_before_the_renames_loads():
+    """Checkpoints committed under results/ name the MLP layers `depth` and have
+    no `memory`: they load as the same policy (layers 4, no memory)."""
+    fields = config("infuser").to_json()
+    fields["depth"] = fields.pop("layers")
+    del fields["memory"]
+    fields["depth"] = 3
+    cfg = PolicyConfig.from_json(json.loads(json.dumps(fields)))
+    assert cfg.layers == 3 and cfg.memory == 0
+    assert cfg == dataclasses.replace(config("infuser"), layers=3)

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import torch
 
-from infuser import ActionSpec, make_policy, preset
+from infuser import ActionSpec, make_policy, policy_preset
 from infuser.loss import batch_loss
 from infuser.normalise import Normaliser
 from infuser.policies import flow, online_start, online_step
@@ -24,7 +24,7 @@ TOLERANCE = 1e-4
 
 
 def _policy(model: str, key: int, solver: str = "rk38"):
-    cfg = preset(
+    cfg = policy_preset(
         "cpu",
         model=model,
         image_shape=(16, 16, 3),

@@ -75,7 +75,7 @@ class Policy(nn.Module):
         self.encoder = Encoder(
             cfg.image_shape[2], cfg.encoder.width, e, cfg.encoder.stem_stride
         )
-        self.fusion_net = mlp(e + n, cfg.fusion_out, cfg.fusion_width, cfg.depth)
+        self.fusion_net = mlp(e + n, cfg.fusion_out, cfg.fusion_width, cfg.layers)
         self.latent = cfg.fusion_out + n
         for name, size in (("image", cfg.image_shape[2]), ("x", n), ("u", self.m)):
             self.register_buffer(f"{name}_mean", torch.zeros(size))
@@ -116,7 +116,7 @@ class InFuser(Policy):
             2,
             final=nn.Tanh(),
         )
-        self.decode = mlp(self.latent, self.m, cfg.decoder_width, cfg.depth)
+        self.decode = mlp(self.latent, self.m, cfg.decoder_width, cfg.layers)
         eye = torch.cat([torch.eye(self.n), torch.zeros(self.n, 1)], 1)
         self.register_buffer("eye", eye)
 
@@ -160,7 +160,7 @@ class InFuser(Policy):
 class SB(Policy):
     def __init__(self, cfg):
         super().__init__(cfg)
-        self.decode = mlp(self.latent, self.m, cfg.decoder_width, cfg.depth)
+        self.decode = mlp(self.latent, self.m, cfg.decoder_width, cfg.layers)
 
     def start(self, zs, xn0):
         return xn0
@@ -189,7 +189,7 @@ class NDP(Policy):
         c = cfg.ndp
         m, din = self.m, cfg.encoder.embed + self.n
         self.c = c
-        self.decode = mlp(self.latent, 2 * m, cfg.decoder_width, cfg.depth)
+        self.decode = mlp(self.latent, 2 * m, cfg.decoder_width, cfg.layers)
         self.goal = mlp(din, m, cfg.fusion_width, 2)
         self.weights = mlp(din, m * c.basis, cfg.fusion_width, 2)
         centres = np.exp(-c.alpha_phi * np.linspace(0.0, c.horizon, c.basis))

@@ -25,7 +25,7 @@ class Fusion(eqx.Module):
             cfg.context_dim + cfg.sensor_dim,
             cfg.fusion_out,
             cfg.fusion_width,
-            cfg.depth,
+            cfg.layers,
             key=key,
         )
         # Its own key folded from F_o's, so a policy without memory initialises
@@ -54,4 +54,4 @@ def latent_dim(cfg: PolicyConfig) -> int:
 
 def decoder(cfg: PolicyConfig, dout: int, *, key: PRNGKeyArray) -> eqx.nn.MLP:
     """F_u: z_o -> output."""
-    return mlp(latent_dim(cfg), dout, cfg.decoder_width, cfg.depth, key=key)
+    return mlp(latent_dim(cfg), dout, cfg.decoder_width, cfg.layers, key=key)

@@ -230,7 +230,7 @@ def scale_line(e: Any, env: str) -> str:
         f"{e.steps_finetune} per fine-tune, evaluations every "
         f"{e.eval_every} steps over {e.eval_rollouts} rollouts, the last "
         f"{e.window} averaged; images pooled {e.pool}x; widths of the "
-        f"`{e.policy}` policy preset"
+        f"`{e.widths}` policy preset"
         + (f", fusion and decoder {e.width}" if e.width else "")
         + (f", encoder {e.encoder_width}" if e.encoder_width else "")
         + "."
