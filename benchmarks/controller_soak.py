@@ -24,7 +24,8 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from infuser.config import ActionSpec, policy_preset  # noqa: E402
+from infuser.actions import ActionSpec
+from infuser.config import policy_preset  # noqa: E402
 from infuser.controller import Controller  # noqa: E402
 from infuser.policies import make_policy  # noqa: E402
 

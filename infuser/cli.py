@@ -15,8 +15,9 @@ from rich.console import Console
 
 from . import envs, runs
 from . import seeds as seed_ranges
+from .actions import ActionSpec
 from .checkpoint import CheckpointError, write_json_atomic
-from .config import DROP_MODES, MODELS, ActionSpec, policy_preset
+from .config import DROP_MODES, MODELS, policy_preset
 from .data import DatasetError, collect_episodes, collect_to_store, load_episodes
 from .data.dataset import metadata
 from .diagnose import IMAGE_SHOWS, CeilingConfig, dataset_arrays, train_ceiling

@@ -23,7 +23,7 @@ import numpy as np
 import optax
 
 from . import envs
-from .config import ActionSpec
+from .actions import ActionSpec
 from .data.dataset import complete_indices, read_episode
 from .loss import pointwise_loss
 from .normalise import Normaliser

@@ -32,9 +32,10 @@ import numpy as np
 
 from . import envs, runs
 from . import seeds as seed_ranges
+from .actions import ActionSpec
 from .checkpoint import read as read_checkpoint
 from .checkpoint import write_json_atomic
-from .config import DROP_MODES, MODELS, ActionSpec, PolicyConfig
+from .config import DROP_MODES, MODELS, PolicyConfig
 from .data import collect_to_store, load_episodes
 from .data.dataset import metadata
 from .evaluate import evaluate_checkpoint, summarise

@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Scalar
 
-from .config import ActionSpec
+from .actions import ActionSpec
 from .policies import AbstractPolicy, embed, embed_batch, flow_embedded
 
 

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from .config import ActionSpec
+from .actions import ActionSpec
 from .streams import Windows
 
 _FLOOR = 1e-6

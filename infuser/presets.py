@@ -7,7 +7,8 @@ import dataclasses
 from collections.abc import Mapping
 from typing import Any
 
-from .config import ActionSpec, PolicyConfig, policy_preset
+from .actions import ActionSpec
+from .config import PolicyConfig, policy_preset
 from .streams import Episode
 
 # Environment options that change what a policy observes: a preset that sets one

@@ -4,7 +4,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from infuser.config import ActionSpec, EncoderConfig, PolicyConfig
+from infuser.actions import ActionSpec
+from infuser.config import EncoderConfig, PolicyConfig
 from infuser.policies import make_policy
 
 TINY_ENCODER = EncoderConfig(width=4, embed=8)

@@ -121,3 +121,17 @@ def test_expert_eval_writes_its_figures(tmp_path, capsys):
     assert got["env"] == "oscillator" and got["rollouts"] == 3
     assert 0.0 <= got["success"] <= 1.0
     assert f"success {got['success']:.3f}" in capsys.readouterr().out
+
+
+def test_environments_and_datasets_import_without_jax():
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, infuser, infuser.envs, infuser.data, infuser.experts; "
+        "loaded = [m for m in ('jax', 'equinox', 'diffrax') if m in sys.modules]; "
+        "assert not loaded, loaded; "
+        "assert infuser.ActionSpec is infuser.envs.action_spec('bic').__class__"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr

@@ -213,7 +213,7 @@ def test_batched_evaluation_matches_the_controller(drop_mode, memory, getkey):
     paths over the same policy; on the same episodes they must act the same (with
     memory too: both chain it over restarts, stale ones included)."""
     from infuser import envs
-    from infuser.config import ActionSpec
+    from infuser.actions import ActionSpec
     from infuser.evaluate import policy_rollouts
 
     policy = tiny_policy(
@@ -259,7 +259,7 @@ def test_batched_evaluation_matches_the_controller(drop_mode, memory, getkey):
 
 def test_evaluation_refuses_an_environment_at_another_sample_rate(getkey):
     from infuser import envs
-    from infuser.config import ActionSpec
+    from infuser.actions import ActionSpec
     from infuser.evaluate import policy_rollouts
 
     policy = tiny_policy(

@@ -8,7 +8,7 @@ import pytest
 
 from infuser import checkpoint as ckpt
 from infuser import envs
-from infuser.config import ActionSpec
+from infuser.actions import ActionSpec
 from infuser.data import collect_to_store
 from infuser.data.dataset import (
     complete_indices,

@@ -3,7 +3,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from infuser.config import ActionSpec
+from infuser.actions import ActionSpec
 from infuser.loss import linear_interpolant, pointwise_loss, window_loss
 
 from .helpers import tiny_policy, window_inputs

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from infuser.config import ActionSpec
+from infuser.actions import ActionSpec
 from infuser.controller import Controller
 from infuser.ensemble import make_ensemble
 from infuser.normalise import Normaliser

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from infuser.config import ActionSpec
+from infuser.actions import ActionSpec
 from infuser.interpolation import KINDS
 from infuser.policies import embed, flow, make_policy, online_start, online_step
 from infuser.policies.infuser import InFuser

@@ -18,7 +18,8 @@ SCRIPT = textwrap.dedent(
     import json, sys
     import jax
     import numpy as np
-    from infuser.config import ActionSpec, EncoderConfig, PolicyConfig
+    from infuser.actions import ActionSpec
+    from infuser.config import EncoderConfig, PolicyConfig
     from infuser.data import collect_episodes
     from infuser.envs import OscillatorConfig
     from infuser.train import TrainConfig, train

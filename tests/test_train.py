@@ -6,8 +6,9 @@ import jax
 import numpy as np
 import pytest
 
+from infuser.actions import ActionSpec
 from infuser.checkpoint import CheckpointError
-from infuser.config import ActionSpec, EncoderConfig, PolicyConfig
+from infuser.config import EncoderConfig, PolicyConfig
 from infuser.data import collect_episodes
 from infuser.ensemble import load_policy, make_ensemble, member
 from infuser.envs import OscillatorConfig

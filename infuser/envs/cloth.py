@@ -42,7 +42,7 @@ import gymnasium as gym  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
-from ..config import ActionSpec  # noqa: E402
+from ..actions import ActionSpec  # noqa: E402
 from .multirate import (  # noqa: E402
     check_config,
     check_stable,

@@ -14,7 +14,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from ..config import ActionSpec
+from ..actions import ActionSpec
 from .multirate import observation, observation_space
 
 
