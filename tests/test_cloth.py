@@ -177,6 +177,11 @@ def test_collected_cloth_store_records_the_binary_gripper(tmp_path):
     assert set(np.unique(u[:, 3])) == {0.0, 1.0}  # the hand closes and opens again
     assert ep.images.values.shape[0] == cfg.max_steps // cfg.T  # the last is unseen
     args = SimpleNamespace(
-        data=str(out), preset="cpu", model="sb", interpolation="cubic", pool=1
+        data=str(out),
+        widths="cpu",
+        model="sb",
+        interpolation="cubic",
+        pool=1,
+        memory=0,
     )
     assert _policy_config(args, [ep]).action == envs.action_spec("cc")
