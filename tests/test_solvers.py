@@ -47,3 +47,37 @@ def test_fourth_order_convergence_on_a_time_dependent_ode(name):
         for n in (80, 160)
     ]
     assert math.log2(errs[0] / errs[1]) == pytest.approx(4.0, abs=0.1), errs
+
+
+@pytest.mark.parametrize("name", ["midpoint", "rk4", "euler"])
+def test_ndp_substeps_keep_its_dmp_inside_the_solvers_stability_region(name):
+    """The DMP's fastest mode is lambda = -5 per control step at the defaults. One
+    solver step of y' = lambda y, by the solver itself, must not grow |y| at the
+    substeps `ndp_stable_substeps` picks, and must at one fewer (when that
+    still is at least one)."""
+    import dataclasses
+
+    from infuser.actions import ActionSpec
+    from infuser.config import policy_preset
+    from infuser.presets import ndp_stable_substeps
+
+    for N in (1, 2, 4, 10):
+        pc = policy_preset(
+            "cpu",
+            model="ndp",
+            image_shape=(8, 8, 3),
+            sensor_dim=2,
+            samples_per_step=N,
+            action=ActionSpec(1),
+            solver=name,
+        )
+        sub = ndp_stable_substeps(pc)
+
+        def gain(steps, N=N):
+            h = 1.0 / (N * steps)
+            return abs(_integrate(name, lambda t, y: -5.0 * y, 1.0, h, 1))
+
+        assert gain(sub) <= 1.0, (N, sub)
+        if sub > 1:
+            assert gain(sub - 1) > 1.0, (N, sub)
+        assert ndp_stable_substeps(dataclasses.replace(pc, substeps=7)) >= 7
