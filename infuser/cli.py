@@ -17,7 +17,7 @@ from . import envs, runs
 from . import seeds as seed_ranges
 from .actions import ActionSpec
 from .checkpoint import CheckpointError, write_json_atomic
-from .config import DROP_MODES, MODELS, policy_preset
+from .config import DROP_MODES, MODELS, ndp_stable_substeps, policy_preset
 from .data import DatasetError, collect_episodes, collect_to_store, load_episodes
 from .data.dataset import metadata
 from .diagnose import IMAGE_SHOWS, CeilingConfig, dataset_arrays, train_ceiling
@@ -85,7 +85,9 @@ def _policy_config(args, eps):
         memory=args.memory,
     )
     return dataclasses.replace(
-        pc, encoder=dataclasses.replace(pc.encoder, pool=args.pool)
+        pc,
+        encoder=dataclasses.replace(pc.encoder, pool=args.pool),
+        substeps=ndp_stable_substeps(pc) if pc.model == "ndp" else pc.substeps,
     )
 
 

@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any, Literal
+
+import numpy as np
 
 from .actions import ActionSpec
 from .interpolation import KINDS
-from .solvers import SOLVERS
+from .solvers import REAL_STABILITY, SOLVERS
 
 # The four policies: each name's class is in policies.POLICIES, its display name here.
 MODEL_NAMES = {"infuser": "InFuser", "sb": "SB", "masb": "MA-SB", "ndp": "NDP"}
@@ -125,3 +128,18 @@ def policy_preset(name: str, **fields: Any) -> PolicyConfig:
         base.update(fields)
         return PolicyConfig(**base)  # type: ignore[arg-type]
     raise ValueError(f"Unknown preset {name!r}; expected 'cpu' or 'paper'.")
+
+
+def ndp_stable_substeps(pc: PolicyConfig) -> int:
+    """The fewest solver steps per sample interval (at least `pc.substeps`) for
+    which NDP's DMP stays inside the solver's stability region. Its fastest mode
+    decays at |lambda| = the larger root of lambda^2 + alpha_u lambda + alpha_u
+    beta = 0 (5 per control step at the defaults); a step covers 1 / (N *
+    substeps) control steps. CC at 50 Hz (N = 2) on midpoint steps needs 2: at
+    1 its loss grew to 140-270 (others 0.15-0.3) and r_max stayed at 0.00-0.02."""
+    c = pc.ndp
+    roots = np.roots([1.0, c.alpha_u, c.alpha_u * c.beta])
+    fastest = float(max(np.abs(roots).max(), c.alpha_phi))
+    bound = REAL_STABILITY[pc.solver]
+    need = math.ceil(fastest / (pc.samples_per_step * bound) - 1e-9)
+    return max(pc.substeps, need)

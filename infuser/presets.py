@@ -4,15 +4,11 @@ per-environment protocols: the settings `experiment.Grid` reads."""
 from __future__ import annotations
 
 import dataclasses
-import math
 from collections.abc import Mapping
 from typing import Any
 
-import numpy as np
-
 from .actions import ActionSpec
-from .config import PolicyConfig, policy_preset
-from .solvers import REAL_STABILITY
+from .config import PolicyConfig, ndp_stable_substeps, policy_preset
 from .streams import Episode
 
 # Environment options that change what a policy observes: a preset that sets one
@@ -317,18 +313,3 @@ def policy_config(
             pc, fusion_width=exp.width, fusion_out=exp.width, decoder_width=exp.width
         )
     return pc
-
-
-def ndp_stable_substeps(pc: PolicyConfig) -> int:
-    """The fewest solver steps per sample interval (at least `pc.substeps`) for
-    which NDP's DMP stays inside the solver's stability region. Its fastest mode
-    decays at |lambda| = the larger root of lambda^2 + alpha_u lambda + alpha_u
-    beta = 0 (5 per control step at the defaults); a step covers 1 / (N *
-    substeps) control steps. CC at 50 Hz (N = 2) on midpoint steps needs 2: at
-    1 its loss grew to 140-270 (others 0.15-0.3) and r_max stayed at 0.00-0.02."""
-    c = pc.ndp
-    roots = np.roots([1.0, c.alpha_u, c.alpha_u * c.beta])
-    fastest = float(max(np.abs(roots).max(), c.alpha_phi))
-    bound = REAL_STABILITY[pc.solver]
-    need = math.ceil(fastest / (pc.samples_per_step * bound) - 1e-9)
-    return max(pc.substeps, need)

@@ -58,8 +58,7 @@ def test_ndp_substeps_keep_its_dmp_inside_the_solvers_stability_region(name):
     import dataclasses
 
     from infuser.actions import ActionSpec
-    from infuser.config import policy_preset
-    from infuser.presets import ndp_stable_substeps
+    from infuser.config import ndp_stable_substeps, policy_preset
 
     for N in (1, 2, 4, 10):
         pc = policy_preset(
