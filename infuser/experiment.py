@@ -165,7 +165,11 @@ class Grid:
             stop_on=e.stop_on,
             stall_epochs=e.stall_epochs,
             stop_epochs=e.stop_epochs,
-            max_seconds=e.max_seconds,
+            max_seconds=(
+                e.max_seconds
+                if init_from is None or e.max_seconds_finetune is None
+                else e.max_seconds_finetune
+            ),
             anneal=e.anneal,
             total_steps=steps,
         )

@@ -41,6 +41,9 @@ class ExperimentPreset:
     stall_epochs: int = 50
     stop_epochs: int = 100
     max_seconds: float | None = None
+    # The budget of a fine-tune, which starts from converged T0 weights (None: the
+    # same as max_seconds).
+    max_seconds_finetune: float | None = None
     # Per environment, the DART noise of the expert's executed actions when the
     # grid's data are collected (data.collect.expert_episode).
     dart: Mapping[str, float] = dataclasses.field(default_factory=dict)
@@ -179,7 +182,15 @@ _CPU_CONVERGED = dataclasses.replace(
     # units of the action: 0.2 is 4 mm per control step) shows the way back.
     env_overrides={"cc": {"sensor_every": 10}},
     dart={"cc": 0.2},
-    per_env={"cc": {"max_seconds": 1380.0, "solver": "midpoint"}},
+    # CC's fine-tunes get half the T0 budget, the paper's ratio of fine-tuning
+    # to T0 steps (10000 to 20000): eight of them within two hours.
+    per_env={
+        "cc": {
+            "max_seconds": 1380.0,
+            "max_seconds_finetune": 690.0,
+            "solver": "midpoint",
+        }
+    },
 )
 # The first converged preset, kept so its committed results stay reproducible: no
 # anneal, 20000 T0 steps, evaluations every 2000.

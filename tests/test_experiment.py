@@ -170,6 +170,21 @@ def test_a_preset_replaces_its_fields_for_the_environments_it_names(tmp_path):
         dataclasses.replace(exp, per_env={"cc": {"pixels": 2}})
 
 
+def test_a_fine_tune_runs_on_its_own_budget(tmp_path):
+    exp = dataclasses.replace(
+        get_preset("smoke"), max_seconds=1000.0, max_seconds_finetune=500.0
+    )
+    g = Grid(tmp_path, "oscillator", exp, seeds=1, log=lambda s: None)
+    g.throttled(["sb"], [2, 4])
+    budget = {
+        T: json.loads(
+            (g.dir / "throttled" / "sb" / f"T{T}" / "config.json").read_text()
+        )["train"]["max_seconds"]
+        for T in (2, 4)
+    }
+    assert budget == {2: 1000.0, 4: 500.0}
+
+
 def test_a_presets_variant_names_what_it_changes_in_the_observation():
     assert get_preset("cpu-converged").variant("vbic") == "default"
     assert get_preset("cpu-converged-action").variant("bic") == "default"

@@ -195,6 +195,11 @@ def stopping(e: Any) -> str:
             f" A run stops when its {e.stop_on} loss has gone {e.stop_epochs} epochs "
             f"without a new best (the rate cut by 5 after {e.stall_epochs})"
             + (f", or after {e.max_seconds:.0f} s of training" if e.max_seconds else "")
+            + (
+                f" ({e.max_seconds_finetune:.0f} s for a fine-tune)"
+                if e.max_seconds_finetune
+                else ""
+            )
             + "."
         )
     if e.anneal:
