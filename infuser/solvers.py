@@ -4,7 +4,7 @@ neither) and the named Diffrax explicit solvers a policy may be configured with.
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import ClassVar
+from typing import ClassVar, final
 
 import diffrax
 import numpy as np
@@ -36,10 +36,10 @@ _rk38_tableau = diffrax.ButcherTableau(
 )
 
 
-class RK4(diffrax.AbstractERK):
-    """The classical fourth-order Runge--Kutta method, for fixed steps."""
+class AbstractFourthOrderRK(diffrax.AbstractERK):
+    """A four-stage explicit Runge--Kutta method of order 4, for fixed steps (no
+    error estimate); a subclass gives its tableau."""
 
-    tableau: ClassVar[diffrax.ButcherTableau] = _rk4_tableau
     interpolation_cls: ClassVar[
         Callable[..., diffrax.ThirdOrderHermitePolynomialInterpolation]
     ] = diffrax.ThirdOrderHermitePolynomialInterpolation.from_k
@@ -49,8 +49,16 @@ class RK4(diffrax.AbstractERK):
         return 4
 
 
-class RK38(RK4):
-    """Kutta's fourth-order 3/8 rule, for fixed steps."""
+@final
+class RK4(AbstractFourthOrderRK):
+    """The classical fourth-order Runge--Kutta method."""
+
+    tableau: ClassVar[diffrax.ButcherTableau] = _rk4_tableau
+
+
+@final
+class RK38(AbstractFourthOrderRK):
+    """Kutta's fourth-order 3/8 rule."""
 
     tableau: ClassVar[diffrax.ButcherTableau] = _rk38_tableau
 

@@ -8,6 +8,7 @@ from gymnasium.utils.env_checker import check_env
 
 from infuser import envs
 from infuser.envs.ball_in_cup import _make_renderer
+from infuser.envs.multirate import MultiRateConfig, MultiRateEnv
 
 NAMES = envs.names()
 
@@ -151,10 +152,26 @@ def test_ball_is_at_least_three_pixels_across():
     assert rows.size >= 3 or cols.size >= 3, (rows, cols)
 
 
-def test_timestamp_jitter_keeps_streams_ordered():
-    env = envs.make("bic", render=False, jitter=0.3)
+@pytest.mark.parametrize("name", NAMES)
+def test_every_environment_checks_its_config_and_actions_alike(name):
+    env = envs.make(name, render=False)
+    assert isinstance(env, MultiRateEnv) and isinstance(env.config, MultiRateConfig)
+    bad = {"T": 0, "p_drop": 1.0, "jitter": 0.5, "image_size": 4, "max_steps": 0}
+    for field, value in bad.items():
+        with pytest.raises(ValueError, match=field):
+            envs.make(name, **{field: value})
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=rf"shape \({env.action_dim},\)"):
+        env.step(np.zeros(env.action_dim + 1))
+    with pytest.raises(ValueError, match="finite"):
+        env.step(np.full(env.action_dim, np.nan))
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_timestamp_jitter_keeps_streams_ordered(name):
+    env = envs.make(name, render=False, jitter=0.3)
     obs, _ = env.reset(seed=0)
-    h = env.config.control_dt / env.config.N
+    h = env.config.sample_dt
     times = []
     for _ in range(20):
         obs, *_ = env.step(np.zeros(env.action_space.shape))
@@ -163,7 +180,7 @@ def test_timestamp_jitter_keeps_streams_ordered():
     assert np.all(gaps > 0)
     assert gaps.std() > 0.05 * h and np.all(np.abs(gaps - h) <= 0.6 * h + 1e-12)
     with pytest.raises(ValueError, match=r"jitter must be in \[0, 0.5\)"):
-        envs.make("bic", jitter=0.5)
+        envs.make(name, jitter=0.5)
 
 
 def test_bic_environments_share_one_renderer_and_still_draw_their_own_state():

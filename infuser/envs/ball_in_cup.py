@@ -22,42 +22,33 @@ import dataclasses
 import functools
 from typing import Any
 
-import gymnasium as gym  # noqa: E402
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
+import mujoco
+import numpy as np
 
-from ..actions import ActionSpec  # noqa: E402
-from .multirate import (  # noqa: E402
-    check_config,
+from ..actions import ActionSpec
+from .multirate import (
+    MultiRateConfig,
+    MultiRateEnv,
     check_stable,
     instabilities,
-    observation,
-    observation_space,
-    sample_times,
 )
-from .rendering import make_renderer  # noqa: E402
+from .rendering import make_renderer
 
 NOMINAL_STRING = 0.3
 IN_CUP_TO_FINISH = 5
 
 
 @dataclasses.dataclass(frozen=True)
-class BallInCupConfig:
+class BallInCupConfig(MultiRateConfig):
     variable: bool = False
-    T: int = 2
-    p_drop: float = 0.0
-    image_size: int = 64
     N: int = 10
-    max_steps: int = 100
-    jitter: float = 0.0  # timestamp jitter, as a fraction of the sample spacing
-    render: bool = True
     # Append the commanded action (the last one sent, 2 channels) to each high-rate
     # sample: what any real controller knows. vBiC's force-torque reading alone
     # holds no velocity, and every interval restarts from one image.
     action_in_stream: bool = False
 
     def __post_init__(self) -> None:
-        check_config(self)
+        super().__post_init__()
         if self.N != 10:
             raise ValueError(
                 f"Ball-in-Cup samples at every 2 ms physics step of a 20 ms control "
@@ -67,6 +58,10 @@ class BallInCupConfig:
     @property
     def control_dt(self) -> float:
         return 0.02
+
+    @property
+    def samples_per_step(self) -> int:
+        return self.N
 
 
 def _pair(a: int, b: int) -> slice:
@@ -123,12 +118,15 @@ def _shared_renderer(size: int) -> mujoco.Renderer:
     return _make_renderer(_template_model(), size)
 
 
-class BallInCupEnv(gym.Env):
+class BallInCupEnv(MultiRateEnv):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 50}
     action_spec = ActionSpec(continuous=2)
+    config: BallInCupConfig
 
     def __init__(self, config: BallInCupConfig = BallInCupConfig()):
-        self.config = config
+        super().__init__(
+            config, (3 if config.variable else 4) + 2 * config.action_in_stream
+        )
         # vBiC changes mass and string length per reset, so it owns a copy; BiC only
         # reads the model and shares one (a copy carries ~10 MB of textures).
         template = _template_model()
@@ -149,22 +147,10 @@ class BallInCupEnv(gym.Env):
         self._ball_v = _pair(m.joint("ball_x").dofadr[0], m.joint("ball_z").dofadr[0])
         self._force = m.sensor("mount_force").adr[0]
         self._torque = m.sensor("mount_torque").adr[0]
-        self.sensor_dim = (3 if config.variable else 4) + 2 * config.action_in_stream
-        self.action_dim = 2
-        s = config.image_size
-        self.observation_space = observation_space(s, config.N, self.sensor_dim)
-        self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
-        self._rng = np.random.default_rng()
-        self._step = 0
-        self._in_cup = 0
-        self._image = np.zeros((s, s, 3), np.uint8)
-        self._image_t = 0.0
+        self._in_cup = 0  # consecutive steps with the ball in the cup
+        self._caught = False
 
     # -- physics ---------------------------------------------------------------
-
-    @property
-    def time(self) -> float:
-        return self._step * self.config.control_dt
 
     def _sample(self, out: np.ndarray) -> None:
         d = self.data
@@ -185,7 +171,7 @@ class BallInCupEnv(gym.Env):
         size = m.site_size[self._target, [0, 2]] - m.geom_size[self._ball_geom, 0]
         return bool(np.all(offset < size))
 
-    def privileged(self, in_cup: bool | None = None) -> dict[str, Any]:
+    def privileged(self) -> dict[str, Any]:
         d, m = self.data, self.model
         return {
             "cup_pos": d.qpos[self._cup_q].copy(),
@@ -194,12 +180,10 @@ class BallInCupEnv(gym.Env):
             "ball_vel": d.qvel[self._ball_v].copy(),
             "ball_mass": float(m.body_mass[self._ball]),
             "string_length": float(m.tendon_range[self._string, 1]),
-            "in_cup": self.in_cup() if in_cup is None else in_cup,
+            "in_cup": self._caught,
         }
 
-    def _render(self) -> np.ndarray:
-        if not self.config.render:
-            return self._image
+    def _draw(self) -> np.ndarray:
         size = self.config.image_size
         if not self.config.variable:
             renderer = _shared_renderer(size)
@@ -210,18 +194,7 @@ class BallInCupEnv(gym.Env):
         renderer.update_scene(self.data, camera="fixed")
         return renderer.render().copy()
 
-    def _timestamps(self, k0: int) -> np.ndarray:
-        c = self.config
-        return sample_times(
-            k0, c.N, self.config.control_dt / self.config.N, c.jitter, self._rng
-        )
-
-    # -- gymnasium API ---------------------------------------------------------
-
-    def reset(self, *, seed: int | None = None, options: dict | None = None):
-        super().reset(seed=seed)
-        if seed is not None:
-            self._rng = np.random.default_rng(seed)
+    def _reset_task(self) -> None:
         m, d = self.model, self.data
         if self.config.variable:
             m.body_mass[self._ball] = self._nominal_mass * self._rng.uniform(
@@ -238,36 +211,17 @@ class BallInCupEnv(gym.Env):
             mujoco.mj_forward(m, d)
             if d.ncon == 0:
                 break
-        # N samples of sensor history at rest, ending at t = 0, so every observation
-        # has the same shape; the last one is the sample at the first action.
-        xs = np.empty((self.config.N, self.sensor_dim), np.float32)
-        self._sample(xs[0])
-        xs[1:] = xs[0]
-        self._step = 0
         self._in_cup = 0
-        self._image = self._render()
-        self._image_t = 0.0
-        h = self.config.control_dt / self.config.N
-        ts = (np.arange(self.config.N) - (self.config.N - 1)) * h
-        return self._obs(True, xs, ts), self._info(self.in_cup())
+        self._caught = self.in_cup()
 
-    def _obs(self, new: bool, xs: np.ndarray, ts: np.ndarray) -> dict[str, Any]:
-        return observation(self._image, new, self._image_t, xs, ts)
+    def _action(self, action: Any) -> np.ndarray:
+        return np.clip(super()._action(action), -1.0, 1.0)
 
-    def _info(self, in_cup: bool) -> dict[str, Any]:
-        return {"privileged": self.privileged(in_cup), "step": self._step}
-
-    def step(self, action):
-        a = np.clip(np.asarray(action, np.float64).reshape(2), -1.0, 1.0)
-        if not np.all(np.isfinite(a)):
-            raise ValueError(f"action must be finite, got {action!r}.")
-        self.data.ctrl[:] = a
-        N = self.config.N
-        xs = np.empty((N, self.sensor_dim), np.float32)
-        ts = self._timestamps(self._step * N)
+    def _advance(self, action: np.ndarray, xs: np.ndarray) -> None:
         m, d, variable = self.model, self.data, self.config.variable
+        d.ctrl[:] = action
         unstable = instabilities(d)
-        for k in range(N):
+        for k in range(self.config.N):
             mujoco.mj_step(m, d)
             if variable:
                 # mj_step leaves sensors at the pre-step state; the force reading
@@ -275,22 +229,11 @@ class BallInCupEnv(gym.Env):
                 mujoco.mj_forward(m, d)
             self._sample(xs[k])
         check_stable(d, unstable)
-        self._step += 1
-        caught = self.in_cup()
-        self._in_cup = self._in_cup + 1 if caught else 0
-        reward = 1.0 if caught else -0.05
-        terminated = self._in_cup >= IN_CUP_TO_FINISH
-        truncated = not terminated and self._step >= self.config.max_steps
-        new = False
-        if self._step % self.config.T == 0 and self._rng.random() >= self.config.p_drop:
-            self._image = self._render()
-            self._image_t = self.time
-            new = True
-        obs = self._obs(new, xs, ts)
-        return obs, reward, terminated, truncated, self._info(caught)
 
-    def render(self):
-        return self._render()
+    def _reward(self) -> tuple[float, bool]:
+        self._caught = self.in_cup()
+        self._in_cup = self._in_cup + 1 if self._caught else 0
+        return (1.0 if self._caught else -0.05), self._in_cup >= IN_CUP_TO_FINISH
 
     def close(self):
         # BiC's renderer is shared by the process and stays open.

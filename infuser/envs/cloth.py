@@ -38,20 +38,17 @@ import functools
 from pathlib import Path
 from typing import Any
 
-import gymnasium as gym  # noqa: E402
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
+import mujoco
+import numpy as np
 
-from ..actions import ActionSpec  # noqa: E402
-from .multirate import (  # noqa: E402
-    check_config,
+from ..actions import ActionSpec
+from .multirate import (
+    MultiRateConfig,
+    MultiRateEnv,
     check_stable,
     instabilities,
-    observation,
-    observation_space,
-    sample_times,
 )
-from .rendering import make_renderer  # noqa: E402
+from .rendering import make_renderer
 
 PHYSICS_DT = 0.002
 STEP_LENGTH = 0.02  # metres of target motion per unit action per control step
@@ -108,21 +105,17 @@ _SCENE = f"""
 
 
 @dataclasses.dataclass(frozen=True)
-class ClothConfig:
+class ClothConfig(MultiRateConfig):
     T: int = 10
-    p_drop: float = 0.0
-    image_size: int = 64
+    max_steps: int = 120
     reward_size: int = 128  # the segmentation renders: ~300 block pixels
     N: int = 20
     # Take a high-rate sample every `sensor_every` physics steps: 1 is the full
     # 500 Hz; 5 gives 100 Hz, five times fewer CDE steps per window to train.
     sensor_every: int = 1
-    max_steps: int = 120
-    jitter: float = 0.0  # timestamp jitter, as a fraction of the sample spacing
-    render: bool = True
 
     def __post_init__(self) -> None:
-        check_config(self)
+        super().__post_init__()
         if self.reward_size < 16:
             raise ValueError(f"reward_size must be >= 16, got {self.reward_size}.")
         if not 2 <= self.N <= 100:
@@ -142,6 +135,10 @@ class ClothConfig:
     @property
     def samples_per_step(self) -> int:
         return self.N // self.sensor_every
+
+    @property
+    def sample_dt(self) -> float:
+        return self.sensor_every * PHYSICS_DT
 
 
 def _kinova_dir() -> Path:
@@ -253,13 +250,14 @@ def _shared_renderer(size: int, segmentation: bool) -> mujoco.Renderer:
     return renderer
 
 
-class ClothEnv(gym.Env):
+class ClothEnv(MultiRateEnv):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 25}
     # Move x, y, z, then the gripper (stored as 0/1, taken as open/close logits).
     action_spec = ActionSpec(continuous=3, binary=1)
+    config: ClothConfig
 
     def __init__(self, config: ClothConfig = ClothConfig()):
-        self.config = config
+        super().__init__(config, SENSOR_DIM)
         # Each environment owns a model copy: grasping rewrites constraint anchors.
         self.model = copy.deepcopy(_template_model())
         m = self.model
@@ -279,21 +277,10 @@ class ClothEnv(gym.Env):
             [m.equality(f"grasp_{i}").id for i in range(len(self._verts))]
         )
         self._verts_rest = m.body_pos[self._verts].copy()
-        self.sensor_dim = SENSOR_DIM
-        self.action_dim = 5
-        s = config.image_size
-        self.observation_space = observation_space(
-            s, config.samples_per_step, SENSOR_DIM
-        )
-        self.action_space = gym.spaces.Box(-1.0, 1.0, (5,), np.float32)
-        self._rng = np.random.default_rng()
-        self._step = 0
         self._target = HOME.copy()
         self._closed = False
         self._block_pixels = 1
         self._coverage = 0.0
-        self._image = np.zeros((s, s, 3), np.uint8)
-        self._image_t = 0.0
         self._seg_option = mujoco.MjvOption()
         self._seg_option.geomgroup[ARM_GROUP] = 0
         self._total_option = mujoco.MjvOption()
@@ -301,10 +288,6 @@ class ClothEnv(gym.Env):
         self._total_option.flexgroup[:] = 0
 
     # -- physics ---------------------------------------------------------------
-
-    @property
-    def time(self) -> float:
-        return self._step * self.config.control_dt
 
     def grip_point(self) -> np.ndarray:
         return self.data.site_xpos[self._ik.site].copy()
@@ -372,24 +355,12 @@ class ClothEnv(gym.Env):
             "coverage": self._coverage,
         }
 
-    def _render(self) -> np.ndarray:
-        if not self.config.render:
-            return self._image
+    def _draw(self) -> np.ndarray:
         renderer = _shared_renderer(self.config.image_size, False)
         renderer.update_scene(self.data, camera="front")
         return renderer.render().copy()
 
-    def _timestamps(self, k0: int) -> np.ndarray:
-        c = self.config
-        h = c.sensor_every * PHYSICS_DT
-        return sample_times(k0, c.samples_per_step, h, c.jitter, self._rng)
-
-    # -- gymnasium API ---------------------------------------------------------
-
-    def reset(self, *, seed: int | None = None, options: dict | None = None):
-        super().reset(seed=seed)
-        if seed is not None:
-            self._rng = np.random.default_rng(seed)
+    def _reset_task(self) -> None:
         m, d = self.model, self.data
         mujoco.mj_resetData(m, d)
         block, cloth = _layout(self._rng)
@@ -408,39 +379,25 @@ class ClothEnv(gym.Env):
         # Invariant from here on: mj_step1 has run for the current state, so the
         # kinematics (grip point, vertex positions) are those of the present.
         mujoco.mj_forward(m, d)
-        self._step = 0
         self._block_pixels = int(self._segment(self._total_option).sum())
         if self._block_pixels == 0:
             raise RuntimeError("The block is outside the reward camera's view.")
         self._coverage = self.coverage()
-        M, h = self.config.samples_per_step, self.config.sensor_every * PHYSICS_DT
-        xs = np.empty((M, SENSOR_DIM), np.float32)
-        self._sample(xs[0])
-        xs[1:] = xs[0]
-        self._image = self._render()
-        self._image_t = 0.0
-        ts = (np.arange(M) - (M - 1)) * h
-        return self._obs(True, xs, ts), self._info()
 
-    def _obs(self, new: bool, xs: np.ndarray, ts: np.ndarray) -> dict[str, Any]:
-        return observation(self._image, new, self._image_t, xs, ts)
-
-    def _info(self) -> dict[str, Any]:
-        return {"privileged": self.privileged(), "step": self._step}
-
-    def step(self, action):
+    def _action(self, action: Any) -> np.ndarray:
         a = np.asarray(action, np.float64)
         if a.shape != (5,):
             raise ValueError(
                 f"action must have shape (5,) (move x, y, z, open and close logits), "
                 f"got shape {a.shape}."
             )
-        if not np.all(np.isfinite(a)):
-            raise ValueError(f"action must be finite, got {action!r}.")
-        m, d = self.model, self.data
-        move = np.clip(a[:3], -1.0, 1.0) * STEP_LENGTH
+        return super()._action(a)
+
+    def _advance(self, action: np.ndarray, xs: np.ndarray) -> None:
+        m, d, c = self.model, self.data, self.config
+        move = np.clip(action[:3], -1.0, 1.0) * STEP_LENGTH
         self._target = np.clip(self._target + move, WORKSPACE[0], WORKSPACE[1])
-        close = bool(a[4] > a[3])
+        close = bool(action[4] > action[3])
         if close:
             self._grasp()
         elif self._closed:
@@ -448,10 +405,6 @@ class ClothEnv(gym.Env):
         self._closed = close
         d.ctrl[self._finger_ctrl] = FINGER_CLOSED if close else FINGER_OPEN
         d.ctrl[self._arm_ctrl] = d.qpos[self._ik.qadr] + self._ik.step(d, self._target)
-        c = self.config
-        M = c.samples_per_step
-        xs = np.empty((M, SENSOR_DIM), np.float32)
-        ts = self._timestamps(self._step * M)
         unstable = instabilities(d)
         for k in range(c.N):
             mujoco.mj_step2(m, d)
@@ -459,19 +412,11 @@ class ClothEnv(gym.Env):
             if (k + 1) % c.sensor_every == 0:
                 self._sample(xs[(k + 1) // c.sensor_every - 1])
         check_stable(d, unstable)
-        self._step += 1
+
+    def _reward(self) -> tuple[float, bool]:
         # The reward is a render too: render=False turns off only the images.
         self._coverage = self.coverage()
-        new = False
-        if self._step % self.config.T == 0 and self._rng.random() >= self.config.p_drop:
-            self._image = self._render()
-            self._image_t = self.time
-            new = True
-        truncated = self._step >= self.config.max_steps
-        return self._obs(new, xs, ts), self._coverage, False, truncated, self._info()
-
-    def render(self):
-        return self._render()
+        return self._coverage, False
 
 
 def _layout(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
