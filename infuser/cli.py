@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+import jax
 import numpy as np
 from rich.console import Console
 
@@ -26,6 +27,7 @@ from .ensemble import load_policy
 from .evaluate import evaluate_checkpoint, expert_rollouts, summarise
 from .experts import make_expert
 from .presets import PRESETS
+from .sharding import initialize, is_writer
 from .train import TrainConfig, train
 from .video import write_video
 
@@ -92,6 +94,12 @@ def _policy_config(args, eps):
 
 
 def cmd_train(args) -> dict[str, Any]:
+    devices = args.devices or 1
+    if args.processes > 1:
+        if args.coordinator is None:
+            raise ValueError("--processes > 1 needs --coordinator host:port.")
+        initialize(args.coordinator, args.processes, args.process_id)
+        devices = args.devices or jax.device_count()
     eps = _episodes(args)
     pc = _policy_config(args, eps)
     tc = TrainConfig(
@@ -104,7 +112,7 @@ def cmd_train(args) -> dict[str, Any]:
         checkpoint_every=args.checkpoint_every,
         seeds=args.seeds,
         seed=args.seed,
-        devices=args.devices,
+        devices=devices,
         p_drop=args.p_drop,
         stall_epochs=args.stall_epochs,
         stop_epochs=args.stop_epochs,
@@ -112,6 +120,9 @@ def cmd_train(args) -> dict[str, Any]:
     out = Path(args.out)
     t = time.perf_counter()
     train(out, pc, tc, eps, resume=args.resume, init_from=args.init_from)
+    if not is_writer():
+        # Process 0 writes the run's files, and may still be writing them.
+        return {"run_dir": str(out), "process": jax.process_index()}
     rows = runs.read_jsonl(out / runs.METRICS)
     last = rows[-1] if rows else {}
     summary = {
@@ -607,9 +618,19 @@ def _add_train(sub: Any) -> None:
     t.add_argument(
         "--devices",
         type=int,
-        default=1,
-        help="split the ensemble and the batch over this many devices",
+        default=None,
+        help="split the ensemble and the batch over this many devices (default 1; "
+        "with --processes, every process's)",
     )
+    mh = t.add_argument_group(
+        "several processes (jax.distributed): start one per host, each with the "
+        "same arguments but its own --process-id"
+    )
+    mh.add_argument(
+        "--coordinator", default=None, help="host:port where process 0 listens"
+    )
+    mh.add_argument("--processes", type=int, default=1)
+    mh.add_argument("--process-id", type=int, default=0)
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--p-drop", type=float, default=0.0)
     t.add_argument("--stall-epochs", type=int, default=50)

@@ -125,7 +125,7 @@ def _linear(tau: Float[Array, " M"], y: Float[Array, "M C"]) -> Float[Array, "M-
 
 
 def interval_path(
-    kind: Kind, tau: Float[Array, " M"], x: Float[Array, "M n"]
+    kind: str, tau: Float[Array, " M"], x: Float[Array, "M n"]
 ) -> PiecewisePath:
     """The control path over one control interval from that interval's samples only
     (both end samples included)."""

@@ -81,7 +81,7 @@ class Normaliser(eqx.Module):
             u_std=jnp.asarray(_safe_std(u.std(0))),
         )
 
-    def image(self, pixels: Array) -> Float[Array, "H W C"]:
+    def image(self, pixels: Array) -> Float[Array, "*B H W C"]:
         mean, std = jax.lax.stop_gradient((self.image_mean, self.image_std))
         img = pixels.astype(jnp.float32) / 255.0
         return (img - _along_last(mean, img)) / _along_last(std, img)

@@ -16,7 +16,7 @@ import dataclasses
 from collections.abc import Mapping, Sequence
 
 import numpy as np
-from jaxtyping import Bool, Float, Int, UInt8
+from jaxtyping import Bool, Float, Int, Real
 
 _NOT_1D = "Stream `{name}`: timestamps must be one-dimensional, got shape {shape}."
 _EMPTY = "Stream `{name}` is empty: at least one sample is required."
@@ -36,7 +36,10 @@ _NAN_V = "Stream `{name}`: values must be finite, found NaN or inf at sample {i}
 class Stream:
     """Timestamped samples of one signal: `values[i]` was measured at `t[i]`."""
 
-    t: Float[np.ndarray, " K"]
+    # (K,) float64, strictly increasing, and values (K, ...): a stream is built
+    # from a user's data, so __post_init__ checks both with errors that say what
+    # was wrong, rather than the annotations at run time.
+    t: np.ndarray
     values: np.ndarray
     name: str = "stream"
 
@@ -149,7 +152,7 @@ class Windows:
     up to the last action, tau = T-1: the BC loss integrates over [0, T-1].
     """
 
-    image: UInt8[np.ndarray, "B H W C"]
+    image: Real[np.ndarray, "B H W C"]  # uint8 from an environment
     image_age: Int[np.ndarray, " B"]
     tau: Float[np.ndarray, "B K"]
     x: Float[np.ndarray, "B K n"]

@@ -44,7 +44,15 @@ from .loss import batch_loss_embedded
 from .nn import pool_images
 from .normalise import Normaliser
 from .policies import AbstractPolicy, embed_batch, passed_memory
-from .sharding import make_mesh, put_batch, put_members
+from .sharding import (
+    agree,
+    is_writer,
+    make_mesh,
+    put_batch,
+    put_members,
+    put_replicated,
+    to_host,
+)
 from .streams import Episode, Windows, make_windows
 
 
@@ -258,12 +266,18 @@ def _held_out(models: AbstractPolicy, windows: Windows) -> _Arrays:
     return _Arrays.of(windows, models.encoder.pool, memory=models.config.memory > 0)
 
 
-def _held_out_loss(models: AbstractPolicy, arrays: _Arrays, chunk: int) -> np.ndarray:
+def _held_out_loss(
+    models: AbstractPolicy, arrays: _Arrays, chunk: int, mesh: Any = None
+) -> np.ndarray:
     n = len(arrays.u)
     total = None
     for lo in range(0, n, chunk):
         idx = np.arange(lo, min(lo + chunk, n))
-        part = np.asarray(_eval_loss(models, *arrays.gather(idx))) * len(idx)
+        batch = arrays.gather(idx)
+        if mesh is not None and jax.process_count() > 1:
+            # Host arrays cannot meet arrays that span processes in one call.
+            batch = put_replicated(batch, mesh)
+        part = to_host(_eval_loss(models, *batch)) * len(idx)
         total = part if total is None else total + part
     assert total is not None
     return total / n
@@ -394,7 +408,9 @@ def _save(
         "step": step,
         "schedule": schedule.to_json(),
     }
-    ckpt.save(run_dir / runs.CHECKPOINT, header, (models, opt_state))
+    state = to_host((models, opt_state))
+    if is_writer():
+        ckpt.save(run_dir / runs.CHECKPOINT, header, state)
 
 
 def load_train_state(path: str | Path):
@@ -492,13 +508,13 @@ def train(
             # The step runs asynchronously: gather the next batch meanwhile.
             if step + 1 < cfg.max_steps:
                 batch = feed.batch(step + 1)
-            loss = np.asarray(loss, np.float64)
+            loss = np.asarray(to_host(loss), np.float64)
             if not np.all(np.isfinite(loss)):
                 raise FloatingPointError(
                     f"Training loss became non-finite at step {step}: {loss.tolist()}."
                 )
             step += 1
-            schedule.seconds += time.perf_counter() - t_step
+            schedule.seconds += agree(time.perf_counter() - t_step)
             schedule.epoch_sum += loss
             schedule.epoch_steps += 1
             if step % steps_per_epoch == 0:
@@ -511,7 +527,7 @@ def train(
                 rate = (step - s_last) / max(now - t_last, 1e-9)
                 t_last, s_last = now, step
                 test = (
-                    _held_out_loss(models, test_arrays, 256).tolist()
+                    _held_out_loss(models, test_arrays, 256, mesh).tolist()
                     if test_arrays is not None
                     else None
                 )
@@ -525,7 +541,8 @@ def train(
                     "lr": lr.tolist(),
                     "steps_per_s": rate,
                 }
-                runs.append_jsonl(run_dir / runs.METRICS, row)
+                if is_writer():
+                    runs.append_jsonl(run_dir / runs.METRICS, row)
                 bar.update(task, rate=f"{rate:.1f}")
             # A held-out reading may just have stopped the run: save it now.
             stop = _why_stopped(cfg, schedule, step)
@@ -537,7 +554,7 @@ def train(
                 loss=f"{float(np.mean(loss)):.4g}",
                 lr=f"{float(np.mean(lr)):.2g}",
             )
-    return models
+    return to_host(models) if jax.process_count() > 1 else models
 
 
 def _resumed(
@@ -553,7 +570,8 @@ def _resumed(
         )
     step = int(header["step"])
     # Rows logged after the checkpoint are redone from it.
-    runs.keep_jsonl(run_dir / runs.METRICS, lambda r: r["step"] <= step)
+    if is_writer():
+        runs.keep_jsonl(run_dir / runs.METRICS, lambda r: r["step"] <= step)
     return models, opt_state, step, _Schedule.from_json(header["schedule"])
 
 
@@ -588,11 +606,12 @@ def _fresh(
         epoch_sum=np.zeros(E),
         epoch_steps=0,
     )
-    ckpt.write_json_atomic(
-        run_dir / runs.CONFIG,
-        {"policy": policy_cfg.to_json(), "train": dataclasses.asdict(cfg)},
-    )
-    runs.write_jsonl(run_dir / runs.METRICS, [])
+    if is_writer():
+        ckpt.write_json_atomic(
+            run_dir / runs.CONFIG,
+            {"policy": policy_cfg.to_json(), "train": dataclasses.asdict(cfg)},
+        )
+        runs.write_jsonl(run_dir / runs.METRICS, [])
     return models, opt_state, schedule
 
 

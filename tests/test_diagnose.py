@@ -38,7 +38,7 @@ def test_dataset_inputs_are_what_a_live_rollout_sees(tmp_path, previous):
                 features(
                     [s[None] for s in shown],
                     obs["x"][None],
-                    [since],
+                    np.array([since]),
                     [s[None] for s in before] if previous else None,
                     np.array([has]),
                 )

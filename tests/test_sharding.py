@@ -1,5 +1,6 @@
 """Training split over 1, 2 and 4 devices (the ensemble on a seed axis, each
-member's batch on a batch axis) gives the weights one device gives.
+member's batch on a batch axis), and over two processes on this machine
+(jax.distributed, CPU collectives over Gloo), gives the weights one device gives.
 
 XLA fixes the CPU's device count when JAX starts, so each run is its own process
 with `--xla_force_host_platform_device_count=4`.
@@ -7,16 +8,32 @@ with `--xla_force_host_platform_device_count=4`.
 
 import json
 import os
+import socket
 import subprocess
 import sys
 import textwrap
 
 import numpy as np
 
-SCRIPT = textwrap.dedent(
+ONE_PROCESS = """
+import sys
+import jax
+devices, out = int(sys.argv[1]), sys.argv[2]
+assert jax.device_count() == 4, jax.devices()
+"""
+# Each process sees one CPU device of its own; the run's mesh spans both.
+TWO_PROCESSES = """
+import sys
+from infuser.sharding import initialize
+out, port, pid = sys.argv[2], sys.argv[3], int(sys.argv[4])
+initialize(f"127.0.0.1:{port}", 2, pid)
+import jax
+assert jax.device_count() == 2 and jax.local_device_count() == 1, jax.devices()
+devices = 2
+"""
+TRAIN = textwrap.dedent(
     """
-    import json, sys
-    import jax
+    import json
     import numpy as np
     from infuser.actions import ActionSpec
     from infuser.config import EncoderConfig, PolicyConfig
@@ -24,8 +41,6 @@ SCRIPT = textwrap.dedent(
     from infuser.envs import OscillatorConfig
     from infuser.train import TrainConfig, train
 
-    devices, out = int(sys.argv[1]), sys.argv[2]
-    assert jax.device_count() == 4, jax.devices()
     env = OscillatorConfig(image_size=8, N=3, max_steps=12)
     eps = collect_episodes("oscillator", env, 4)
     result = {}
@@ -47,20 +62,64 @@ SCRIPT = textwrap.dedent(
 )
 
 
+def _parse(stdout: str) -> dict[str, list[np.ndarray]]:
+    # The last JSON line: JAX's distributed runtime may log after it.
+    line = [x for x in stdout.splitlines() if x.startswith("{")][-1]
+    got = json.loads(line)
+    return {k: [np.asarray(a) for a in v] for k, v in got.items()}
+
+
 def _weights(devices: int, tmp_path) -> dict[str, list[np.ndarray]]:
     """Weights after training without memory ("0") and with ("2")."""
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")
     env["JAX_PLATFORMS"] = "cpu"
     out = subprocess.run(
-        [sys.executable, "-c", SCRIPT, str(devices), str(tmp_path)],
+        [sys.executable, "-c", ONE_PROCESS + TRAIN, str(devices), str(tmp_path)],
         env=env,
         capture_output=True,
         text=True,
         timeout=600,
     )
     assert out.returncode == 0, out.stderr[-3000:]
-    got = json.loads(out.stdout.strip().splitlines()[-1])
-    return {k: [np.asarray(a) for a in v] for k, v in got.items()}
+    return _parse(out.stdout)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _two_process_weights(tmp_path) -> list[dict[str, list[np.ndarray]]]:
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    env["JAX_PLATFORMS"] = "cpu"
+    port = str(_free_port())
+    tmp_path.mkdir(parents=True)
+    # Output to files, not pipes: a process blocked on a full pipe would miss the
+    # other's shutdown barrier.
+    logs = [tmp_path / f"process{pid}.out" for pid in (0, 1)]
+    procs = []
+    for pid, log in enumerate(logs):
+        with log.open("w") as f:
+            procs.append(
+                subprocess.Popen(
+                    [sys.executable, "-c", TWO_PROCESSES + TRAIN, "2", str(tmp_path)]
+                    + [port, str(pid)],
+                    env=env,
+                    stdout=f,
+                    stderr=subprocess.STDOUT,
+                    text=True,
+                )
+            )
+    try:
+        codes = [p.wait(timeout=600) for p in procs]
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+    texts = [log.read_text() for log in logs]
+    assert codes == [0, 0], [t[-3000:] for t in texts]
+    return [_parse(t) for t in texts]
 
 
 def test_training_on_two_and_four_devices_gives_one_devices_weights(tmp_path):
@@ -80,3 +139,15 @@ def test_training_on_two_and_four_devices_gives_one_devices_weights(tmp_path):
 def _losses(run):
     lines = (run / "metrics.jsonl").read_text().splitlines()
     return np.asarray([json.loads(x)["train_loss"] for x in lines])
+
+
+def test_training_over_two_processes_gives_one_processes_weights(tmp_path):
+    one = _weights(1, tmp_path / "1")
+    both = _two_process_weights(tmp_path / "two")
+    for memory in ("0", "2"):
+        for got in both:  # each process ends with the whole ensemble
+            assert len(got[memory]) == len(one[memory])
+            for a, b in zip(one[memory], got[memory], strict=True):
+                np.testing.assert_allclose(a, b, rtol=2e-4, atol=2e-5)
+        rows = [_losses(tmp_path / d / f"m{memory}") for d in ("1", "two")]
+        np.testing.assert_allclose(rows[0], rows[1], rtol=2e-4)

@@ -141,10 +141,13 @@ class BallInCupEnv(MultiRateEnv):
         self._ball_geom = m.geom("ball").id
         # x and z joints are declared together, so each pair is a contiguous slice
         # (slices are several times cheaper than fancy indexing on the hot path).
-        self._cup_q = _pair(m.joint("cup_x").qposadr[0], m.joint("cup_z").qposadr[0])
-        self._cup_v = _pair(m.joint("cup_x").dofadr[0], m.joint("cup_z").dofadr[0])
-        self._ball_q = _pair(m.joint("ball_x").qposadr[0], m.joint("ball_z").qposadr[0])
-        self._ball_v = _pair(m.joint("ball_x").dofadr[0], m.joint("ball_z").dofadr[0])
+        joints = ("cup_x", "cup_z", "ball_x", "ball_z")
+        q = {j: int(m.joint(j).qposadr[0]) for j in joints}
+        v = {j: int(m.joint(j).dofadr[0]) for j in joints}
+        self._cup_q = _pair(q["cup_x"], q["cup_z"])
+        self._cup_v = _pair(v["cup_x"], v["cup_z"])
+        self._ball_q = _pair(q["ball_x"], q["ball_z"])
+        self._ball_v = _pair(v["ball_x"], v["ball_z"])
         self._force = m.sensor("mount_force").adr[0]
         self._torque = m.sensor("mount_torque").adr[0]
         self._in_cup = 0  # consecutive steps with the ball in the cup

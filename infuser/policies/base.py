@@ -302,7 +302,7 @@ def online_step(
     xn = policy.norm.x(x)
     taus = jnp.concatenate([carry.last_tau[None], tau])
     xs = jnp.concatenate([carry.last_x[None], xn])
-    path = interval_path(policy.config.interpolation, taus, xs)  # type: ignore[arg-type]
+    path = interval_path(policy.config.interpolation, taus, xs)
     c = context(policy, carry.z_s, carry.memory)
     state, _, u = advance(policy, c, carry.state, path)
     return OnlineState(carry.z_s, carry.memory, state, tau[-1], xn[-1]), u
