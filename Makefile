@@ -10,12 +10,12 @@ BENCH_STAMP := $(VENV)/.installed-reference
 $(STAMP): pyproject.toml requirements.lock
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip==25.3
-	$(BIN)/python -m pip install --quiet -c requirements.lock -e '.[dev]'
+	$(BIN)/python -m pip install --quiet -c requirements.lock -e '.[dev,ray]'
 	touch $(STAMP)
 
 # The benchmarks also install the optional PyTorch/torchcde reference they compare to.
 $(BENCH_STAMP): $(STAMP)
-	$(BIN)/python -m pip install --quiet -c requirements.lock -e '.[dev,reference]'
+	$(BIN)/python -m pip install --quiet -c requirements.lock -e '.[dev,ray,reference]'
 	touch $(BENCH_STAMP)
 
 setup: $(STAMP)

@@ -25,6 +25,7 @@ from .diagnose import IMAGE_SHOWS, CeilingConfig, dataset_arrays, train_ceiling
 from .diagnose import rollouts as ceiling_rollouts
 from .ensemble import load_policy
 from .evaluate import evaluate_checkpoint, expert_rollouts, summarise
+from .executors import EXECUTORS, make_executor
 from .experts import make_expert
 from .presets import PRESETS
 from .sharding import initialize, is_writer
@@ -455,24 +456,25 @@ def _grid(args):
             log=console.print,
             workers=args.workers,
         )
+        executor = make_executor(args.executor, args.ray_address, args.cpus_per_cell)
     except (ValueError, DatasetError) as e:
         raise SystemExit(str(e)) from None
-    return grid, models
+    return grid, models, executor
 
 
 def cmd_experiment_throttled(args) -> None:
-    grid, models = _grid(args)
+    grid, models, executor = _grid(args)
     try:
         Ts = [int(t) for t in args.T.split(",")] if args.T else list(grid.proto.Ts)
         # Checked, then collected, then trained: a bad --T costs no collection.
-        grid.throttled(models, Ts)
+        grid.throttled(models, Ts, executor)
     except ValueError as e:
         raise SystemExit(f"--T {args.T}: {e}") from None
     console.print(f"throttled grid complete under {grid.dir}")
 
 
 def cmd_experiment_dropped(args) -> None:
-    grid, models = _grid(args)
+    grid, models, executor = _grid(args)
     from .experiment import check_drop_modes
 
     modes = tuple(m.strip() for m in args.modes.split(","))
@@ -480,7 +482,7 @@ def cmd_experiment_dropped(args) -> None:
         check_drop_modes(modes)
     except ValueError as e:
         raise SystemExit(f"--modes {args.modes}: {e}") from None
-    grid.dropped(models, modes)
+    grid.dropped(models, modes, executor)
     console.print(f"dropped grid complete under {grid.dir}")
 
 
@@ -747,6 +749,24 @@ def _add_experiment(sub: Any) -> None:
         g.add_argument("--preset", default="cpu", help=", ".join(PRESETS))
         g.add_argument("--root", default="runs/experiments")
         g.add_argument("--workers", type=int, default=2, help="collection workers")
+        g.add_argument(
+            "--executor",
+            default="local",
+            choices=EXECUTORS,
+            help="where the cells train: here, in order, or as Ray tasks",
+        )
+        g.add_argument(
+            "--ray-address",
+            default=None,
+            help="a running Ray cluster ('auto', 'ray://host:10001'); default: "
+            "start one on this machine",
+        )
+        g.add_argument(
+            "--cpus-per-cell",
+            type=float,
+            default=1.0,
+            help="CPUs Ray reserves for each cell",
+        )
         if name == "throttled":
             g.add_argument(
                 "--T", default=None, help="comma-separated (default: the paper's)"

@@ -26,7 +26,7 @@ import platform
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -46,6 +46,44 @@ from .train import TrainConfig, stop_reason, train
 
 def grid_dir(root: str | Path, env: str, preset_name: str) -> Path:
     return Path(root) / f"{env}-{preset_name}"
+
+
+@dataclasses.dataclass(frozen=True)
+class Cell:
+    """One training run of a grid. `after`: the positions, in the grid's list of
+    cells, of the cells whose weights this one warm-starts from."""
+
+    label: str
+    run_dir: Path
+    model: str
+    T: int
+    steps: int
+    lr: float
+    constant_lr: bool
+    init_from: Path | None = None
+    p_drop: float = 0.0
+    track: bool = True
+    after: tuple[int, ...] = ()
+
+
+@dataclasses.dataclass(frozen=True)
+class GridSpec:
+    """What rebuilds a Grid in another process (an executor's worker)."""
+
+    root: Path
+    env: str
+    exp: ExperimentPreset
+    seeds: int
+
+    def grid(self, log: Callable[[str], None] = print) -> Grid:
+        return Grid(self.root, self.env, self.exp, seeds=self.seeds, log=log)
+
+
+@runtime_checkable
+class Executor(Protocol):
+    """Runs a grid's cells, each after the cells it warm-starts from."""
+
+    def run(self, spec: GridSpec, cells: list[Cell]) -> list[dict[str, Any]]: ...
 
 
 class Grid:
@@ -70,6 +108,7 @@ class Grid:
             protocol(env), **exp.protocol_overrides.get(env, {})
         )
         self.env, self.exp, self.seeds, self.log = env, exp, seeds, log
+        self.root = Path(root)
         self.dir = grid_dir(root, env, exp.name)
         self.data = runs.data_dir(self.dir)
         cfg = dataclasses.replace(
@@ -255,28 +294,18 @@ class Grid:
     def t0_dir(self, model: str) -> Path:
         return runs.throttled(self.dir, model, self.proto.Ts[0])
 
-    def throttled(self, models: list[str], Ts: list[int]) -> None:
+    def throttled_cells(self, models: list[str], Ts: list[int]) -> list[Cell]:
+        """Every model at T0, then at each larger T warm-started from its T0."""
         T0 = self.proto.Ts[0]
         if not Ts or min(Ts) < T0:
             raise ValueError(f"T must be >= T0 = {T0} for {self.env}, got {Ts}.")
         _check_models(models)
-        self.collect()
-        # Every model at T0 first: the larger T warm-start from those weights.
-        for T in sorted(set(Ts) | {T0}):
-            for model in models:
-                self.log(f"{self.env} throttled {model} T={T}")
-                if T == T0:
-                    self._tracked_run(
-                        self.t0_dir(model),
-                        model,
-                        T0,
-                        self.exp.steps_t0,
-                        self.proto.lr_t0,
-                        self.proto.constant_lr_t0,
-                        None,
-                    )
-                else:
-                    self._tracked_run(
+        cells = [self._t0_cell(model) for model in models]
+        for T in sorted(set(Ts) - {T0}):
+            for i, model in enumerate(models):
+                cells.append(
+                    Cell(
+                        f"{self.env} throttled {model} T={T}",
                         runs.throttled(self.dir, model, T),
                         model,
                         T,
@@ -284,27 +313,91 @@ class Grid:
                         self.proto.lr_finetune,
                         False,
                         self.t0_dir(model) / runs.CHECKPOINT,
+                        after=(i,),
                     )
+                )
+        return cells
 
-    def dropped(self, models: list[str], modes: tuple[str, ...] = DROP_MODES) -> None:
-        check_drop_modes(modes)
+    def dropped_cells(self, models: list[str]) -> list[Cell]:
+        """Every model at T0, then its fine-tune at p_drop 0.1."""
         _check_models(models)
-        T0 = self.proto.Ts[0]
-        self.throttled(models, [T0])
-        for model in models:
-            self.log(f"{self.env} dropped {model}: fine-tune at p_drop 0.1")
-            ft = runs.dropped_finetune(self.dir, model)
-            self._tracked_run(
-                ft,
-                model,
-                T0,
-                self.exp.steps_finetune,
-                self.proto.lr_finetune,
-                False,
-                self.t0_dir(model) / runs.CHECKPOINT,
-                p_drop=0.1,
-                track=False,
+        cells = [self._t0_cell(model) for model in models]
+        for i, model in enumerate(models):
+            cells.append(
+                Cell(
+                    f"{self.env} dropped {model}: fine-tune at p_drop 0.1",
+                    runs.dropped_finetune(self.dir, model),
+                    model,
+                    self.proto.Ts[0],
+                    self.exp.steps_finetune,
+                    self.proto.lr_finetune,
+                    False,
+                    self.t0_dir(model) / runs.CHECKPOINT,
+                    p_drop=0.1,
+                    track=False,
+                    after=(i,),
+                )
             )
+        return cells
+
+    def _t0_cell(self, model: str) -> Cell:
+        T0 = self.proto.Ts[0]
+        return Cell(
+            f"{self.env} throttled {model} T={T0}",
+            self.t0_dir(model),
+            model,
+            T0,
+            self.exp.steps_t0,
+            self.proto.lr_t0,
+            self.proto.constant_lr_t0,
+        )
+
+    def run_cell(self, cell: Cell) -> dict[str, Any]:
+        """One cell's training run with its evaluations (skipped when its result is
+        written, resumed when it was interrupted); its result."""
+        self.log(cell.label)
+        return self._tracked_run(
+            cell.run_dir,
+            cell.model,
+            cell.T,
+            cell.steps,
+            cell.lr,
+            cell.constant_lr,
+            cell.init_from,
+            p_drop=cell.p_drop,
+            track=cell.track,
+        )
+
+    def run(self, cells: list[Cell], executor: Executor | None = None) -> None:
+        """The cells in order here, or on `executor` (infuser.executors), which
+        starts a cell once the cells it warm-starts from are done."""
+        self.collect()
+        if executor is None:
+            for cell in cells:
+                self.run_cell(cell)
+        else:
+            executor.run(self.spec(), cells)
+
+    def spec(self) -> GridSpec:
+        """What rebuilds this grid in another process."""
+        return GridSpec(self.root, self.env, self.exp, self.seeds)
+
+    def throttled(
+        self, models: list[str], Ts: list[int], executor: Executor | None = None
+    ) -> None:
+        self.run(self.throttled_cells(models, Ts), executor)
+
+    def dropped(
+        self,
+        models: list[str],
+        modes: tuple[str, ...] = DROP_MODES,
+        executor: Executor | None = None,
+    ) -> None:
+        check_drop_modes(modes)
+        self.run(self.dropped_cells(models), executor)
+        T0 = self.proto.Ts[0]
+        for model in models:
+            ft = runs.dropped_finetune(self.dir, model)
             for mode in modes:
                 for p in self.exp.drop_grid:
                     path = runs.dropped_result(self.dir, model, mode, p)
