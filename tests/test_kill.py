@@ -109,6 +109,7 @@ def test_collect_survives_sigkill_without_losing_or_duplicating(tmp_path):
         window=(0.05, 1.0),
     )
     assert landed >= 3, f"only {landed} kills landed"
+    print(f"collect: {landed} SIGKILLs landed")
     # Interrupted writers leave at most hidden temporary groups, never episodes.
     assert complete_indices(out) == list(range(n))
     for i in range(n):
@@ -140,6 +141,7 @@ def test_train_resumed_after_sigkill_ends_bit_identical(tmp_path):
         window=(0.0, 1.5),
     )
     assert landed >= 3, f"only {landed} kills landed"
+    print(f"train: {landed} SIGKILLs landed")
     clean_head, clean = ckpt.read(tmp_path / "clean" / "checkpoint.ckpt")
     head, payload = ckpt.read(out / "checkpoint.ckpt")
     assert payload == clean, "resumed weights or optimiser state differ"
@@ -192,6 +194,7 @@ def test_a_checkpoint_write_killed_midway_leaves_the_previous_one(tmp_path):
         assert np.all(w == k), "payload from another version than its header"
         assert k >= start
         last = k
+    print(f"checkpoint writes: 10 SIGKILLs, up to version {last}")
     # Temporary files of killed writes are never taken for checkpoints.
     assert [p.name for p in tmp_path.iterdir() if not p.name.startswith(".")] == [
         "c.ckpt"
@@ -213,6 +216,7 @@ def test_the_grid_resumed_after_sigkill_writes_the_same_results(tmp_path):
         window=(0.0, 4.0),
     )
     assert landed >= 2, f"only {landed} kills landed"
+    print(f"grid: {landed} SIGKILLs landed")
 
     def results(r: Path) -> dict[str, dict]:
         out = {}
