@@ -6,6 +6,8 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
+import numpy as np
+
 
 @dataclasses.dataclass(frozen=True)
 class ActionSpec:
@@ -34,8 +36,6 @@ class ActionSpec:
     def stored(self, env_action: Any) -> Any:
         """An environment's action (binary dims as two logits each) as a dataset
         stores it (binary dims as 0/1, 1 where the second logit is larger)."""
-        import numpy as np
-
         a = np.asarray(env_action)
         if a.shape[-1] != self.out_dim:
             raise ValueError(
@@ -50,8 +50,6 @@ class ActionSpec:
     def for_env(self, action: Any) -> Any:
         """A stored-form action (binary dims as 0/1) as an environment takes it:
         each binary dim as logits (1, -1) for 0 and (-1, 1) for 1."""
-        import numpy as np
-
         a = np.asarray(action)
         m = self.continuous
         b = a[..., m:] > 0.5

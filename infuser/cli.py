@@ -26,8 +26,9 @@ from .diagnose import rollouts as ceiling_rollouts
 from .ensemble import load_policy
 from .evaluate import evaluate_checkpoint, expert_rollouts, summarise
 from .executors import EXECUTORS, make_executor
+from .experiment import Grid, check_drop_modes, parse_models
 from .experts import make_expert
-from .presets import PRESETS
+from .presets import PRESETS, get_preset
 from .sharding import initialize, is_writer
 from .train import TrainConfig, train
 from .video import write_video
@@ -442,9 +443,6 @@ def cmd_demo(args) -> None:
 
 
 def _grid(args):
-    from .experiment import Grid, parse_models
-    from .presets import get_preset
-
     try:
         exp = get_preset(args.preset)
         models = parse_models(args.models)
@@ -475,8 +473,6 @@ def cmd_experiment_throttled(args) -> None:
 
 def cmd_experiment_dropped(args) -> None:
     grid, models, executor = _grid(args)
-    from .experiment import check_drop_modes
-
     modes = tuple(m.strip() for m in args.modes.split(","))
     try:
         check_drop_modes(modes)
@@ -487,8 +483,7 @@ def cmd_experiment_dropped(args) -> None:
 
 
 def cmd_experiment_report(args) -> None:
-    import sys
-
+    # The report's plotting stack loads only for the command that draws.
     from .report import build_report
 
     command = "infuser " + " ".join(sys.argv[1:]) if sys.argv[1:] else "report"
