@@ -50,7 +50,10 @@ def test_the_reused_no_drop_point_equals_evaluating_that_mode(grid):
     assert stored["members"] == direct
 
 
-def test_a_rerun_skips_complete_runs_and_finishes_an_interrupted_one(grid):
+def test_a_rerun_skips_complete_runs_and_finishes_an_interrupted_one(grid, tmp_path):
+    # On a copy: the module's grid stays as the other tests expect it.
+    shutil.copytree(grid.dir, tmp_path / grid.dir.name)
+    grid = Grid(tmp_path, "oscillator", get_preset("smoke"), seeds=2, log=print)
     run = grid.dir / "throttled" / "sb" / "T2"
     evals = run / "evals.jsonl"
     first = evals.read_text().splitlines()[0]
