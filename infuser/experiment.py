@@ -173,18 +173,9 @@ class Grid:
 
     # -- one training run with evaluations along the way ------------------------
 
-    def _tracked_run(
-        self,
-        run_dir: Path,
-        model: str,
-        T: int,
-        steps: int,
-        lr: float,
-        constant_lr: bool,
-        init_from: Path | None,
-        p_drop: float = 0.0,
-        track: bool = True,
-    ) -> dict[str, Any]:
+    def _tracked_run(self, cell: Cell) -> dict[str, Any]:
+        run_dir, model, T, steps = cell.run_dir, cell.model, cell.T, cell.steps
+        init_from, p_drop, track = cell.init_from, cell.p_drop, cell.track
         result_path = run_dir / runs.RESULT
         if result_path.exists():
             return json.loads(result_path.read_text())
@@ -195,8 +186,8 @@ class Grid:
         tc = TrainConfig(
             T=T,
             batch_size=self.proto.batch_size,
-            min_lr=lr,
-            constant_lr=constant_lr,
+            min_lr=cell.lr,
+            constant_lr=cell.constant_lr,
             max_steps=steps,
             eval_every=min(e.eval_every, 100),
             checkpoint_every=e.eval_every,
@@ -357,17 +348,7 @@ class Grid:
         """One cell's training run with its evaluations (skipped when its result is
         written, resumed when it was interrupted); its result."""
         self.log(cell.label)
-        return self._tracked_run(
-            cell.run_dir,
-            cell.model,
-            cell.T,
-            cell.steps,
-            cell.lr,
-            cell.constant_lr,
-            cell.init_from,
-            p_drop=cell.p_drop,
-            track=cell.track,
-        )
+        return self._tracked_run(cell)
 
     def run(self, cells: list[Cell], executor: Executor | None = None) -> None:
         """The cells in order here, or on `executor` (infuser.executors), which
