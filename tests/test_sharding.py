@@ -14,6 +14,7 @@ import sys
 import textwrap
 
 import numpy as np
+import pytest
 
 ONE_PROCESS = """
 import sys
@@ -122,8 +123,17 @@ def _two_process_weights(tmp_path) -> list[dict[str, list[np.ndarray]]]:
     return [_parse(t) for t in texts]
 
 
-def test_training_on_two_and_four_devices_gives_one_devices_weights(tmp_path):
-    one = _weights(1, tmp_path / "1")
+@pytest.fixture(scope="module")
+def one_device(tmp_path_factory):
+    """The reference: the run on one device, its weights and its directory."""
+    out = tmp_path_factory.mktemp("one")
+    return _weights(1, out), out
+
+
+def test_training_on_two_and_four_devices_gives_one_devices_weights(
+    tmp_path, one_device
+):
+    one, one_dir = one_device
     for devices in (2, 4):
         split = _weights(devices, tmp_path / str(devices))
         for memory in ("0", "2"):
@@ -131,7 +141,9 @@ def test_training_on_two_and_four_devices_gives_one_devices_weights(tmp_path):
             for a, b in zip(one[memory], split[memory], strict=True):
                 np.testing.assert_allclose(a, b, rtol=2e-4, atol=2e-5)
             # The same losses along the way, and the loss moved: the steps trained.
-            rows = [_losses(tmp_path / str(d) / f"m{memory}") for d in (1, devices)]
+            rows = [
+                _losses(d / f"m{memory}") for d in (one_dir, tmp_path / str(devices))
+            ]
             np.testing.assert_allclose(rows[0], rows[1], rtol=2e-4)
             assert not np.allclose(rows[0][0], rows[0][-1], rtol=1e-3)
 
@@ -141,13 +153,13 @@ def _losses(run):
     return np.asarray([json.loads(x)["train_loss"] for x in lines])
 
 
-def test_training_over_two_processes_gives_one_processes_weights(tmp_path):
-    one = _weights(1, tmp_path / "1")
+def test_training_over_two_processes_gives_one_processes_weights(tmp_path, one_device):
+    one, one_dir = one_device
     both = _two_process_weights(tmp_path / "two")
     for memory in ("0", "2"):
         for got in both:  # each process ends with the whole ensemble
             assert len(got[memory]) == len(one[memory])
             for a, b in zip(one[memory], got[memory], strict=True):
                 np.testing.assert_allclose(a, b, rtol=2e-4, atol=2e-5)
-        rows = [_losses(tmp_path / d / f"m{memory}") for d in ("1", "two")]
+        rows = [_losses(d / f"m{memory}") for d in (one_dir, tmp_path / "two")]
         np.testing.assert_allclose(rows[0], rows[1], rtol=2e-4)
