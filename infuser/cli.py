@@ -91,17 +91,18 @@ def _policy_config(args, eps):
     return dataclasses.replace(
         pc,
         encoder=dataclasses.replace(pc.encoder, pool=args.pool),
-        substeps=ndp_stable_substeps(pc) if pc.model == "ndp" else pc.substeps,
+        substeps=ndp_stable_substeps(pc),
     )
 
 
 def cmd_train(args) -> dict[str, Any]:
-    devices = args.devices or 1
     if args.processes > 1:
         if args.coordinator is None:
             raise ValueError("--processes > 1 needs --coordinator host:port.")
         initialize(args.coordinator, args.processes, args.process_id)
-        devices = args.devices or jax.device_count()
+    devices = args.devices
+    if devices is None:  # every process's devices, or this one's first
+        devices = jax.device_count() if args.processes > 1 else 1
     eps = _episodes(args)
     pc = _policy_config(args, eps)
     tc = TrainConfig(

@@ -132,11 +132,14 @@ def policy_preset(name: str, **fields: Any) -> PolicyConfig:
 
 def ndp_stable_substeps(pc: PolicyConfig) -> int:
     """The fewest solver steps per sample interval (at least `pc.substeps`) for
-    which NDP's DMP stays inside the solver's stability region. Its fastest mode
+    which NDP's DMP stays inside the solver's stability region; another model's
+    `pc.substeps`, since only the DMP has modes of its own. Its fastest mode
     decays at |lambda| = the larger root of lambda^2 + alpha_u lambda + alpha_u
     beta = 0 (5 per control step at the defaults); a step covers 1 / (N *
     substeps) control steps. CC at 50 Hz (N = 2) on midpoint steps needs 2: at
     1 its loss grew to 140-270 (others 0.15-0.3) and r_max stayed at 0.00-0.02."""
+    if pc.model != "ndp":
+        return pc.substeps
     c = pc.ndp
     roots = np.roots([1.0, c.alpha_u, c.alpha_u * c.beta])
     fastest = float(max(np.abs(roots).max(), c.alpha_phi))

@@ -31,7 +31,6 @@ class RayExecutor:
     address: str | None = None
     cpus_per_cell: float = 1.0
     retries: int = 3
-    init_options: tuple[tuple[str, Any], ...] = ()
 
     def run(self, spec: GridSpec, cells: list[Cell]) -> list[dict[str, Any]]:
         try:
@@ -42,7 +41,7 @@ class RayExecutor:
             ) from None
         started = not ray.is_initialized()
         if started:
-            ray.init(address=self.address, **dict(self.init_options))
+            ray.init(address=self.address)
         try:
             task = ray.remote(
                 num_cpus=self.cpus_per_cell,

@@ -76,8 +76,8 @@ class GridSpec:
     exp: ExperimentPreset
     seeds: int
 
-    def grid(self, log: Callable[[str], None] = print) -> Grid:
-        return Grid(self.root, self.env, self.exp, seeds=self.seeds, log=log)
+    def grid(self) -> Grid:
+        return Grid(self.root, self.env, self.exp, seeds=self.seeds)
 
 
 @runtime_checkable

@@ -13,15 +13,13 @@ nothing later.
 
 from __future__ import annotations
 
-from typing import Literal
-
 import diffrax
 import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-Kind = Literal["cubic", "linear", "rectilinear"]
-KINDS: tuple[Kind, ...] = ("cubic", "linear", "rectilinear")
+# A kind is read from a policy's config, a string: the paths check it.
+KINDS = ("cubic", "linear", "rectilinear")
 
 _UNKNOWN = "Unknown interpolation {kind!r}; expected one of {kinds}."
 
@@ -159,7 +157,7 @@ def interval_path(
 
 
 def window_paths(
-    kind: Kind, tau: Float[Array, " K"], x: Float[Array, "K n"], N: int
+    kind: str, tau: Float[Array, " K"], x: Float[Array, "K n"], N: int
 ) -> PiecewisePath:
     """Per-interval paths for a window, stacked along a leading interval axis.
 

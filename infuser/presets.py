@@ -317,8 +317,7 @@ def policy_config(
     pc = dataclasses.replace(
         pc, encoder=encoder, solver=exp.solver or pc.solver, memory=exp.memory
     )
-    if model == "ndp":
-        pc = dataclasses.replace(pc, substeps=ndp_stable_substeps(pc))
+    pc = dataclasses.replace(pc, substeps=ndp_stable_substeps(pc))
     if exp.width is not None:
         pc = dataclasses.replace(
             pc, fusion_width=exp.width, fusion_out=exp.width, decoder_width=exp.width

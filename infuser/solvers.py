@@ -79,7 +79,7 @@ SOLVERS: dict[str, Callable[[], diffrax.AbstractSolver]] = {
 # How far each explicit solver's stability region reaches along the negative real
 # axis (|h * lambda| for a decaying mode exp(lambda t)): 2 for the one- and
 # two-stage methods, 2.51 for three-stage third order, 2.785 for four-stage
-# fourth order, about 3.5 for Tsitouras 5(4).
+# fourth order, 3.31 for Dormand--Prince 5(4) and 3.5 for Tsitouras 5(4).
 REAL_STABILITY = {
     "rk4": 2.785,
     "rk38": 2.785,
@@ -89,6 +89,7 @@ REAL_STABILITY = {
     "ralston": 2.0,
     "bosh3": 2.51,
     "tsit5": 3.5,
+    "dopri5": 3.306,
 }
 
 

@@ -1,2 +1,2 @@
-# The run-time type checker that pyproject names, importable as an attribute.
+# Before any test imports an infuser module: the run-time annotation checks.
 from . import typechecker as typechecker

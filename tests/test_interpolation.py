@@ -59,7 +59,7 @@ def test_window_paths_are_causal_per_interval():
 
 def test_bad_interpolation_input():
     with pytest.raises(ValueError, match="Unknown interpolation 'spline'"):
-        interval_path("spline", jnp.zeros(2), jnp.zeros((2, 1)))  # type: ignore[arg-type]
+        interval_path("spline", jnp.zeros(2), jnp.zeros((2, 1)))
     with pytest.raises(ValueError, match="at least 2 samples"):
         interval_path("cubic", jnp.zeros(1), jnp.zeros((1, 1)))
     with pytest.raises(ValueError, match=r"not \(T-1\) \* N \+ 1"):

@@ -1,3 +1,4 @@
+import dataclasses
 import math
 
 import diffrax
@@ -5,7 +6,9 @@ import jax
 import jax.numpy as jnp
 import pytest
 
-from infuser.solvers import make_solver
+from infuser.actions import ActionSpec
+from infuser.config import ndp_stable_substeps, policy_preset
+from infuser.solvers import REAL_STABILITY, SOLVERS, make_solver
 
 
 def _integrate(name, f, y0, t1, steps):
@@ -49,17 +52,24 @@ def test_fourth_order_convergence_on_a_time_dependent_ode(name):
     assert math.log2(errs[0] / errs[1]) == pytest.approx(4.0, abs=0.1), errs
 
 
+@pytest.mark.parametrize("name", sorted(SOLVERS))
+def test_each_solvers_real_stability_bound_is_where_its_own_step_stops_growing(name):
+    """One step of y' = -y at h = bound leaves |y| <= 1; 1% further it grows."""
+    bound = REAL_STABILITY[name]
+
+    def gain(h):
+        return abs(_integrate(name, lambda t, y: -y, 1.0, h, 1))
+
+    assert gain(bound) <= 1.0
+    assert gain(1.01 * bound) > 1.0
+
+
 @pytest.mark.parametrize("name", ["midpoint", "rk4", "euler"])
 def test_ndp_substeps_keep_its_dmp_inside_the_solvers_stability_region(name):
     """The DMP's fastest mode is lambda = -5 per control step at the defaults. One
     solver step of y' = lambda y, by the solver itself, must not grow |y| at the
     substeps `ndp_stable_substeps` picks, and must at one fewer (when that
     still is at least one)."""
-    import dataclasses
-
-    from infuser.actions import ActionSpec
-    from infuser.config import ndp_stable_substeps, policy_preset
-
     for N in (1, 2, 4, 10):
         pc = policy_preset(
             "cpu",
@@ -80,3 +90,4 @@ def test_ndp_substeps_keep_its_dmp_inside_the_solvers_stability_region(name):
         if sub > 1:
             assert gain(sub - 1) > 1.0, (N, sub)
         assert ndp_stable_substeps(dataclasses.replace(pc, substeps=7)) >= 7
+        assert ndp_stable_substeps(dataclasses.replace(pc, model="sb")) == pc.substeps

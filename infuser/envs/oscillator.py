@@ -92,7 +92,7 @@ class OscillatorEnv(MultiRateEnv):
     def _advance(self, action: np.ndarray, xs: np.ndarray) -> None:
         c = self.config
         u = np.clip(action, -1.0, 1.0)
-        h = c.control_dt / c.N
+        h = c.sample_dt
         for m in range(c.N):
             # RK4 on the linear oscillator with the action held over the step.
             p, v = self._p, self._v

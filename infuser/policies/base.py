@@ -237,7 +237,7 @@ def _run(
     X_end = jnp.concatenate([xn[-1], tau[-1:]])
     if tau.shape[0] == 1:
         return u0[None], jnp.zeros(()), policy.latent(c, state, X_end)
-    paths = window_paths(cfg.interpolation, tau, xn, N)  # type: ignore[arg-type]
+    paths = window_paths(cfg.interpolation, tau, xn, N)
 
     def interval(carry, path):
         st, total = carry
