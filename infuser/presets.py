@@ -44,6 +44,10 @@ class ExperimentPreset:
     # The budget of a fine-tune, which starts from converged T0 weights (None: the
     # same as max_seconds).
     max_seconds_finetune: float | None = None
+    # Fine-tunes run to steps_finetune (or the stall/stop rule) with no wall-clock
+    # budget: the paper's protocol. A CDE model's step grows with T, so a budget in
+    # seconds gives it fewer fine-tuning steps the larger T is.
+    finetune_on_steps: bool = False
     # Per environment, the DART noise of the expert's executed actions when the
     # grid's data are collected (data.collect.expert_episode).
     dart: Mapping[str, float] = dataclasses.field(default_factory=dict)
@@ -192,6 +196,13 @@ _CPU_CONVERGED = dataclasses.replace(
         }
     },
 )
+# `cpu-converged` with CC's fine-tunes on a step budget (6000 steps, or the
+# held-out stall/stop rule) instead of 690 s: at 690 s InFuser fitted about 1100
+# fine-tuning steps at T = 20 and 30, where SB fitted about 3000. Its T0 runs are
+# `cpu-converged`'s (the same settings), copied into its grid directory.
+_CPU_CONVERGED_STEPS = dataclasses.replace(
+    _CPU_CONVERGED, name="cpu-converged-steps", finetune_on_steps=True
+)
 # The first converged preset, kept so its committed results stay reproducible: no
 # anneal, 20000 T0 steps, evaluations every 2000.
 _CPU_CONVERGED_RK4 = dataclasses.replace(
@@ -232,6 +243,7 @@ PRESETS = {
         _CPU,
         _CPU_LONG,
         _CPU_CONVERGED,
+        _CPU_CONVERGED_STEPS,
         _CPU_CONVERGED_RK4,
         _CPU_CONVERGED_MIDPOINT,
         _CPU_CONVERGED_ACTION,

@@ -173,19 +173,26 @@ def test_a_preset_replaces_its_fields_for_the_environments_it_names(tmp_path):
         dataclasses.replace(exp, per_env={"cc": {"pixels": 2}})
 
 
-def test_a_fine_tune_runs_on_its_own_budget(tmp_path):
+@pytest.mark.parametrize(
+    ("on_steps", "finetune_budget"), [(False, 500.0), (True, None)]
+)
+def test_a_fine_tune_runs_on_its_own_budget(tmp_path, on_steps, finetune_budget):
     exp = dataclasses.replace(
-        get_preset("smoke"), max_seconds=1000.0, max_seconds_finetune=500.0
+        get_preset("smoke"),
+        max_seconds=1000.0,
+        max_seconds_finetune=500.0,
+        finetune_on_steps=on_steps,
     )
     g = Grid(tmp_path, "oscillator", exp, seeds=1, log=lambda s: None)
     g.throttled(["sb"], [2, 4])
+    run = {T: g.dir / "throttled" / "sb" / f"T{T}" for T in (2, 4)}
     budget = {
-        T: json.loads(
-            (g.dir / "throttled" / "sb" / f"T{T}" / "config.json").read_text()
-        )["train"]["max_seconds"]
-        for T in (2, 4)
+        T: json.loads((d / "config.json").read_text())["train"]["max_seconds"]
+        for T, d in run.items()
     }
-    assert budget == {2: 1000.0, 4: 500.0}
+    assert budget == {2: 1000.0, 4: finetune_budget}
+    result = json.loads((run[4] / "result.json").read_text())
+    assert result["steps_run"] == exp.steps_finetune
 
 
 def test_a_presets_variant_names_what_it_changes_in_the_observation():

@@ -3,6 +3,7 @@ loss and closed-loop r_max along training."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -85,54 +86,90 @@ def plot_dropped(env: str, res, path: Path) -> None:
 
 
 def plot_loss(env: str, grid: Path, path: Path) -> bool:
-    Ts = PROTOCOLS[env].Ts
-    fig, axes = plt.subplots(1, len(Ts), figsize=(3.2 * len(Ts), 3), squeeze=False)
-    drew = False
-    for ax, T in zip(axes[0], Ts, strict=True):
-        for i, m in enumerate(MODELS):
-            rows = runs.read_jsonl(runs.throttled(grid, m, T) / runs.METRICS)
-            rows = [r for r in rows if r.get("test_loss")]
-            if not rows:
-                continue
-            steps = [r["step"] for r in rows]
-            loss = np.array([r["test_loss"] for r in rows])
-            ax.plot(steps, loss.mean(1), color=f"C{i}", label=MODEL_NAMES[m])
-            drew = True
-        ax.set_title(f"T = {T}", fontsize=9)
-        ax.set_xlabel("training step")
-        ax.set_yscale("log")
-    axes[0][0].set_ylabel("test loss (mean over seeds)")
-    if drew:
-        axes[0][0].legend(fontsize=7)
-    save(fig, f"Throttled-BC test loss, {env}", path)
-    return drew
+    def series(m: str, T: int) -> tuple[np.ndarray, np.ndarray] | None:
+        rows = runs.read_jsonl(runs.throttled(grid, m, T) / runs.METRICS)
+        rows = [r for r in rows if r.get("test_loss")]
+        if not rows:
+            return None
+        return np.array([r["step"] for r in rows]), np.array(
+            [r["test_loss"] for r in rows]
+        )
+
+    return _per_T(
+        env,
+        series,
+        path,
+        title=f"Throttled-BC test loss, {env}",
+        xlabel="training step",
+        ylabel="test loss (mean over seeds)",
+        learning=False,
+    )
 
 
 def plot_learning(env: str, grid: Path, steps_t0: int, path: Path) -> bool:
     """Closed-loop r_max along training: the T0 run, then each fine-tune placed
     after the T0 steps it starts from, so training length is on the x axis."""
+    T0 = PROTOCOLS[env].Ts[0]
+
+    def series(m: str, T: int) -> tuple[np.ndarray, np.ndarray] | None:
+        rows = runs.read_jsonl(runs.throttled(grid, m, T) / runs.EVALS)
+        if not rows:
+            return None
+        rows = sorted(rows, key=lambda r: r["step"])
+        offset = 0 if T == T0 else steps_t0
+        return np.array([r["step"] + offset for r in rows]), np.array(
+            [[mm["r_max_mean"] for mm in r["members"]] for r in rows]
+        )
+
+    return _per_T(
+        env,
+        series,
+        path,
+        title=f"Throttled-BC closed-loop r_max along training, {env}",
+        xlabel="training steps (T0 + fine-tune)",
+        ylabel="r_max (mean ± σ over seeds)",
+        learning=True,
+    )
+
+
+def _per_T(
+    env: str,
+    series: Callable[[str, int], tuple[np.ndarray, np.ndarray] | None],
+    path: Path,
+    *,
+    title: str,
+    xlabel: str,
+    ylabel: str,
+    learning: bool,
+) -> bool:
+    """A panel per T and a line per model of `series` (steps, a value per seed at
+    each): the test loss's seed mean on a log scale, or r_max's mean with its
+    band of one sigma (`learning`). Whether any line was drawn."""
     Ts = PROTOCOLS[env].Ts
     fig, axes = plt.subplots(
-        1, len(Ts), figsize=(3.2 * len(Ts), 3), squeeze=False, sharey=True
+        1, len(Ts), figsize=(3.2 * len(Ts), 3), squeeze=False, sharey=learning
     )
     drew = False
     for ax, T in zip(axes[0], Ts, strict=True):
-        offset = 0 if T == Ts[0] else steps_t0
         for i, m in enumerate(MODELS):
-            rows = runs.read_jsonl(runs.throttled(grid, m, T) / runs.EVALS)
-            if not rows:
+            got = series(m, T)
+            if got is None:
                 continue
-            rows = sorted(rows, key=lambda r: r["step"])
-            steps = np.array([r["step"] + offset for r in rows])
-            vals = np.array([[mm["r_max_mean"] for mm in r["members"]] for r in rows])
-            mu, sd = vals.mean(1), vals.std(1)
-            ax.plot(steps, mu, marker=".", color=f"C{i}", label=MODEL_NAMES[m])
-            ax.fill_between(steps, mu - sd, mu + sd, color=f"C{i}", alpha=0.15)
+            steps, vals = got
+            mu = vals.mean(1)
+            if learning:
+                sd = vals.std(1)
+                ax.plot(steps, mu, marker=".", color=f"C{i}", label=MODEL_NAMES[m])
+                ax.fill_between(steps, mu - sd, mu + sd, color=f"C{i}", alpha=0.15)
+            else:
+                ax.plot(steps, mu, color=f"C{i}", label=MODEL_NAMES[m])
             drew = True
         ax.set_title(f"T = {T}", fontsize=9)
-        ax.set_xlabel("training steps (T0 + fine-tune)")
-    axes[0][0].set_ylabel("r_max (mean ± σ over seeds)")
+        ax.set_xlabel(xlabel)
+        if not learning:
+            ax.set_yscale("log")
+    axes[0][0].set_ylabel(ylabel)
     if drew:
         axes[0][0].legend(fontsize=7)
-    save(fig, f"Throttled-BC closed-loop r_max along training, {env}", path)
+    save(fig, title, path)
     return drew
