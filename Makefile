@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 BENCH_STAMP := $(VENV)/.installed-reference
 
-.PHONY: setup demo test lint typecheck pytest bench clean
+.PHONY: setup demo test lint typecheck pytest bench lerobot test-lerobot clean
 
 $(STAMP): pyproject.toml requirements.lock
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -18,7 +18,26 @@ $(BENCH_STAMP): $(STAMP)
 	$(BIN)/python -m pip install --quiet -c requirements.lock -e '.[dev,ray,reference]'
 	touch $(BENCH_STAMP)
 
+# LeRobot's pins (torch < 2.11, numpy < 2.3) exclude the main environment's, so the
+# [lerobot] extra has an environment and a lock of its own (about 9 GB: PyPI's torch
+# 2.9.1 is a CUDA build).
+LEROBOT_VENV := .venv-lerobot
+LEROBOT_STAMP := $(LEROBOT_VENV)/.installed
+
+$(LEROBOT_STAMP): pyproject.toml requirements-lerobot.lock
+	test -x $(LEROBOT_VENV)/bin/python || $(PYTHON) -m venv $(LEROBOT_VENV)
+	$(LEROBOT_VENV)/bin/python -m pip install --quiet --upgrade pip==25.3
+	$(LEROBOT_VENV)/bin/python -m pip install --quiet -c requirements-lerobot.lock -e '.[dev,lerobot]'
+	touch $(LEROBOT_STAMP)
+
 setup: $(STAMP)
+
+lerobot: $(LEROBOT_STAMP)
+
+# The round trips through the real lerobot package; here a missing lerobot fails
+# rather than skips.
+test-lerobot: $(LEROBOT_STAMP)
+	INFUSER_REQUIRE_LEROBOT=1 MUJOCO_GL=egl $(LEROBOT_VENV)/bin/python -m pytest -q tests/test_lerobot.py
 
 demo: $(STAMP)
 	MUJOCO_GL=egl $(BIN)/infuser demo --out runs/demo
@@ -40,4 +59,4 @@ bench: $(BENCH_STAMP)
 	$(BIN)/python -m benchmarks.controller_soak
 
 clean:
-	rm -rf $(VENV) runs .pytest_cache .mypy_cache .ruff_cache
+	rm -rf $(VENV) $(LEROBOT_VENV) runs .pytest_cache .mypy_cache .ruff_cache

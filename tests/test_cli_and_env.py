@@ -1,3 +1,4 @@
+import importlib.util
 import json
 
 import pytest
@@ -135,3 +136,11 @@ def test_environments_and_datasets_import_without_jax():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
+
+
+@pytest.mark.skipif(
+    importlib.util.find_spec("lerobot") is not None, reason="lerobot is installed"
+)
+def test_lerobot_commands_without_the_extra_say_how_to_get_it(tmp_path):
+    with pytest.raises(SystemExit, match="make lerobot"):
+        main(["export", "lerobot", "--data", str(tmp_path), "--out", str(tmp_path)])
