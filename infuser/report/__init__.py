@@ -61,7 +61,11 @@ def build_report(
     records: list[dict[str, Any]] = []  # summary.json
     for grid in grids:
         env, preset_name = grid.name.split("-", 1)
-        if env not in PROTOCOLS:
+        # A grid with nothing but its data (collected for a diagnostic) has no runs
+        # to report.
+        if env not in PROTOCOLS or not any(
+            p.is_dir() and p.name != "data" for p in grid.iterdir()
+        ):
             continue
         lines += [f"## {env}, preset `{preset_name}`", ""]
         if preset_name in PRESETS:
