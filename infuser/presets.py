@@ -203,6 +203,15 @@ _CPU_CONVERGED = dataclasses.replace(
 _CPU_CONVERGED_STEPS = dataclasses.replace(
     _CPU_CONVERGED, name="cpu-converged-steps", finetune_on_steps=True
 )
+# `cpu-converged` on BiC data with DART noise 0.1 on the expert's executed
+# actions (its clean actions recorded), so the data hold the way back to the
+# expert's path: on 100 episodes each, the noisy expert still succeeded in 0.97 at
+# 0.1, 0.83 at 0.2 and 0.62 at 0.3 (`infuser collect --env bic --dart D`).
+_CPU_CONVERGED_DART = dataclasses.replace(
+    _CPU_CONVERGED,
+    name="cpu-converged-dart",
+    dart={**_CPU_CONVERGED.dart, "bic": 0.1},
+)
 # The first converged preset, kept so its committed results stay reproducible: no
 # anneal, 20000 T0 steps, evaluations every 2000.
 _CPU_CONVERGED_RK4 = dataclasses.replace(
@@ -244,6 +253,7 @@ PRESETS = {
         _CPU_LONG,
         _CPU_CONVERGED,
         _CPU_CONVERGED_STEPS,
+        _CPU_CONVERGED_DART,
         _CPU_CONVERGED_RK4,
         _CPU_CONVERGED_MIDPOINT,
         _CPU_CONVERGED_ACTION,
