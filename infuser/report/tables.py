@@ -188,6 +188,16 @@ def dropped_table(drop) -> list[str]:
     return out
 
 
+def _finetune_budget(e: Any) -> str:
+    if not e.max_seconds:
+        return ""
+    if e.finetune_on_steps:
+        return " (a fine-tune: no time budget, its step limit)"
+    if e.max_seconds_finetune:
+        return f" ({e.max_seconds_finetune:.0f} s for a fine-tune)"
+    return ""
+
+
 def stopping(e: Any) -> str:
     text = ""
     if e.stop_on != "train" or e.max_seconds is not None:
@@ -195,11 +205,7 @@ def stopping(e: Any) -> str:
             f" A run stops when its {e.stop_on} loss has gone {e.stop_epochs} epochs "
             f"without a new best (the rate cut by 5 after {e.stall_epochs})"
             + (f", or after {e.max_seconds:.0f} s of training" if e.max_seconds else "")
-            + (
-                f" ({e.max_seconds_finetune:.0f} s for a fine-tune)"
-                if e.max_seconds_finetune
-                else ""
-            )
+            + _finetune_budget(e)
             + "."
         )
     if e.anneal:
