@@ -188,6 +188,17 @@ def test_bad_choices_are_refused_with_what_the_dataset_has(tmp_path, store):
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
 
 
+def test_an_import_that_fails_midway_leaves_no_partial_store(tmp_path):
+    # The second episode's one frame has no step to close.
+    _foreign(tmp_path / "foreign", episodes=(4, 1))
+    choice = ImportChoice(
+        image_key="observation.images.cam", state_keys=("observation.state",)
+    )
+    with pytest.raises(LeRobotError, match="one-frame episode"):
+        import_lerobot(tmp_path / "foreign", tmp_path / "store", choice)
+    assert not (tmp_path / "store").exists()
+
+
 def test_the_cli_imports_then_trains_on_a_lerobot_dataset(tmp_path, store):
     rec, back = tmp_path / "rec", tmp_path / "back"
     assert main(["export", "lerobot", "--data", str(store), "--out", str(rec)]) == 0

@@ -25,6 +25,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import re
+import shutil
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -145,8 +146,12 @@ def export_lerobot(
                 ds.add_frame({**frame, "task": task})
             ds.save_episode()
             frames += ep.num_steps
-    finally:
+    except BaseException:
+        # The directory is new: a failed export leaves nothing half-written.
         ds.finalize()
+        shutil.rmtree(out, ignore_errors=True)
+        raise
+    ds.finalize()
     return {"episodes": len(indices), "frames": frames, "fps": fps}
 
 
@@ -219,13 +224,19 @@ def import_lerobot(
     dataset.create_or_open(out, meta)
     bounds = ds.meta.episodes
     steps = 0
-    for e in range(ds.meta.total_episodes):
-        a, b = int(bounds[e]["dataset_from_index"]), int(bounds[e]["dataset_to_index"])
-        ep, rewards = _episode(ds, a, b, fps, choice)
-        dataset.write_episode(
-            out, e, ep, rewards=rewards, privileged={}, attrs={"lerobot_episode": e}
-        )
-        steps += ep.num_steps
+    try:
+        for e in range(ds.meta.total_episodes):
+            a = int(bounds[e]["dataset_from_index"])
+            b = int(bounds[e]["dataset_to_index"])
+            ep, rewards = _episode(ds, a, b, fps, choice)
+            dataset.write_episode(
+                out, e, ep, rewards=rewards, privileged={}, attrs={"lerobot_episode": e}
+            )
+            steps += ep.num_steps
+    except BaseException:
+        # The store is new: a failed import leaves no partial store to train on.
+        shutil.rmtree(out, ignore_errors=True)
+        raise
     return {"episodes": ds.meta.total_episodes, "control_steps": steps}
 
 
