@@ -185,7 +185,7 @@ def cmd_import_lerobot(args) -> dict[str, Any]:
     lr = _lerobot()
     choice = lr.ImportChoice(
         image_key=args.image_key,
-        state_keys=lr.check_keys(args.state_keys.split(",")),
+        state_keys=tuple(k.strip() for k in args.state_keys.split(",") if k.strip()),
         action_key=args.action_key,
         image_every=args.image_every,
         binary=args.binary,

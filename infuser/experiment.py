@@ -80,6 +80,7 @@ class GridSpec:
         return Grid(self.root, self.env, self.exp, seeds=self.seeds)
 
 
+# runtime_checkable: the suite's annotation checks test `executor` arguments.
 @runtime_checkable
 class Executor(Protocol):
     """Runs a grid's cells, each after the cells it warm-starts from."""

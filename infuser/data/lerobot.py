@@ -26,7 +26,6 @@ import dataclasses
 import os
 import re
 import shutil
-from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -115,9 +114,12 @@ def export_lerobot(
     if not indices:
         raise LeRobotError(f"Dataset {data} has no complete episodes.")
     first, extras = dataset.read_episode(data, indices[0])
-    spec = ActionSpec(**meta["action"]) if "action" in meta else None
-    spec = spec or ActionSpec(
-        first.actions.values.reshape(first.num_steps, -1).shape[1]
+    # Stores collected before the field were all continuous.
+    spec = ActionSpec(
+        **meta.get(
+            "action",
+            {"continuous": first.actions.values.reshape(first.num_steps, -1).shape[1]},
+        )
     )
     fps = fps_of(first.control_dt)
     has_reward = extras["reward"] is not None
@@ -199,6 +201,14 @@ class ImportChoice:
     image_every: int | None = None
     binary: int | None = None  # binary action dims (None: from the feature names)
 
+    def __post_init__(self) -> None:
+        if not self.state_keys:
+            raise LeRobotError(
+                "Name at least one state feature for the high-rate stream."
+            )
+        if self.image_every is not None and self.image_every < 1:
+            raise LeRobotError(f"image_every must be >= 1, got {self.image_every}.")
+
 
 def import_lerobot(
     repo_dir: str | Path, out: str | Path, choice: ImportChoice = ImportChoice()
@@ -222,13 +232,17 @@ def import_lerobot(
         "action": dataclasses.asdict(spec),
     }
     dataset.create_or_open(out, meta)
+    # Every column but the images, which only the kept frames decode; as Python
+    # values, since the numpy format reads float64 columns back as float32.
+    cols = [c for c in ds.hf_dataset.column_names if c != choice.image_key]
+    table = ds.hf_dataset.select_columns(cols).with_format(None)
     bounds = ds.meta.episodes
     steps = 0
     try:
         for e in range(ds.meta.total_episodes):
             a = int(bounds[e]["dataset_from_index"])
             b = int(bounds[e]["dataset_to_index"])
-            ep, rewards = _episode(ds, a, b, fps, choice)
+            ep, rewards = _episode(ds, table, a, b, fps, choice)
             dataset.write_episode(
                 out, e, ep, rewards=rewards, privileged={}, attrs={"lerobot_episode": e}
             )
@@ -243,18 +257,15 @@ def import_lerobot(
 def _check_choice(choice: ImportChoice, feats: dict[str, Any]) -> None:
     keys = [choice.image_key, *choice.state_keys, choice.action_key]
     missing = [k for k in keys if k not in feats]
-    if missing or not choice.state_keys:
+    if missing:
         raise LeRobotError(
-            f"Features {missing or 'for the high-rate stream'} not in the dataset; it "
-            f"has {', '.join(sorted(feats))}."
+            f"Features {missing} not in the dataset; it has {', '.join(sorted(feats))}."
         )
     if feats[choice.image_key]["dtype"] not in ("image", "video"):
         raise LeRobotError(
             f"{choice.image_key} is a {feats[choice.image_key]['dtype']} feature, "
             "not an image or video."
         )
-    if choice.image_every is not None and choice.image_every < 1:
-        raise LeRobotError(f"image_every must be >= 1, got {choice.image_every}.")
     for k in choice.state_keys:
         shape = tuple(feats[k]["shape"])
         if len(shape) == 2 and f"{k}_t" not in feats:
@@ -285,12 +296,9 @@ def _action_spec(feat: dict[str, Any], binary: int | None) -> ActionSpec:
 
 
 def _episode(
-    ds: Any, a: int, b: int, fps: int, choice: ImportChoice
+    ds: Any, table: Any, a: int, b: int, fps: int, choice: ImportChoice
 ) -> tuple[Episode, np.ndarray]:
-    # Every column but the images, which only the kept frames decode; as Python
-    # values, since the numpy format reads float64 columns back as float32.
-    cols = [c for c in ds.hf_dataset.column_names if c != choice.image_key]
-    rows = ds.hf_dataset.select_columns(cols).with_format(None)[a:b]
+    rows = table[a:b]
     k = b - a
     frame_index = np.asarray(rows["frame_index"], np.int64)
     t = frame_index / fps
@@ -346,10 +354,3 @@ def _image(ds: Any, index: int, key: str) -> np.ndarray:
     decoded from PNG or video."""
     chw = ds[index][key].numpy()
     return np.round(np.moveaxis(chw, 0, -1) * 255.0).clip(0, 255).astype(np.uint8)
-
-
-def check_keys(keys: Sequence[str]) -> tuple[str, ...]:
-    out = tuple(k.strip() for k in keys if k.strip())
-    if not out:
-        raise LeRobotError("Name at least one state feature for the high-rate stream.")
-    return out
