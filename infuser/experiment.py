@@ -197,7 +197,7 @@ class Grid:
             stop_on=e.stop_on,
             stall_epochs=e.stall_epochs,
             stop_epochs=e.stop_epochs,
-            max_seconds=self._budget(init_from is not None),
+            max_seconds=e.budget(finetune=init_from is not None),
             anneal=e.anneal,
             total_steps=steps,
         )
@@ -263,17 +263,6 @@ class Grid:
                 result["final"] = final_summary(members)
         write_json_atomic(result_path, result)
         return result
-
-    def _budget(self, finetune: bool) -> float | None:
-        """A run's wall-clock budget: T0's, or a fine-tune's."""
-        e = self.exp
-        if not finetune:
-            return e.max_seconds
-        if e.finetune_on_steps:
-            return None
-        if e.max_seconds_finetune is None:
-            return e.max_seconds
-        return e.max_seconds_finetune
 
     def _record_evaluation(
         self, run_dir: Path, T: int, step: int, evals: list[dict[str, Any]]

@@ -90,6 +90,17 @@ class ExperimentPreset:
                 f"{self.steps_finetune} fine-tuning steps."
             )
 
+    def budget(self, finetune: bool) -> float | None:
+        """A training run's wall-clock budget in seconds: T0's or a fine-tune's
+        (None: none)."""
+        if not finetune:
+            return self.max_seconds
+        if self.finetune_on_steps:
+            return None
+        if self.max_seconds_finetune is None:
+            return self.max_seconds
+        return self.max_seconds_finetune
+
     def variant(self, env: str) -> str:
         """What this preset changes in the task's observation or the policy's
         reset, as summary.json names it ("default": the paper's)."""

@@ -189,13 +189,13 @@ def dropped_table(drop) -> list[str]:
 
 
 def _finetune_budget(e: Any) -> str:
-    if not e.max_seconds:
+    """How a fine-tune's budget differs from T0's, if it does."""
+    ft = e.budget(finetune=True)
+    if not e.max_seconds or ft == e.max_seconds:
         return ""
-    if e.finetune_on_steps:
+    if ft is None:
         return " (a fine-tune: no time budget, its step limit)"
-    if e.max_seconds_finetune:
-        return f" ({e.max_seconds_finetune:.0f} s for a fine-tune)"
-    return ""
+    return f" ({ft:.0f} s for a fine-tune)"
 
 
 def stopping(e: Any) -> str:
