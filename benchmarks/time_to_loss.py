@@ -29,12 +29,21 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parent.parent
 
 _DRIVER = r"""
-import dataclasses, json, sys
+import dataclasses, json, os, sys
 import infuser
+from infuser import experiment
 from infuser.experiment import Grid
-from infuser.presets import get_preset
 from infuser.train import TrainConfig, train
 
+# Presets left experiment.py for their own module after the "before" commit. The
+# editable install can still find this checkout's modules that the tree lacks, so
+# ask the tree's own experiment module first and check where everything came from.
+if hasattr(experiment, "get_preset"):
+    get_preset = experiment.get_preset
+else:
+    from infuser.presets import get_preset
+
+tree = os.path.realpath(os.getcwd())
 a = json.loads(sys.argv[1])
 print("training with", infuser.__file__, flush=True)
 grid = Grid(a["root"], a["env"], get_preset(a["preset"]), seeds=a["seeds"])
@@ -51,6 +60,12 @@ tc = TrainConfig(
     checkpoint_every=a["steps"],
     seeds=a["seeds"],
 )
+foreign = [
+    m.__file__ for n, m in list(sys.modules.items())
+    if n.split(".")[0] == "infuser" and getattr(m, "__file__", None)
+    and not os.path.realpath(m.__file__).startswith(tree + os.sep)
+]
+assert not foreign, f"modules from outside {tree}: {foreign}"
 train(a["run_dir"], pc, tc, grid.episodes, progress=False)
 """
 
