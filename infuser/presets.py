@@ -217,7 +217,9 @@ _CPU_CONVERGED_STEPS = dataclasses.replace(
 # `cpu-converged` on BiC data with DART noise 0.1 on the expert's executed
 # actions (its clean actions recorded), so the data hold the way back to the
 # expert's path: on 100 episodes each, the noisy expert still succeeded in 0.97 at
-# 0.1, 0.83 at 0.2 and 0.62 at 0.3 (`infuser collect --env bic --dart D`).
+# 0.1, 0.83 at 0.2 and 0.62 at 0.3 (`infuser collect --env bic --dart D`). Its
+# InFuser T0 scored r_max 0.591 against 0.933 on clean data, so BiC's grids keep
+# clean data; the preset stays so that the result can be reproduced.
 _CPU_CONVERGED_DART = dataclasses.replace(
     _CPU_CONVERGED,
     name="cpu-converged-dart",

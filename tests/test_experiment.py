@@ -110,6 +110,21 @@ def test_a_report_rebuilt_from_the_committed_json_alone_keeps_every_table(
     ]
 
 
+def test_a_grid_with_no_finished_run_is_left_out_of_the_report(grid, tmp_path):
+    root = tmp_path / "root"
+    shutil.copytree(grid.dir / "throttled", root / "oscillator-smoke" / "throttled")
+    # Data collected for a diagnostic; a first run still training (no result yet).
+    (root / "oscillator-data" / "data").mkdir(parents=True)
+    started = root / "oscillator-started" / "throttled" / "sb" / "T2"
+    shutil.copytree(grid.dir / "throttled" / "sb" / "T2", started)
+    (started / "result.json").unlink()
+    out = tmp_path / "out"
+    text = build_report(root, out, command="test", gifs=0).read_text()
+    assert "## oscillator, preset `smoke`" in text
+    assert "preset `data`" not in text and "preset `started`" not in text
+    assert not list(out.glob("*_oscillator_started.png"))
+
+
 def test_presets_of_one_environment_are_compared_at_t0(grid, tmp_path):
     root = tmp_path / "root"
     for name in ("oscillator-smoke", "oscillator-other"):

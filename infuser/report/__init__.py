@@ -61,10 +61,12 @@ def build_report(
     records: list[dict[str, Any]] = []  # summary.json
     for grid in grids:
         env, preset_name = grid.name.split("-", 1)
-        # A grid with nothing but its data (collected for a diagnostic) has no runs
-        # to report.
+        # A grid with no finished run (only data collected for a diagnostic, or
+        # its first run still training) has nothing to report yet.
         if env not in PROTOCOLS or not any(
-            p.is_dir() and p.name != "data" for p in grid.iterdir()
+            any(p.rglob(runs.RESULT))
+            for p in grid.iterdir()
+            if p.is_dir() and p.name != "data"
         ):
             continue
         lines += [f"## {env}, preset `{preset_name}`", ""]
