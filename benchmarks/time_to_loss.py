@@ -10,7 +10,9 @@ Each side runs in its own process, one after the other, on an otherwise idle
 machine. The clock starts when the process starts (imports, data loading and
 compilation count), and stops at the first held-out evaluation whose mean over the
 seeds is at or below the target, or at the wall-clock budget.
-`--after-solver` trains this tree's side with another solver.
+`--after-solver` trains this tree's side with another solver, and `--after-train
+min_lr=2e-3,batch_size=64` with other TrainConfig fields (a recipe, measured
+against the same "before").
 """
 
 from __future__ import annotations
@@ -60,6 +62,7 @@ tc = TrainConfig(
     checkpoint_every=a["steps"],
     seeds=a["seeds"],
 )
+tc = dataclasses.replace(tc, **a.get("train", {}))
 foreign = [
     m.__file__ for n, m in list(sys.modules.items())
     if n.split(".")[0] == "infuser" and getattr(m, "__file__", None)
@@ -125,6 +128,21 @@ def side(tree: Path, args: dict, target: float, budget: float) -> dict:
     }
 
 
+def _fields(text: str) -> dict:
+    """`name=value,...`, each value read as JSON (numbers, true/false) or else kept
+    as a string."""
+    out = {}
+    for item in filter(None, text.split(",")):
+        name, sep, value = item.partition("=")
+        if not sep:
+            raise argparse.ArgumentTypeError(f"expected name=value, got {item!r}")
+        try:
+            out[name.strip()] = json.loads(value)
+        except json.JSONDecodeError:
+            out[name.strip()] = value
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--before", default="389cf26")
@@ -138,6 +156,12 @@ def main() -> None:
     ap.add_argument("--eval-every", type=int, default=100)
     ap.add_argument("--budget", type=float, default=5400.0, help="seconds per side")
     ap.add_argument("--after-solver", default=None)
+    ap.add_argument(
+        "--after-train",
+        type=_fields,
+        default={},
+        help="TrainConfig fields for this tree's side: name=value,...",
+    )
     ap.add_argument("--root", default="runs/bench/time_to_loss")
     ap.add_argument("--out", default=None, help="also write the figures as JSON")
     ap.add_argument("--sides", default="before,after")
@@ -171,6 +195,8 @@ def main() -> None:
                 args = {**base, "run_dir": str(root / name)}
                 if name == "after" and a.after_solver:
                     args["solver"] = a.after_solver
+                if name == "after":
+                    args["train"] = a.after_train
                 res = side(trees[name], args, a.target, a.budget)
                 res["commit"] = subprocess.run(
                     ["git", "-C", str(trees[name]), "rev-parse", "--short", "HEAD"],
