@@ -193,10 +193,8 @@ def main() -> None:
             # collects the dataset (collection is unchanged); the other finds it.
             for name in sides:
                 args = {**base, "run_dir": str(root / name)}
-                if name == "after" and a.after_solver:
-                    args["solver"] = a.after_solver
                 if name == "after":
-                    args["train"] = a.after_train
+                    args.update(solver=a.after_solver, train=a.after_train)
                 res = side(trees[name], args, a.target, a.budget)
                 res["commit"] = subprocess.run(
                     ["git", "-C", str(trees[name]), "rev-parse", "--short", "HEAD"],

@@ -61,18 +61,17 @@ def build_report(
     records: list[dict[str, Any]] = []  # summary.json
     for grid in grids:
         env, preset_name = grid.name.split("-", 1)
-        # A grid with no finished run (only data collected for a diagnostic, or
-        # its first run still training) has nothing to report yet.
-        if env not in PROTOCOLS or not any(
-            any(p.rglob(runs.RESULT))
-            for p in grid.iterdir()
-            if p.is_dir() and p.name != "data"
-        ):
+        if env not in PROTOCOLS:
+            continue
+        # A grid with no finished T0 run (only data collected for a diagnostic, or
+        # its first run still training) has nothing to report yet: every other
+        # cell starts from a T0 checkpoint.
+        res = throttled_results(grid, env)
+        if not res:
             continue
         lines += [f"## {env}, preset `{preset_name}`", ""]
         if preset_name in PRESETS:
             lines += [scale_line(PRESETS[preset_name].for_env(env), env), ""]
-        res = throttled_results(grid, env)
         T0 = PROTOCOLS[env].Ts[0]
         losses = {m: loss_rows(grid, m, T0) for m in MODELS}
         by_env.setdefault(env, {})[preset_name] = (res, losses)
