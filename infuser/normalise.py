@@ -23,6 +23,27 @@ def _safe_std(std: np.ndarray) -> np.ndarray:
     return np.where(std < _FLOOR, 1.0, std).astype(np.float32)
 
 
+def _pixel_moments(
+    images: np.ndarray,
+) -> tuple[Float[np.ndarray, " C"], Float[np.ndarray, " C"]]:
+    """Per-channel mean and standard deviation of uint8 images on [0, 1], exactly,
+    from each channel's histogram of the 256 levels. A float copy of a converged
+    grid's training images would take about 4 GB."""
+    C = images.shape[-1]
+    flat = images.reshape(-1, C)
+    counts = np.zeros((C, 256))
+    # bincount widens to intp: a chunk at a time keeps that copy small.
+    for start in range(0, flat.shape[0], 1 << 22):
+        chunk = flat[start : start + (1 << 22)]
+        for c in range(C):
+            counts[c] += np.bincount(chunk[:, c], minlength=256)
+    p = counts / counts.sum(axis=1, keepdims=True)
+    levels = np.arange(256) / 255.0
+    mean = p @ levels
+    std = np.sqrt(np.maximum((p * (levels[None] - mean[:, None]) ** 2).sum(1), 0.0))
+    return mean.astype(np.float32), std
+
+
 class Normaliser(eqx.Module):
     """Zero-mean unit-variance scaling of images (per channel, on [0, 1] pixels),
     high-rate samples and continuous action dimensions. Binary action dimensions are
@@ -49,12 +70,19 @@ class Normaliser(eqx.Module):
 
     @staticmethod
     def fit(windows: Windows, action: ActionSpec) -> Normaliser:
-        img = windows.image.astype(np.float32) / 255.0
-        return Normaliser.fit_arrays(
-            windows.x.reshape(-1, windows.x.shape[-1]),
-            windows.u.reshape(-1, windows.u.shape[-1]),
-            action,
-            pixels=img.reshape(-1, img.shape[-1]),
+        x = windows.x.reshape(-1, windows.x.shape[-1])
+        u = windows.u.reshape(-1, windows.u.shape[-1])
+        if windows.image.dtype != np.uint8:
+            img = windows.image.astype(np.float32) / 255.0
+            return Normaliser.fit_arrays(
+                x, u, action, pixels=img.reshape(-1, img.shape[-1])
+            )
+        norm = Normaliser.fit_arrays(x, u, action)
+        mean, std = _pixel_moments(windows.image)
+        return eqx.tree_at(
+            lambda n: (n.image_mean, n.image_std),
+            norm,
+            (jnp.asarray(mean), jnp.asarray(_safe_std(std))),
         )
 
     @staticmethod

@@ -13,7 +13,7 @@ from .streams import Episode
 
 # Environment options that change what a policy observes: a preset that sets one
 # runs a variant of the task, not just a smaller or faster version of it.
-OBSERVATION_OPTIONS = ("action_in_stream",)
+OBSERVATION_OPTIONS = ("action_in_stream", "proprio_in_stream")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -245,6 +245,8 @@ _CPU_CONVERGED_MIDPOINT = dataclasses.replace(
 # force-torque stream holds no velocity. `-action` adds the commanded action to
 # every high-rate sample; `-memory` passes 16 numbers of each interval's final
 # latent on to the next (the hybrid reset with memory); `-action-memory` both.
+# `-proprio` adds the cup's position and velocity to every sample (a real arm's
+# joint encoders), and `-proprio-memory` passes the latent on as well.
 _VBIC_ACTION = {"vbic": {"action_in_stream": True}}
 _CPU_CONVERGED_ACTION = dataclasses.replace(
     _CPU_CONVERGED,
@@ -256,6 +258,17 @@ _CPU_CONVERGED_MEMORY = dataclasses.replace(
 )
 _CPU_CONVERGED_ACTION_MEMORY = dataclasses.replace(
     _CPU_CONVERGED_ACTION, name="cpu-converged-action-memory", memory=16
+)
+_CPU_CONVERGED_PROPRIO = dataclasses.replace(
+    _CPU_CONVERGED,
+    name="cpu-converged-proprio",
+    env_overrides={
+        **_CPU_CONVERGED.env_overrides,
+        "vbic": {"proprio_in_stream": True},
+    },
+)
+_CPU_CONVERGED_PROPRIO_MEMORY = dataclasses.replace(
+    _CPU_CONVERGED_PROPRIO, name="cpu-converged-proprio-memory", memory=16
 )
 
 PRESETS = {
@@ -272,6 +285,8 @@ PRESETS = {
         _CPU_CONVERGED_ACTION,
         _CPU_CONVERGED_MEMORY,
         _CPU_CONVERGED_ACTION_MEMORY,
+        _CPU_CONVERGED_PROPRIO,
+        _CPU_CONVERGED_PROPRIO_MEMORY,
         # The image-resolution ablation: `cpu` on the full 64 px images.
         dataclasses.replace(_CPU, name="cpu-fullres", pool=1),
         # The data-size ablation: `cpu-long` on the paper's 1000 episodes, where

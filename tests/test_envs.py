@@ -132,6 +132,44 @@ def test_the_commanded_action_can_ride_in_the_high_rate_stream(name):
         np.testing.assert_allclose(obs["x"][:, -2:], np.tile(a, (10, 1)), atol=1e-6)
 
 
+@pytest.mark.filterwarnings("ignore:.*Box observation space.*:UserWarning")
+def test_vbic_can_stream_the_cups_position_and_velocity():
+    plain = envs.make("vbic", render=False)
+    env = envs.make("vbic", render=False, proprio_in_stream=True)
+    both = envs.make(
+        "vbic", render=False, proprio_in_stream=True, action_in_stream=True
+    )
+    check_env(env, skip_render_check=True)
+    assert env.sensor_dim == plain.sensor_dim + 4 == both.sensor_dim - 2
+    for e in (plain, env, both):
+        e.reset(seed=7)
+    rng = np.random.default_rng(1)
+    for _ in range(6):
+        a = rng.uniform(-1, 1, 2)
+        ref, *_ = plain.step(a)
+        obs, _, _, _, info = env.step(a)
+        full, *_ = both.step(a)
+        # The same physics: the force-torque reading first, unchanged.
+        np.testing.assert_array_equal(obs["x"][:, :3], ref["x"])
+        # The last sample is taken at the step's end, where the privileged state is.
+        p = info["privileged"]
+        np.testing.assert_allclose(obs["x"][-1, 3:5], p["cup_pos"], atol=1e-6)
+        np.testing.assert_allclose(obs["x"][-1, 5:7], p["cup_vel"], atol=1e-6)
+        # Positions 2 ms apart differ by the velocity between them.
+        dt = np.diff(obs["x_t"])[:, None]
+        mid_v = 0.5 * (obs["x"][1:, 5:7] + obs["x"][:-1, 5:7])
+        np.testing.assert_allclose(
+            np.diff(obs["x"][:, 3:5], axis=0), mid_v * dt, atol=2e-4
+        )
+        np.testing.assert_array_equal(full["x"][:, :7], obs["x"])
+        np.testing.assert_allclose(full["x"][:, 7:], np.tile(a, (10, 1)), atol=1e-6)
+
+
+def test_bic_refuses_the_proprioception_option():
+    with pytest.raises(ValueError, match="already the cup's position and velocity"):
+        envs.make("bic", render=False, proprio_in_stream=True)
+
+
 def test_privileged_state_stays_out_of_observations():
     obs, info = envs.make("vbic").reset(seed=0)
     assert set(obs) == {"image", "image_new", "image_t", "x", "x_t"}

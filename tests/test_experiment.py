@@ -216,6 +216,9 @@ def test_a_presets_variant_names_what_it_changes_in_the_observation():
     both = get_preset("cpu-converged-action-memory")
     assert both.variant("vbic") == "action_in_stream+memory=16"
     assert both.variant("bic") == "memory=16"
+    proprio = get_preset("cpu-converged-proprio-memory")
+    assert proprio.variant("vbic") == "proprio_in_stream+memory=16"
+    assert proprio.variant("cc") == "memory=16"
 
 
 def test_final_summary_standard_errors():

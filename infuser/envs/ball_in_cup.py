@@ -46,9 +46,19 @@ class BallInCupConfig(MultiRateConfig):
     # sample: what any real controller knows. vBiC's force-torque reading alone
     # holds no velocity, and every interval restarts from one image.
     action_in_stream: bool = False
+    # vBiC: append the cup's position and velocity (4 channels, after the
+    # force-torque reading) to each sample, as a real arm's joint encoders give
+    # them at the sensor's rate. BiC's stream is already exactly that.
+    proprio_in_stream: bool = False
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        if self.proprio_in_stream and not self.variable:
+            raise ValueError(
+                "proprio_in_stream adds the cup's position and velocity to vBiC's "
+                "force-torque stream; BiC's stream is already the cup's position "
+                "and velocity."
+            )
         if self.N != 10:
             raise ValueError(
                 f"Ball-in-Cup samples at every 2 ms physics step of a 20 ms control "
@@ -124,9 +134,8 @@ class BallInCupEnv(MultiRateEnv):
     config: BallInCupConfig
 
     def __init__(self, config: BallInCupConfig = BallInCupConfig()):
-        super().__init__(
-            config, (3 if config.variable else 4) + 2 * config.action_in_stream
-        )
+        sensors = 3 + 4 * config.proprio_in_stream if config.variable else 4
+        super().__init__(config, sensors + 2 * config.action_in_stream)
         # vBiC changes mass and string length per reset, so it owns a copy; BiC only
         # reads the model and shares one (a copy carries ~10 MB of textures).
         template = _template_model()
@@ -162,6 +171,9 @@ class BallInCupEnv(MultiRateEnv):
             out[0] = sd[self._force]
             out[1] = sd[self._force + 2]
             out[2] = sd[self._torque + 1]
+            if self.config.proprio_in_stream:
+                out[3:5] = d.qpos[self._cup_q]
+                out[5:7] = d.qvel[self._cup_v]
         else:
             out[:2] = d.qpos[self._cup_q]
             out[2:4] = d.qvel[self._cup_v]
