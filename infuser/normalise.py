@@ -40,7 +40,7 @@ def _pixel_moments(
     p = counts / counts.sum(axis=1, keepdims=True)
     levels = np.arange(256) / 255.0
     mean = p @ levels
-    std = np.sqrt(np.maximum((p * (levels[None] - mean[:, None]) ** 2).sum(1), 0.0))
+    std = np.sqrt((p * (levels[None] - mean[:, None]) ** 2).sum(1))
     return mean.astype(np.float32), std
 
 

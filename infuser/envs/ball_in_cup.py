@@ -134,7 +134,7 @@ class BallInCupEnv(MultiRateEnv):
     config: BallInCupConfig
 
     def __init__(self, config: BallInCupConfig = BallInCupConfig()):
-        sensors = 3 + 4 * config.proprio_in_stream if config.variable else 4
+        sensors = (3 + 4 * config.proprio_in_stream) if config.variable else 4
         super().__init__(config, sensors + 2 * config.action_in_stream)
         # vBiC changes mass and string length per reset, so it owns a copy; BiC only
         # reads the model and shares one (a copy carries ~10 MB of textures).
