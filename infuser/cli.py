@@ -21,7 +21,13 @@ from .checkpoint import CheckpointError, write_json_atomic
 from .config import DROP_MODES, MODELS, ndp_stable_substeps, policy_preset
 from .data import DatasetError, collect_episodes, collect_to_store, load_episodes
 from .data.dataset import metadata
-from .diagnose import IMAGE_SHOWS, CeilingConfig, dataset_arrays, train_ceiling
+from .diagnose import (
+    IMAGE_SHOWS,
+    CeilingConfig,
+    bc_loss,
+    dataset_arrays,
+    train_ceiling,
+)
 from .diagnose import rollouts as ceiling_rollouts
 from .ensemble import load_policy
 from .evaluate import evaluate_checkpoint, expert_rollouts, summarise
@@ -531,6 +537,8 @@ def cmd_experiment_report(args) -> None:
 
 
 def cmd_diagnose_ceiling(args) -> dict[str, Any]:
+    if not 0 <= args.held_out <= 1:
+        raise ValueError(f"--held-out is a fraction in [0, 1), got {args.held_out}.")
     data = args.data
     if data is None:
         data = str(Path(args.root) / args.env / "data")
@@ -538,7 +546,16 @@ def cmd_diagnose_ceiling(args) -> dict[str, Any]:
             args.env, envs.default_config(args.env), args.episodes, data, seed=0
         )
     meta = metadata(data)
-    f, u = dataset_arrays(data, meta["env"], previous=args.previous_image)
+    f, u, episode = dataset_arrays(data, meta["env"], previous=args.previous_image)
+    # The last `held_out` fraction of the episodes stays out of training.
+    numbers = np.unique(episode)
+    cut_at = numbers[len(numbers) - int(round(args.held_out * len(numbers))) :]
+    test = np.isin(episode, cut_at)
+    if args.held_out and (test.all() or not test.any()):
+        raise ValueError(
+            f"--held-out {args.held_out} of {len(numbers)} episodes leaves no "
+            "episodes to train on or none to hold out."
+        )
     spec = ActionSpec(**meta["action"])
     cfg = CeilingConfig(width=args.width, steps=args.steps)
     cut = envs.success_threshold(meta["env"])
@@ -546,7 +563,7 @@ def cmd_diagnose_ceiling(args) -> dict[str, Any]:
     seeds = seed_ranges.seeds(seed_ranges.CLI_EVAL, args.rollouts)
     per_seed = []
     for k in range(args.seeds):
-        net = train_ceiling(f, u, spec, cfg, seed=k)
+        net = train_ceiling(f[~test], u[~test], spec, cfg, seed=k)
         r_max, r_sum = ceiling_rollouts(
             net, meta["env"], meta["env_config"], seeds, previous=args.previous_image
         )
@@ -555,11 +572,18 @@ def cmd_diagnose_ceiling(args) -> dict[str, Any]:
             "r_max_mean": float(r_max.mean()),
             "r_max_se": float(r_max.std() / np.sqrt(len(r_max))),
             "r_sum_mean": float(r_sum.mean()),
+            "train_loss": bc_loss(net, f[~test], u[~test], spec),
+            "held_out_loss": bc_loss(net, f[test], u[test], spec)
+            if test.any()
+            else None,
         }
         per_seed.append(row)
+        held = row["held_out_loss"]
         console.print(
             f"seed {k}: success {row['success']:.3f}  r_max {row['r_max_mean']:.3f} "
-            f"± {row['r_max_se']:.3f} (s.e., {len(seeds)} rollouts)"
+            f"± {row['r_max_se']:.3f} (s.e., {len(seeds)} rollouts)  BC loss "
+            f"{row['train_loss']:.4g} train"
+            + ("" if held is None else f", {held:.4g} on held-out episodes")
         )
     succ = np.array([r["success"] for r in per_seed])
     rmax = np.array([r["r_max_mean"] for r in per_seed])
@@ -568,6 +592,7 @@ def cmd_diagnose_ceiling(args) -> dict[str, Any]:
         "env_config": meta["env_config"],
         "data": data,
         "windows": len(f),
+        "held_out_episodes": len(cut_at) if args.held_out else 0,
         "features": list(IMAGE_SHOWS[meta["env"]])
         + ["x (last interval)", "steps"]
         + (
@@ -870,6 +895,12 @@ def _add_diagnose(sub: Any) -> None:
     dc.add_argument("--rollouts", type=int, default=100, help="per seed")
     dc.add_argument("--steps", type=int, default=5000)
     dc.add_argument("--width", type=int, default=256)
+    dc.add_argument(
+        "--held-out",
+        type=float,
+        default=0.0,
+        help="fraction of the episodes kept out of training, for a held-out BC loss",
+    )
     dc.add_argument(
         "--previous-image",
         action="store_true",

@@ -80,11 +80,11 @@ def features(
 
 def dataset_arrays(
     path: str, env: str, *, previous: bool = False
-) -> tuple[np.ndarray, np.ndarray]:
-    """(inputs, stored actions) for every control step of every episode;
-    `previous`: with the image before the last (see `features`)."""
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(inputs, stored actions, episode number) for every control step of every
+    episode; `previous`: with the image before the last (see `features`)."""
     keys = _shown(env)
-    xs, us = [], []
+    xs, us, es = [], [], []
     for i in complete_indices(path):
         ep, extras = read_episode(path, i)
         priv = extras["privileged"]
@@ -111,9 +111,10 @@ def dataset_arrays(
             )
         )
         us.append(np.asarray(ep.actions.values, np.float32).reshape(K, -1))
+        es.append(np.full(K, i))
     if not xs:
         raise ValueError(f"Dataset {path} has no complete episodes.")
-    return np.concatenate(xs), np.concatenate(us)
+    return np.concatenate(xs), np.concatenate(us), np.concatenate(es)
 
 
 class _Net(eqx.Module):
@@ -157,6 +158,13 @@ def train_ceiling(
         idx = rng.integers(0, len(f), cfg.batch_size)
         net, state = step(net, state, jnp.asarray(f[idx]), jnp.asarray(u[idx]))
     return net
+
+
+def bc_loss(net: _Net, f: np.ndarray, u: np.ndarray, spec: ActionSpec) -> float:
+    """The behaviour-cloning loss of `net` on (inputs, stored actions): beside the
+    closed-loop score, a low loss with a low score says the net imitates the data
+    by a shortcut that fails once its own actions make the inputs."""
+    return float(eqx.filter_jit(_loss)(net, jnp.asarray(f), jnp.asarray(u), spec))
 
 
 @eqx.filter_jit

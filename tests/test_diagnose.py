@@ -1,10 +1,13 @@
 """The perfect-perception ceiling: its training inputs are what a live rollout
 sees, and on a task whose image shows everything it reaches the expert."""
 
+import json
+
 import numpy as np
 import pytest
 
 from infuser import envs
+from infuser.cli import main
 from infuser.data import collect_to_store
 from infuser.data.collect import episode_seed
 from infuser.diagnose import (
@@ -24,7 +27,7 @@ ENV = OscillatorConfig(image_size=16, N=5, max_steps=30, T=3)
 @pytest.mark.parametrize("previous", [False, True])
 def test_dataset_inputs_are_what_a_live_rollout_sees(tmp_path, previous):
     collect_to_store("oscillator", ENV, 2, tmp_path / "d", seed=0, progress=False)
-    f, u = dataset_arrays(str(tmp_path / "d"), "oscillator", previous=previous)
+    f, u, _ = dataset_arrays(str(tmp_path / "d"), "oscillator", previous=previous)
     env = envs.make("oscillator", **ENV.__dict__)
     expert = make_expert("oscillator", env)
     keys = IMAGE_SHOWS["oscillator"]
@@ -61,7 +64,7 @@ def test_dataset_inputs_are_what_a_live_rollout_sees(tmp_path, previous):
 def test_ceiling_of_the_oscillator_reaches_the_expert(tmp_path):
     cfg = OscillatorConfig(image_size=16, N=5, max_steps=40)
     collect_to_store("oscillator", cfg, 30, tmp_path / "d", seed=0, progress=False)
-    f, u = dataset_arrays(str(tmp_path / "d"), "oscillator")
+    f, u, _ = dataset_arrays(str(tmp_path / "d"), "oscillator")
     net = train_ceiling(
         f, u, envs.action_spec("oscillator"), CeilingConfig(steps=1500), seed=0
     )
@@ -69,3 +72,19 @@ def test_ceiling_of_the_oscillator_reaches_the_expert(tmp_path):
     r_max, _ = rollouts(net, "oscillator", cfg.__dict__, seeds)
     cut = envs.success_threshold("oscillator")
     assert np.mean(r_max > cut) >= 0.9, r_max
+
+
+def test_the_ceiling_command_holds_episodes_out(tmp_path, capsys):
+    cfg = OscillatorConfig(image_size=16, N=5, max_steps=40)
+    collect_to_store("oscillator", cfg, 10, tmp_path / "d", seed=0, progress=False)
+    args = ["diagnose", "ceiling", "--env", "oscillator", "--data", str(tmp_path / "d")]
+    args += ["--seeds", "1", "--rollouts", "3", "--steps", "200"]
+    out = tmp_path / "c.json"
+    assert main(args + ["--held-out", "0.2", "--out", str(out)]) == 0
+    res = json.loads(out.read_text())
+    assert res["held_out_episodes"] == 2
+    seed = res["per_seed"][0]
+    assert seed["train_loss"] > 0 and seed["held_out_loss"] > 0
+    capsys.readouterr()
+    assert main(args + ["--held-out", "1.0"]) == 2
+    assert "leaves no episodes to train on" in capsys.readouterr().out
