@@ -538,7 +538,7 @@ def cmd_experiment_report(args) -> None:
 
 def cmd_diagnose_ceiling(args) -> dict[str, Any]:
     if not 0 <= args.held_out <= 1:
-        raise ValueError(f"--held-out is a fraction in [0, 1), got {args.held_out}.")
+        raise ValueError(f"--held-out is a fraction in [0, 1], got {args.held_out}.")
     data = args.data
     if data is None:
         data = str(Path(args.root) / args.env / "data")

@@ -160,11 +160,14 @@ def train_ceiling(
     return net
 
 
+_jitted_loss = eqx.filter_jit(_loss)
+
+
 def bc_loss(net: _Net, f: np.ndarray, u: np.ndarray, spec: ActionSpec) -> float:
     """The behaviour-cloning loss of `net` on (inputs, stored actions): beside the
     closed-loop score, a low loss with a low score says the net imitates the data
     by a shortcut that fails once its own actions make the inputs."""
-    return float(eqx.filter_jit(_loss)(net, jnp.asarray(f), jnp.asarray(u), spec))
+    return float(_jitted_loss(net, jnp.asarray(f), jnp.asarray(u), spec))
 
 
 @eqx.filter_jit

@@ -259,13 +259,11 @@ _CPU_CONVERGED_MEMORY = dataclasses.replace(
 _CPU_CONVERGED_ACTION_MEMORY = dataclasses.replace(
     _CPU_CONVERGED_ACTION, name="cpu-converged-action-memory", memory=16
 )
+_VBIC_PROPRIO = {"vbic": {"proprio_in_stream": True}}
 _CPU_CONVERGED_PROPRIO = dataclasses.replace(
     _CPU_CONVERGED,
     name="cpu-converged-proprio",
-    env_overrides={
-        **_CPU_CONVERGED.env_overrides,
-        "vbic": {"proprio_in_stream": True},
-    },
+    env_overrides={**_CPU_CONVERGED.env_overrides, **_VBIC_PROPRIO},
 )
 _CPU_CONVERGED_PROPRIO_MEMORY = dataclasses.replace(
     _CPU_CONVERGED_PROPRIO, name="cpu-converged-proprio-memory", memory=16
