@@ -147,10 +147,13 @@ def test_training_with_memory_learns_what_only_the_previous_image_showed(tmp_pat
     tc = TrainConfig(
         T=T,
         batch_size=32,
-        seeds=1,
+        # One seed at a rate of 3e-3 was chaotic: a normaliser a millionth off
+        # turned its loss from 0.10 into 0.91. Three seeds at 1e-3, judged by
+        # their median, test what memory can learn rather than one trajectory.
+        seeds=3,
         max_steps=800,
         eval_every=1000,
-        min_lr=3e-3,
+        min_lr=1e-3,
         constant_lr=True,
         test_fraction=0.0,
     )
@@ -164,7 +167,7 @@ def test_training_with_memory_learns_what_only_the_previous_image_showed(tmp_pat
             memory=memory,
         )
         models = train(tmp_path / f"m{memory}", pc, tc, eps, progress=False)
-        loss[memory] = float(evaluate_loss(models, held_out)[0])
+        loss[memory] = float(np.median(np.asarray(evaluate_loss(models, held_out))))
     # Without memory the best is the grey level's variance (1/3, times the
     # 7/8 of windows that have a predecessor).
     assert loss[0] > 0.2, loss
