@@ -7,6 +7,7 @@ import dataclasses
 import errno
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -145,8 +146,42 @@ def cmd_train(args) -> dict[str, Any]:
     return summary
 
 
+def _option_value(name: str, text: str, default: Any) -> Any:
+    """`text` read as the type of the field's default (bool before int: a bool is
+    an int)."""
+    if isinstance(default, bool):
+        words = {"true": True, "1": True, "false": False, "0": False}
+        if text.lower() not in words:
+            raise SystemExit(f"--option {name}= takes true or false; got {text!r}.")
+        return words[text.lower()]
+    try:
+        return type(default)(text)
+    except (TypeError, ValueError):
+        raise SystemExit(
+            f"--option {name}= takes {type(default).__name__} values; got {text!r}."
+        ) from None
+
+
+def _with_options(cfg: Any, options: Sequence[str]) -> Any:
+    """The environment config with each NAME=VALUE of --option replaced."""
+    fields = {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg)}
+    changes = {}
+    for option in options:
+        name, eq, text = option.partition("=")
+        if not eq or name not in fields:
+            raise SystemExit(
+                f"--option takes NAME=VALUE with NAME a field of "
+                f"{type(cfg).__name__} ({', '.join(fields)}); got {option!r}."
+            )
+        changes[name] = _option_value(name, text, fields[name])
+    try:
+        return dataclasses.replace(cfg, **changes)
+    except ValueError as e:
+        raise SystemExit(str(e)) from None
+
+
 def cmd_collect(args) -> dict[str, Any]:
-    cfg = envs.default_config(args.env)
+    cfg = _with_options(envs.default_config(args.env), args.option)
     if args.T is not None:
         cfg = dataclasses.replace(cfg, T=args.T)
     stats = collect_to_store(
@@ -723,6 +758,14 @@ def _add_collect(sub: Any) -> None:
         default=0.0,
         help="std of the noise added to the expert's executed continuous actions "
         "(its clean actions are recorded): demonstrations of recovery",
+    )
+    c.add_argument(
+        "--option",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="an environment config field (repeatable), e.g. "
+        "proprio_in_stream=true for vbic",
     )
     c.set_defaults(func=cmd_collect)
 

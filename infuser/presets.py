@@ -214,6 +214,22 @@ _CPU_CONVERGED = dataclasses.replace(
 _CPU_CONVERGED_STEPS = dataclasses.replace(
     _CPU_CONVERGED, name="cpu-converged-steps", finetune_on_steps=True
 )
+# `cpu-converged-steps` with BiC's batch halved to 64: its step takes half as long
+# (10.3 against 5.0 steps/s), and it reached held-out loss 0.0080 in 440 s where
+# batch 128 took about 1800 (benchmarks.time_to_loss). Its step counts and
+# evaluation spacing are doubled so that each sees the same number of windows.
+_CPU_CONVERGED_B64 = dataclasses.replace(
+    _CPU_CONVERGED_STEPS,
+    name="cpu-converged-b64",
+    protocol_overrides={
+        **_CPU_CONVERGED.protocol_overrides,
+        "bic": {**_CPU_CONVERGED.protocol_overrides["bic"], "batch_size": 64},
+    },
+    per_env={
+        **_CPU_CONVERGED.per_env,
+        "bic": {"steps_t0": 48_000, "steps_finetune": 12_000, "eval_every": 6000},
+    },
+)
 # `cpu-converged` on BiC data with DART noise 0.1 on the expert's executed
 # actions (its clean actions recorded), so the data hold the way back to the
 # expert's path: on 100 episodes each, the noisy expert still succeeded in 0.97 at
@@ -268,6 +284,15 @@ _CPU_CONVERGED_PROPRIO = dataclasses.replace(
 _CPU_CONVERGED_PROPRIO_MEMORY = dataclasses.replace(
     _CPU_CONVERGED_PROPRIO, name="cpu-converged-proprio-memory", memory=16
 )
+# `-proprio` on data collected with DART noise 0.1 on the expert's executed
+# actions: with the cup's state in its input the ceiling MLP fitted held-out
+# actions better (BC loss 0.034 against 0.057) yet scored 0.205 closed loop
+# against 0.563, a shortcut that demonstrations of recovery should take away.
+_CPU_CONVERGED_PROPRIO_DART = dataclasses.replace(
+    _CPU_CONVERGED_PROPRIO,
+    name="cpu-converged-proprio-dart",
+    dart={**_CPU_CONVERGED_PROPRIO.dart, "vbic": 0.1},
+)
 
 PRESETS = {
     p.name: p
@@ -277,6 +302,7 @@ PRESETS = {
         _CPU_LONG,
         _CPU_CONVERGED,
         _CPU_CONVERGED_STEPS,
+        _CPU_CONVERGED_B64,
         _CPU_CONVERGED_DART,
         _CPU_CONVERGED_RK4,
         _CPU_CONVERGED_MIDPOINT,
@@ -285,6 +311,7 @@ PRESETS = {
         _CPU_CONVERGED_ACTION_MEMORY,
         _CPU_CONVERGED_PROPRIO,
         _CPU_CONVERGED_PROPRIO_MEMORY,
+        _CPU_CONVERGED_PROPRIO_DART,
         # The image-resolution ablation: `cpu` on the full 64 px images.
         dataclasses.replace(_CPU, name="cpu-fullres", pool=1),
         # The data-size ablation: `cpu-long` on the paper's 1000 episodes, where

@@ -144,3 +144,30 @@ def test_environments_and_datasets_import_without_jax():
 def test_lerobot_commands_without_the_extra_say_how_to_get_it(tmp_path):
     with pytest.raises(SystemExit, match="make lerobot"):
         main(["export", "lerobot", "--data", str(tmp_path), "--out", str(tmp_path)])
+
+
+def test_collect_sets_the_environment_options_it_is_given(tmp_path, capsys):
+    from infuser.data import load_episodes
+
+    out = tmp_path / "vbic"
+    args = ["collect", "--env", "vbic", "--episodes", "1", "--workers", "1"]
+    main([*args, "--out", str(out), "--option", "proprio_in_stream=true"])
+    (ep,) = load_episodes(out)
+    # Force-torque (3) then the cup's position and velocity (4).
+    assert ep.sensor_values().shape[1] == 7
+    meta = json.loads((out / "zarr.json").read_text())["attributes"]
+    assert meta["env_config"]["proprio_in_stream"] is True
+    for bad, says in [
+        ("proprio=true", "NAME a field of BallInCupConfig"),
+        ("proprio_in_stream", "NAME=VALUE"),
+        ("proprio_in_stream=yes", "takes true or false"),
+        ("max_steps=ten", "takes int values"),
+    ]:
+        with pytest.raises(SystemExit, match=says):
+            main([*args, "--out", str(tmp_path / "x"), "--option", bad])
+    with pytest.raises(SystemExit, match="BiC's stream is already"):
+        main(
+            ["collect", "--env", "bic", "--out", str(tmp_path / "y")]
+            + ["--option", "proprio_in_stream=true"]
+        )
+    assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
