@@ -190,7 +190,7 @@ class Grid:
             min_lr=cell.lr,
             constant_lr=cell.constant_lr,
             max_steps=steps,
-            eval_every=min(e.eval_every, e.held_out_every),
+            eval_every=min(e.eval_every, 100),
             checkpoint_every=e.eval_every,
             seeds=self.seeds,
             p_drop=p_drop,

@@ -38,10 +38,6 @@ class ExperimentPreset:
     # The stall/stop rule (TrainConfig's fields of the same names) and a wall-clock
     # budget per training run.
     stop_on: str = "train"
-    # Training steps between held-out loss readings (the stall/stop rule's and the
-    # loss curves'), at most eval_every. Each reading costs the same whatever the
-    # batch, so a smaller batch reads less often per step.
-    held_out_every: int = 100
     stall_epochs: int = 50
     stop_epochs: int = 100
     max_seconds: float | None = None
@@ -83,11 +79,6 @@ class ExperimentPreset:
                     f"Preset {self.name}: per_env[{env!r}] may replace the preset's "
                     f"fields except name and per_env; got {sorted(fields)}."
                 )
-        if self.held_out_every < 1:
-            raise ValueError(
-                f"Preset {self.name}: held_out_every must be at least 1 step; got "
-                f"{self.held_out_every}."
-            )
         if self.window < 1 or self.steps_t0 < self.eval_every * self.window:
             raise ValueError(
                 f"Preset {self.name}: the window ({self.window} evaluations every "
@@ -225,10 +216,11 @@ _CPU_CONVERGED_STEPS = dataclasses.replace(
 )
 # `cpu-converged-steps` with BiC's batch halved to 64: its step takes half as long
 # (10.3 against 5.0 steps/s), and it reached held-out loss 0.0080 in 440 s where
-# batch 128 took about 1800 (benchmarks.time_to_loss). Its step counts and the
-# spacing of its evaluations and held-out readings are doubled so that each sees
-# the same number of windows: read every 100 steps, the held-out set's 6000
-# windows cost a third of batch 64's wall time.
+# batch 128 took about 1800 (benchmarks.time_to_loss). Its step counts and
+# evaluation spacing are doubled so that each sees the same number of windows.
+# Its held-out loss is still read every 100 steps: on 1000 episodes each reading
+# costs as much at either batch, which is why its T0 took 3429 s of wall time for
+# a 3000 s budget of training steps.
 _CPU_CONVERGED_B64 = dataclasses.replace(
     _CPU_CONVERGED_STEPS,
     name="cpu-converged-b64",
@@ -238,12 +230,7 @@ _CPU_CONVERGED_B64 = dataclasses.replace(
     },
     per_env={
         **_CPU_CONVERGED.per_env,
-        "bic": {
-            "steps_t0": 48_000,
-            "steps_finetune": 12_000,
-            "eval_every": 6000,
-            "held_out_every": 200,
-        },
+        "bic": {"steps_t0": 48_000, "steps_finetune": 12_000, "eval_every": 6000},
     },
 )
 # `cpu-converged` on BiC data with DART noise 0.1 on the expert's executed

@@ -225,7 +225,7 @@ def test_the_batch_64_preset_sees_as_many_windows_as_batch_128(tmp_path):
     def seen(name):
         g = Grid(tmp_path, "bic", get_preset(name), log=lambda s: None)
         e = g.exp
-        windows = (e.steps_t0, e.steps_finetune, e.eval_every, e.held_out_every)
+        windows = (e.steps_t0, e.steps_finetune, e.eval_every)
         return g.proto.batch_size, [n * g.proto.batch_size for n in windows]
 
     assert seen("cpu-converged-b64") == (64, seen("cpu-converged-steps")[1])
