@@ -214,13 +214,13 @@ _CPU_CONVERGED = dataclasses.replace(
 _CPU_CONVERGED_STEPS = dataclasses.replace(
     _CPU_CONVERGED, name="cpu-converged-steps", finetune_on_steps=True
 )
-# `cpu-converged-steps` with BiC's batch halved to 64: its step takes half as long
-# (10.3 against 5.0 steps/s), and it reached held-out loss 0.0080 in 440 s where
-# batch 128 took about 1800 (benchmarks.time_to_loss). Its step counts and
-# evaluation spacing are doubled so that each sees the same number of windows.
-# Its held-out loss is still read every 100 steps: on 1000 episodes each reading
-# costs as much at either batch, which is why its T0 took 3429 s of wall time for
-# a 3000 s budget of training steps.
+# `cpu-converged-steps` with BiC's batch halved to 64: its step takes about half as
+# long, and on `cpu-long` it reached held-out loss 0.0082 in 477 s where the code
+# of 389cf26 at batch 128 took 2192 (benchmarks.time_to_loss, both in one run).
+# Its step counts and evaluation spacing are doubled so that each sees the same
+# number of windows. Its held-out loss is still read every 100 steps, and a
+# reading costs the same at either batch: its InFuser T0 spent 3429 s of wall
+# time on a 3000 s budget of training steps, where batch 128 spent 3258 s.
 _CPU_CONVERGED_B64 = dataclasses.replace(
     _CPU_CONVERGED_STEPS,
     name="cpu-converged-b64",
