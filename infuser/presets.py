@@ -266,26 +266,28 @@ _CPU_CONVERGED_MIDPOINT = dataclasses.replace(
 # latent on to the next (the hybrid reset with memory); `-action-memory` both.
 # `-proprio` adds the cup's position and velocity to every sample (a real arm's
 # joint encoders), and `-proprio-memory` passes the latent on as well.
-_VBIC_ACTION = {"vbic": {"action_in_stream": True}}
-_CPU_CONVERGED_ACTION = dataclasses.replace(
-    _CPU_CONVERGED,
-    name="cpu-converged-action",
-    env_overrides={**_CPU_CONVERGED.env_overrides, **_VBIC_ACTION},
+
+
+def _vbic_variant(
+    option: str, suffix: str
+) -> tuple[ExperimentPreset, ExperimentPreset]:
+    """`cpu-converged` with vBiC's `option` on, alone and with memory."""
+    plain = dataclasses.replace(
+        _CPU_CONVERGED,
+        name=f"cpu-converged-{suffix}",
+        env_overrides={**_CPU_CONVERGED.env_overrides, "vbic": {option: True}},
+    )
+    return plain, dataclasses.replace(plain, name=f"{plain.name}-memory", memory=16)
+
+
+_CPU_CONVERGED_ACTION, _CPU_CONVERGED_ACTION_MEMORY = _vbic_variant(
+    "action_in_stream", "action"
+)
+_CPU_CONVERGED_PROPRIO, _CPU_CONVERGED_PROPRIO_MEMORY = _vbic_variant(
+    "proprio_in_stream", "proprio"
 )
 _CPU_CONVERGED_MEMORY = dataclasses.replace(
     _CPU_CONVERGED, name="cpu-converged-memory", memory=16
-)
-_CPU_CONVERGED_ACTION_MEMORY = dataclasses.replace(
-    _CPU_CONVERGED_ACTION, name="cpu-converged-action-memory", memory=16
-)
-_VBIC_PROPRIO = {"vbic": {"proprio_in_stream": True}}
-_CPU_CONVERGED_PROPRIO = dataclasses.replace(
-    _CPU_CONVERGED,
-    name="cpu-converged-proprio",
-    env_overrides={**_CPU_CONVERGED.env_overrides, **_VBIC_PROPRIO},
-)
-_CPU_CONVERGED_PROPRIO_MEMORY = dataclasses.replace(
-    _CPU_CONVERGED_PROPRIO, name="cpu-converged-proprio-memory", memory=16
 )
 # `-proprio` on data collected with DART noise 0.1 on the expert's executed
 # actions: with the cup's state in its input the ceiling MLP fitted held-out
