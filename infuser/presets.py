@@ -299,6 +299,24 @@ _CPU_CONVERGED_PROPRIO_DART = dataclasses.replace(
     dart={**_CPU_CONVERGED_PROPRIO.dart, "vbic": 0.1},
 )
 
+# vBiC's best observation so far for an image policy: the cup's state in the
+# stream on data with DART noise 0.2 (ceiling 0.780, results/ceiling), at BiC's
+# batch 64 with the step counts doubled (batch 64 reached BiC's `cpu-long` loss
+# about 4x sooner), and with the hybrid reset's memory, which can carry the ball's
+# mass and the string's length (fixed per episode, shown by no single interval)
+# from one interval to the next.
+_CPU_CONVERGED_B64_PROPRIO_DART_MEMORY = dataclasses.replace(
+    _CPU_CONVERGED_PROPRIO_MEMORY,
+    name="cpu-converged-b64-proprio-dart-memory",
+    dart={**_CPU_CONVERGED_PROPRIO.dart, "vbic": 0.2},
+    protocol_overrides={**_CPU_CONVERGED.protocol_overrides, "vbic": {"batch_size": 64}},
+    per_env={
+        **_CPU_CONVERGED.per_env,
+        "vbic": {"steps_t0": 48_000, "steps_finetune": 12_000, "eval_every": 6000},
+    },
+    finetune_on_steps=True,
+)
+
 PRESETS = {
     p.name: p
     for p in (
@@ -317,6 +335,7 @@ PRESETS = {
         _CPU_CONVERGED_PROPRIO,
         _CPU_CONVERGED_PROPRIO_MEMORY,
         _CPU_CONVERGED_PROPRIO_DART,
+        _CPU_CONVERGED_B64_PROPRIO_DART_MEMORY,
         # The image-resolution ablation: `cpu` on the full 64 px images.
         dataclasses.replace(_CPU, name="cpu-fullres", pool=1),
         # The data-size ablation: `cpu-long` on the paper's 1000 episodes, where

@@ -221,15 +221,22 @@ def test_a_presets_variant_names_what_it_changes_in_the_observation():
     assert proprio.variant("cc") == "memory=16"
 
 
-def test_the_batch_64_preset_sees_as_many_windows_as_batch_128(tmp_path):
+@pytest.mark.parametrize(
+    "env, b64, b128",
+    [
+        ("bic", "cpu-converged-b64", "cpu-converged-steps"),
+        ("vbic", "cpu-converged-b64-proprio-dart-memory", "cpu-converged-proprio"),
+    ],
+)
+def test_the_batch_64_presets_see_as_many_windows_as_batch_128(tmp_path, env, b64, b128):
     def seen(name):
-        g = Grid(tmp_path, "bic", get_preset(name), log=lambda s: None)
+        g = Grid(tmp_path, env, get_preset(name), log=lambda s: None)
         e = g.exp
         windows = (e.steps_t0, e.steps_finetune, e.eval_every)
         return g.proto.batch_size, [n * g.proto.batch_size for n in windows]
 
-    assert seen("cpu-converged-b64") == (64, seen("cpu-converged-steps")[1])
-    assert seen("cpu-converged-steps")[0] == 128
+    assert seen(b64) == (64, seen(b128)[1])
+    assert seen(b128)[0] == 128
 
 
 def test_final_summary_standard_errors():
