@@ -36,6 +36,8 @@ from .executors import EXECUTORS, make_executor
 from .experiment import Grid, check_drop_modes, parse_models
 from .experts import make_expert
 from .presets import PRESETS, get_preset
+from .restore import keep as keep_grid
+from .restore import restore as restore_grids
 from .sharding import initialize, is_writer
 from .train import TrainConfig, train
 from .video import write_video
@@ -571,6 +573,29 @@ def cmd_experiment_report(args) -> None:
     console.print(f"wrote {path}")
 
 
+def cmd_experiment_keep(args) -> None:
+    for name in args.grids:
+        try:
+            kept = keep_grid(args.root, args.out, name)
+        except (FileNotFoundError, ValueError) as e:
+            raise SystemExit(str(e)) from None
+        console.print(f"{name}: kept {len(kept)} checkpoint(s) under {args.out}")
+        for p in kept:
+            console.print(f"  {p}")
+
+
+def cmd_experiment_restore(args) -> None:
+    try:
+        done = restore_grids(args.source, args.root)
+    except (FileNotFoundError, CheckpointError) as e:
+        raise SystemExit(str(e)) from None
+    console.print(
+        f"restored under {args.root}: {len(done.finished)} finished run(s), "
+        f"{len(done.resumable)} to resume from their checkpoints; "
+        f"{len(done.skipped)} left as they were (already there)"
+    )
+
+
 def cmd_diagnose_ceiling(args) -> dict[str, Any]:
     if not 0 <= args.held_out <= 1:
         raise ValueError(f"--held-out is a fraction in [0, 1], got {args.held_out}.")
@@ -921,6 +946,21 @@ def _add_experiment(sub: Any) -> None:
     er.add_argument("--out", default="results/experiments")
     er.add_argument("--gifs", type=int, default=2, help="rollouts per GIF (0: none)")
     er.set_defaults(func=cmd_experiment_report)
+    ek = es.add_parser(
+        "keep",
+        help="copy the checkpoints a grid still needs (T0s, unfinished runs) into "
+        "the results, to commit",
+    )
+    ek.add_argument("grids", nargs="+", help="grid directories, e.g. bic-cpu")
+    ek.add_argument("--root", default="runs/experiments")
+    ek.add_argument("--out", default="results/experiments")
+    ek.set_defaults(func=cmd_experiment_keep)
+    rs = es.add_parser(
+        "restore", help="put committed runs and kept checkpoints back under --root"
+    )
+    rs.add_argument("--from", dest="source", default="results/experiments")
+    rs.add_argument("--root", default="runs/experiments")
+    rs.set_defaults(func=cmd_experiment_restore)
 
 
 def _add_diagnose(sub: Any) -> None:

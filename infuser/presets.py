@@ -309,7 +309,10 @@ _CPU_CONVERGED_B64_PROPRIO_DART_MEMORY = dataclasses.replace(
     _CPU_CONVERGED_PROPRIO_MEMORY,
     name="cpu-converged-b64-proprio-dart-memory",
     dart={**_CPU_CONVERGED_PROPRIO.dart, "vbic": 0.2},
-    protocol_overrides={**_CPU_CONVERGED.protocol_overrides, "vbic": {"batch_size": 64}},
+    protocol_overrides={
+        **_CPU_CONVERGED.protocol_overrides,
+        "vbic": {"batch_size": 64},
+    },
     per_env={
         **_CPU_CONVERGED.per_env,
         "vbic": {"steps_t0": 48_000, "steps_finetune": 12_000, "eval_every": 6000},

@@ -228,7 +228,9 @@ def test_a_presets_variant_names_what_it_changes_in_the_observation():
         ("vbic", "cpu-converged-b64-proprio-dart-memory", "cpu-converged-proprio"),
     ],
 )
-def test_the_batch_64_presets_see_as_many_windows_as_batch_128(tmp_path, env, b64, b128):
+def test_the_batch_64_presets_see_as_many_windows_as_batch_128(
+    tmp_path, env, b64, b128
+):
     def seen(name):
         g = Grid(tmp_path, env, get_preset(name), log=lambda s: None)
         e = g.exp

@@ -1,0 +1,151 @@
+"""Carry an experiment grid from one machine to the next through the committed
+results, since run directories (datasets, checkpoints) are not committed.
+
+`keep` copies into `RESULTS/checkpoints/GRID/...` the checkpoints that the rest of
+a grid still needs: each model's T0 run, which every fine-tune warm-starts from,
+its Dropped-BC fine-tune, which the p_drop sweep evaluates, and any run that has
+not finished, so that it resumes where it stopped instead of from scratch. With
+each checkpoint go its run's JSON files, as of the same moment.
+
+`restore` puts the committed runs back under a run root: a finished run's JSON,
+an unfinished one's JSON with its checkpoint. It never overwrites: a run already
+under the root is left as it is. The datasets are collected again by the grid
+(collection is seeded, so they come out the same).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+from . import runs
+from .checkpoint import CheckpointError
+from .checkpoint import read as read_checkpoint
+from .presets import PROTOCOLS
+
+CHECKPOINTS = "checkpoints"
+RUNS = "runs"
+
+
+@dataclasses.dataclass(frozen=True)
+class Restored:
+    """What `restore` did, each a list of run directories under the root."""
+
+    finished: list[Path]
+    resumable: list[Path]
+    skipped: list[Path]
+
+
+def _run_dirs(grid: Path) -> list[Path]:
+    """Every run directory of a grid (those holding a config), data aside."""
+    return sorted(
+        p.parent
+        for phase in grid.iterdir()
+        if phase.is_dir() and phase.name != "data"
+        for p in phase.rglob(runs.CONFIG)
+    )
+
+
+def _needed_later(grid: Path, run: Path) -> bool:
+    rel = run.relative_to(grid).parts
+    env = grid.name.split("-", 1)[0]
+    if env not in PROTOCOLS:
+        raise ValueError(
+            f"{grid} is not a grid directory: expected ENV-PRESET with ENV one of "
+            f"{', '.join(sorted(PROTOCOLS))}, got {grid.name!r}."
+        )
+    t0 = f"T{PROTOCOLS[env].Ts[0]}"
+    is_t0 = rel[0] == "throttled" and rel[-1] == t0
+    is_drop_finetune = rel[0] == "dropped" and rel[-1] == "finetune"
+    return is_t0 or is_drop_finetune or not (run / runs.RESULT).exists()
+
+
+def _copy_atomic(src: Path, dst: Path) -> None:
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=dst.parent, prefix=f".{dst.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        shutil.copyfile(src, tmp)
+        os.replace(tmp, dst)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _json_files(run: Path) -> list[Path]:
+    return [p for p in run.iterdir() if p.suffix in (".json", ".jsonl")]
+
+
+def keep(root: str | Path, results: str | Path, grid_name: str) -> list[Path]:
+    """Copy the checkpoints grid `grid_name` under `root` still needs, with their
+    runs' JSON, into `results`; drop kept checkpoints of fine-tunes that have
+    finished since. Returns the kept checkpoints' paths under `results`."""
+    grid = Path(root) / grid_name
+    if not grid.is_dir():
+        raise FileNotFoundError(f"No grid {grid_name!r} under {root}.")
+    dest = Path(results) / CHECKPOINTS / grid_name
+    kept = []
+    for run in _run_dirs(grid):
+        rel = run.relative_to(grid)
+        target = dest / rel / runs.CHECKPOINT
+        ckpt = run / runs.CHECKPOINT
+        if not _needed_later(grid, run):
+            if target.exists():
+                target.unlink()
+            continue
+        if not ckpt.exists():
+            # A run restored without its weights: its committed copy, if any,
+            # is the only one left.
+            continue
+        # Verified before it replaces a good copy: a torn file is refused.
+        read_checkpoint(ckpt)
+        _copy_atomic(ckpt, target)
+        for p in _json_files(run):
+            _copy_atomic(p, Path(results) / RUNS / grid_name / rel / p.name)
+        kept.append(target)
+    return kept
+
+
+def restore(results: str | Path, root: str | Path) -> Restored:
+    """Put the committed runs of every grid in `results` back under `root`."""
+    results, root = Path(results), Path(root)
+    committed = results / RUNS
+    if not committed.is_dir():
+        raise FileNotFoundError(
+            f"{results} holds no committed runs: expected {committed}/GRID/..."
+        )
+    finished, resumable, skipped = [], [], []
+    for grid in sorted(p for p in committed.iterdir() if p.is_dir()):
+        for run in _run_dirs(grid):
+            rel = run.relative_to(grid)
+            target = root / grid.name / rel
+            ckpt = results / CHECKPOINTS / grid.name / rel / runs.CHECKPOINT
+            done = (run / runs.RESULT).exists()
+            if target.exists() and any(target.iterdir()):
+                skipped.append(target)
+                continue
+            if not done and not ckpt.exists():
+                # Its evaluations without its weights would not resume: the run
+                # starts again from scratch when the grid reaches it.
+                continue
+            if ckpt.exists():
+                try:
+                    read_checkpoint(ckpt)
+                except CheckpointError as e:
+                    raise CheckpointError(
+                        f"Refusing to restore {rel} of {grid.name}: {e}"
+                    ) from None
+                _copy_atomic(ckpt, target / runs.CHECKPOINT)
+            for p in _json_files(run):
+                _copy_atomic(p, target / p.name)
+            (finished if done else resumable).append(target)
+        # Dropped-BC's per-p_drop evaluations sit beside the runs.
+        for p in sorted((grid / "dropped").glob("*/*.json")):
+            target = root / grid.name / p.relative_to(grid)
+            if not target.exists():
+                _copy_atomic(p, target)
+    return Restored(finished, resumable, skipped)
