@@ -118,7 +118,9 @@ def restore(results: str | Path, root: str | Path) -> Restored:
         raise FileNotFoundError(
             f"{results} holds no committed runs: expected {committed}/GRID/..."
         )
-    finished, resumable, skipped = [], [], []
+    finished: list[Path] = []
+    resumable: list[Path] = []
+    skipped: list[Path] = []
     for grid in sorted(p for p in committed.iterdir() if p.is_dir()):
         for run in _run_dirs(grid):
             rel = run.relative_to(grid)
