@@ -194,6 +194,7 @@ def cmd_collect(args) -> dict[str, Any]:
         seed=args.seed,
         workers=args.workers,
         dart=args.dart,
+        expert=args.expert,
     )
     console.print(
         f"{args.env}: {stats['new_episodes']} new episodes, {stats['skipped']} "
@@ -306,7 +307,7 @@ def _load_theta(path: str) -> np.ndarray:
 
 
 def cmd_expert_train(args) -> None:
-    from .experts.es import Stage, train_staged
+    from .experts.es import DEFAULT_STAGES, Stage, train_staged
     from .experts.mlp_expert import WEIGHTS_DIR
 
     stages: tuple[Stage, ...] | None = None
@@ -323,6 +324,16 @@ def cmd_expert_train(args) -> None:
                 check_episodes=args.check_episodes,
                 extended=args.extended_features,
             ),
+        )
+    if args.blind:
+        if args.env != "vbic":
+            raise ValueError(
+                "--blind is for vbic, whose expert may see the episode's "
+                f"ball mass and string length; got --env {args.env}."
+            )
+        stages = tuple(
+            dataclasses.replace(st, blind=True)
+            for st in (stages or DEFAULT_STAGES[args.env])
         )
     expert = train_staged(
         args.env,
@@ -373,7 +384,10 @@ def cmd_expert_eval(args) -> dict[str, Any]:
             else (envs.make(args.env))
         )
 
-    expert = make_expert(args.env, make_env())
+    name = args.expert or args.env
+    if name.split("-", 1)[0] != args.env:
+        raise ValueError(f"--expert {name} is not an expert for {args.env}.")
+    expert = make_expert(name, make_env())
     seeds = seed_ranges.seeds(seed_ranges.EXPERT_EVAL, args.episodes)
     t = time.perf_counter()
     rolls = expert_rollouts(make_env, expert, seeds)
@@ -382,7 +396,7 @@ def cmd_expert_eval(args) -> dict[str, Any]:
     stats["mean_steps"] = steps / len(rolls)
     stats["control_steps_per_s"] = steps / (time.perf_counter() - t)
     console.print(
-        f"{args.env} expert over {len(rolls)} held-out episodes: success "
+        f"{name} expert over {len(rolls)} held-out episodes: success "
         f"{stats['success']:.3f}, r_sum {stats['r_sum_mean']:.3f}, r_max "
         f"{stats['r_max_mean']:.3f}, {stats['mean_steps']:.1f} steps/episode "
         f"(max {cfg.max_steps})"
@@ -390,7 +404,12 @@ def cmd_expert_eval(args) -> dict[str, Any]:
     if args.out:
         write_json_atomic(
             Path(args.out),
-            {"env": args.env, "env_config": dataclasses.asdict(cfg), **stats},
+            {
+                "env": args.env,
+                "expert": name,
+                "env_config": dataclasses.asdict(cfg),
+                **stats,
+            },
         )
     return stats
 
@@ -785,6 +804,11 @@ def _add_collect(sub: Any) -> None:
         "(its clean actions are recorded): demonstrations of recovery",
     )
     c.add_argument(
+        "--expert",
+        default=None,
+        help="a named expert for the env (vbic-blind); default: the env's own",
+    )
+    c.add_argument(
         "--option",
         action="append",
         default=[],
@@ -885,11 +909,20 @@ def _add_expert(sub: Any) -> None:
         action="store_true",
         help="add string direction, slack and rates (widens --init weights)",
     )
+    xt.add_argument(
+        "--blind",
+        action="store_true",
+        help="vbic: an expert without the ball's mass and the string's length, on "
+        "what a robot can measure (saved as vbic-blind; narrows --init weights)",
+    )
     xt.add_argument("--out", default=None, help="default: the package's weights")
     xt.set_defaults(func=cmd_expert_train)
     xe = xs.add_parser("eval", help="success and r_sum on held-out episodes")
     xe.add_argument("--env", required=True, choices=envs.names())
     xe.add_argument("--episodes", type=int, default=500)
+    xe.add_argument(
+        "--expert", default=None, help="a named expert (vbic-blind); default: the env's"
+    )
     xe.add_argument("--out", default=None, help="write the figures as JSON")
     xe.set_defaults(func=cmd_expert_eval)
     xf = xs.add_parser("frames", help="a PNG of one expert episode's key frames")

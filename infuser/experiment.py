@@ -135,6 +135,7 @@ class Grid:
                 workers=self._workers,
                 progress=False,
                 dart=self.exp.dart.get(self.env, 0.0),
+                expert=self.exp.expert.get(self.env),
             )
             if stats["new_episodes"]:
                 self.log(

@@ -51,6 +51,9 @@ class ExperimentPreset:
     # Per environment, the DART noise of the expert's executed actions when the
     # grid's data are collected (data.collect.expert_episode).
     dart: Mapping[str, float] = dataclasses.field(default_factory=dict)
+    # Per environment, a named expert that collects its data instead of the
+    # environment's own (`vbic-blind`).
+    expert: Mapping[str, str] = dataclasses.field(default_factory=dict)
     # TrainConfig.anneal for every run of the grid.
     anneal: float = 0.0
     # The CDE solver, instead of the policy preset's (the paper's rk4).

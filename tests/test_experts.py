@@ -113,3 +113,49 @@ def test_widened_weights_compute_the_same_actions_on_extended_features():
         _, _, term, trunc, info = env.step(expert(info))
         if term or trunc:
             break
+
+
+def test_a_blind_vbic_expert_acts_as_the_privileged_one_at_nominal_parameters():
+    """Narrowed weights on the features without mass and length compute what the
+    full weights compute with the episode's parameters replaced by nominal ones."""
+    from infuser.experts.mlp_expert import PARAMETER_COLUMNS, drop_inputs
+
+    full = load_expert("vbic")
+    assert full.variable and full.extended
+    narrow = MLPShape(inputs=full.shape.inputs - len(PARAMETER_COLUMNS))
+    blind = MLPExpert("vbic", narrow, drop_inputs(full.shape, full.theta, (8, 9)))
+    assert not blind.variable and blind.extended
+    env = envs.make("vbic", render=False)
+    _, info = env.reset(seed=11)
+    p = info["privileged"]
+    # An episode whose parameters differ from nominal, so the two must differ.
+    assert abs(p["ball_mass"] / 0.0654498469497874 - 1) > 0.01
+    nominal = {**p, "ball_mass": 0.0654498469497874, "string_length": 0.3}
+    np.testing.assert_allclose(
+        blind(info), full({**info, "privileged": nominal}), atol=1e-6
+    )
+    assert not np.allclose(blind(info), full(info), atol=1e-6)
+
+
+@pytest.mark.parametrize(
+    "env, inputs, flags",
+    [
+        ("bic", 8, (False, False)),
+        ("bic", 13, (False, True)),
+        ("vbic", 10, (True, False)),
+        ("vbic", 15, (True, True)),
+        ("vbic", 8, (False, False)),
+        ("vbic", 13, (False, True)),
+    ],
+)
+def test_an_experts_features_follow_from_its_input_count(env, inputs, flags):
+    from infuser.experts.mlp_expert import feature_flags
+
+    assert feature_flags(env, inputs) == flags
+
+
+def test_an_impossible_expert_input_count_is_refused():
+    from infuser.experts.mlp_expert import feature_flags
+
+    with pytest.raises(ValueError, match="No bic expert takes 10 features"):
+        feature_flags("bic", 10)

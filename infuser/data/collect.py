@@ -91,9 +91,9 @@ def collect_episodes(
 _worker: dict[str, Any] = {}
 
 
-def _init_worker(name: str, config: dict[str, Any], dart: float) -> None:
+def _init_worker(name: str, config: dict[str, Any], dart: float, expert: str) -> None:
     env = envs.make(name, **config)
-    _worker.update(env=env, expert=make_expert(name, env), name=name, dart=dart)
+    _worker.update(env=env, expert=make_expert(expert, env), name=name, dart=dart)
 
 
 def _collect_one(args: tuple[str, int, int]) -> dict[str, Any]:
@@ -122,15 +122,21 @@ def collect_to_store(
     workers: int = 2,
     progress: bool = True,
     dart: float = 0.0,
+    expert: str | None = None,
 ) -> dict[str, Any]:
     """Collect episodes 0..count-1 into the dataset at `out`, skipping those already
-    complete; returns counts and throughput. `dart`: see `expert_episode`."""
+    complete; returns counts and throughput. `dart`: see `expert_episode`;
+    `expert`: a named expert for the env (`vbic-blind`) instead of its own."""
     cfg = dataclasses.asdict(config)
     spec = dataclasses.asdict(envs.action_spec(name))
     meta = {"env": name, "env_config": cfg, "seed": seed, "action": spec}
+    # Each only when used, so stores collected before the option still open.
     if dart:
-        # Only when used, so stores collected before the option still open.
         meta["dart"] = dart
+    if expert is not None and expert != name:
+        if expert.split("-", 1)[0] != name:
+            raise ValueError(f"Expert {expert!r} is not an expert for {name!r}.")
+        meta["expert"] = expert
     dataset.create_or_open(
         out, meta, config_defaults=dataclasses.asdict(type(config)())
     )
@@ -142,7 +148,8 @@ def collect_to_store(
         task = bar.add_task(f"collect {name}", total=count, completed=len(have))
         if todo:
             ctx = mp.get_context("spawn")
-            with ctx.Pool(workers, _init_worker, (name, cfg, dart)) as pool:
+            init = (name, cfg, dart, meta.get("expert", name))
+            with ctx.Pool(workers, _init_worker, init) as pool:
                 for r in pool.imap_unordered(_collect_one, todo):
                     results.append(r)
                     bar.advance(task)

@@ -14,10 +14,13 @@ from .. import envs
 from .. import seeds as seed_ranges
 from .mlp_expert import (
     EXTRA_FEATURES,
+    PARAMETER_COLUMNS,
     WEIGHTS_DIR,
     MLPExpert,
     MLPShape,
     base_inputs,
+    drop_inputs,
+    feature_flags,
     features,
     forward,
     widen,
@@ -56,8 +59,7 @@ def _lockstep(
     env_name: str, shape: MLPShape, theta: np.ndarray, seeds: list[int], pool: list
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     total = len(seeds)
-    variable = env_name == "vbic"
-    extended = shape.inputs == base_inputs(variable) + EXTRA_FEATURES
+    variable, extended = feature_flags(env_name, shape.inputs)
     while len(pool) < total:
         pool.append(envs.make(env_name, render=False))
     active = pool[:total]
@@ -129,17 +131,23 @@ def train_expert(
     shaping: float = 10.0,
     hard: int = 0,
     extended: bool = False,
+    blind: bool = False,
     scan_every: int = 20,
     scan_episodes: int = 1000,
     init: np.ndarray | None = None,
     out: Path = WEIGHTS_DIR,
     log=print,
 ) -> MLPExpert:
-    variable = env_name == "vbic"
+    variable = env_name == "vbic" and not blind
     base = base_inputs(variable)
     shape = MLPShape(inputs=base + (EXTRA_FEATURES if extended else 0))
+    name = f"{env_name}-blind" if blind else env_name
     rng = np.random.default_rng(seed)
     theta = rng.normal(0, 1, shape.size) / np.sqrt(shape.inputs) * 0.5
+    seeing = MLPShape(inputs=shape.inputs + len(PARAMETER_COLUMNS))
+    if init is not None and blind and init.shape == (seeing.size,):
+        # From the privileged expert, its parameters held at their nominal values.
+        init = drop_inputs(seeing, init, PARAMETER_COLUMNS)
     if init is not None and extended and init.shape == (MLPShape(base).size,):
         init = widen(MLPShape(base), init, shape.inputs)
     if init is not None:
@@ -165,7 +173,7 @@ def train_expert(
         expert = MLPExpert(env_name, shape, theta)
         success, ret = score
         expert.save(
-            out / f"{env_name}_expert",
+            out / f"{name}_expert",
             {**meta, **extra, "held_out_success": success, "held_out_return": ret},
         )
         return expert
@@ -184,6 +192,7 @@ def train_expert(
         "shaping": shaping,
         "hard": hard,
         "extended_features": extended,
+        "blind": blind,
         "seed": seed,
         "check_episodes": check_episodes,
     }
@@ -224,7 +233,7 @@ def train_expert(
                 f"success {success:.2f}, {time.perf_counter() - t0:.0f}s"
             )
     expert = save(best[0], best[1], seconds=time.perf_counter() - t0)
-    (out / f"{env_name}_expert_history.json").write_text(json.dumps(history) + "\n")
+    (out / f"{name}_expert_history.json").write_text(json.dumps(history) + "\n")
     return expert
 
 
@@ -239,6 +248,7 @@ class Stage:
     hard: int = 0
     check_episodes: int = 64
     extended: bool = False
+    blind: bool = False
 
 
 # The schedules the shipped weights were trained with: broad exploration first, then
@@ -308,7 +318,11 @@ def train_staged(
     theta = init
     expert = None
     combined = []
-    history = out / f"{env_name}_expert_history.json"
+    blind = {st.blind for st in stages}
+    if len(blind) != 1:
+        raise ValueError("All stages train the same expert: blind in all or none.")
+    name = f"{env_name}-blind" if blind.pop() else env_name
+    history = out / f"{name}_expert_history.json"
     for i, st in enumerate(stages):
         log(f"{env_name} stage {i + 1}/{len(stages)}: {st}")
         expert = train_expert(
@@ -322,6 +336,7 @@ def train_staged(
             hard=st.hard,
             check_episodes=st.check_episodes,
             extended=st.extended,
+            blind=st.blind,
             init=theta,
             out=out,
             log=log,

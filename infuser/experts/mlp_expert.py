@@ -28,6 +28,21 @@ def base_inputs(variable: bool) -> int:
     return 10 if variable else 8
 
 
+# Where the episode's parameters (ball mass, string length) sit among the features.
+PARAMETER_COLUMNS = (8, 9)
+
+
+def feature_flags(env: str, inputs: int) -> tuple[bool, bool]:
+    """(parametric, extended) of an expert for `env` on `inputs` features. A vBiC
+    expert either sees the episode's ball mass and string length (the privileged
+    expert) or not (blind: it acts on what a robot can measure)."""
+    for parametric in (True, False) if env == "vbic" else (False,):
+        for extended in (False, True):
+            if inputs == base_inputs(parametric) + EXTRA_FEATURES * extended:
+                return parametric, extended
+    raise ValueError(f"No {env} expert takes {inputs} features.")
+
+
 def features(
     priv: dict[str, Any], variable: bool, extended: bool = False
 ) -> np.ndarray:
@@ -100,6 +115,15 @@ def widen(shape: MLPShape, theta: np.ndarray, inputs: int) -> np.ndarray:
     return np.concatenate([w1.reshape(-1), extra.reshape(-1), rest])
 
 
+def drop_inputs(shape: MLPShape, theta: np.ndarray, columns: tuple[int, ...]):
+    """The net on fewer inputs: those in `columns` held at zero (their nominal
+    value), so the function on the remaining inputs is unchanged."""
+    w1 = theta[: shape.inputs * shape.hidden].reshape(shape.inputs, shape.hidden)
+    keep = [i for i in range(shape.inputs) if i not in columns]
+    rest = theta[shape.inputs * shape.hidden :]
+    return np.concatenate([w1[keep].reshape(-1), rest])
+
+
 def forward(shape: MLPShape, theta: np.ndarray, x: np.ndarray) -> np.ndarray:
     """Batched: theta [P, size], x [P, inputs] -> actions [P, outputs] in [-1, 1]."""
     w1, b1, w2, b2, w3, b3 = unflatten(shape, theta)
@@ -116,11 +140,12 @@ class MLPExpert:
 
     @property
     def variable(self) -> bool:
-        return self.env == "vbic"
+        """Whether it reads the episode's ball mass and string length."""
+        return feature_flags(self.env, self.shape.inputs)[0]
 
     @property
     def extended(self) -> bool:
-        return self.shape.inputs == base_inputs(self.variable) + EXTRA_FEATURES
+        return feature_flags(self.env, self.shape.inputs)[1]
 
     def __call__(self, info: dict[str, Any]) -> np.ndarray:
         x = features(info["privileged"], self.variable, self.extended)[None]
@@ -133,21 +158,23 @@ class MLPExpert:
         path.with_suffix(".json").write_text(json.dumps(info, indent=2) + "\n")
 
 
-def load_expert(env: str, directory: Path = WEIGHTS_DIR) -> MLPExpert:
-    base = directory / f"{env}_expert"
+def load_expert(name: str, directory: Path = WEIGHTS_DIR) -> MLPExpert:
+    """The shipped expert `name`: an environment's, or `vbic-blind`."""
+    base = directory / f"{name}_expert"
+    env = name.split("-", 1)[0]
     try:
         meta = json.loads(base.with_suffix(".json").read_text())
         with np.load(base.with_suffix(".npz"), allow_pickle=False) as z:
             theta = np.asarray(z["theta"], np.float64)
     except FileNotFoundError:
         raise ValueError(
-            f"No expert weights for {env!r} in {directory}; train them with "
+            f"No expert weights for {name!r} in {directory}; train them with "
             f"`infuser expert train --env {env}`."
         ) from None
     shape = MLPShape(**meta["shape"])
     if theta.shape != (shape.size,):
         raise ValueError(
-            f"Expert weights for {env!r} have shape {theta.shape}, "
+            f"Expert weights for {name!r} have shape {theta.shape}, "
             f"expected ({shape.size},)."
         )
     return MLPExpert(env, shape, theta)
