@@ -1,6 +1,7 @@
 import importlib.util
 import json
 
+import numpy as np
 import pytest
 
 from infuser import envs
@@ -171,3 +172,26 @@ def test_collect_sets_the_environment_options_it_is_given(tmp_path, capsys):
             + ["--option", "proprio_in_stream=true"]
         )
     assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
+
+
+def test_collect_with_a_named_expert_records_its_actions(tmp_path, capsys):
+    from infuser.data import load_episodes
+    from infuser.data.collect import episode_seed
+    from infuser.experts import load_expert
+
+    out = tmp_path / "blind"
+    args = ["collect", "--env", "vbic", "--episodes", "1", "--workers", "1"]
+    main([*args, "--out", str(out), "--expert", "vbic-blind"])
+    meta = json.loads((out / "zarr.json").read_text())["attributes"]
+    assert meta["expert"] == "vbic-blind"
+    (ep,) = load_episodes(out)
+    # The first recorded action is the blind expert's at the episode's start, which
+    # the privileged expert (it sees this episode's mass and length) would not take.
+    _, info = envs.make("vbic").reset(seed=episode_seed(0, 0))
+    first = ep.actions.values[0]
+    np.testing.assert_allclose(first, load_expert("vbic-blind")(info), atol=1e-6)
+    assert not np.allclose(first, load_expert("vbic")(info), atol=1e-4)
+    capsys.readouterr()
+    assert main([*args, "--out", str(tmp_path / "x"), "--expert", "bic"]) == 2
+    assert "'bic' is not an expert for 'vbic'" in capsys.readouterr().out
+    assert not (tmp_path / "x").exists()

@@ -182,6 +182,7 @@ def train_expert(
     if init is not None:
         # A warm start must not end worse than it began.
         best = (check(theta), theta.copy())
+        log(f"{env_name} warm start: held-out success {best[0][0]:.2f}")
     meta = {
         "trainer": "antithetic ES, centred ranks, Adam",
         "iterations": iterations,
