@@ -115,7 +115,9 @@ def widen(shape: MLPShape, theta: np.ndarray, inputs: int) -> np.ndarray:
     return np.concatenate([w1.reshape(-1), extra.reshape(-1), rest])
 
 
-def drop_inputs(shape: MLPShape, theta: np.ndarray, columns: tuple[int, ...]):
+def drop_inputs(
+    shape: MLPShape, theta: np.ndarray, columns: tuple[int, ...]
+) -> np.ndarray:
     """The net on fewer inputs: those in `columns` held at zero (their nominal
     value), so the function on the remaining inputs is unchanged."""
     w1 = theta[: shape.inputs * shape.hidden].reshape(shape.inputs, shape.hidden)
