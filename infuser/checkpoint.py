@@ -60,7 +60,7 @@ def header_field(path: Path | str, header: dict[str, Any], name: str, *kinds: ty
     return value
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
+def write_bytes_atomic(path: Path, data: bytes) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
@@ -83,7 +83,7 @@ def _atomic_write(path: Path, data: bytes) -> None:
 
 
 def write_json_atomic(path: Path, obj: Any) -> None:
-    _atomic_write(
+    write_bytes_atomic(
         Path(path), (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode()
     )
 
@@ -97,15 +97,33 @@ def save(path: str | Path, header: dict[str, Any], tree: PyTree) -> None:
     full["payload_bytes"] = len(payload)
     full["payload_sha256"] = hashlib.sha256(payload).hexdigest()
     head = json.dumps(full, sort_keys=True).encode()
-    _atomic_write(Path(path), MAGIC + struct.pack("<Q", len(head)) + head + payload)
+    write_bytes_atomic(
+        Path(path), MAGIC + struct.pack("<Q", len(head)) + head + payload
+    )
 
 
 def read(path: str | Path) -> tuple[dict[str, Any], bytes]:
     """The header and the verified payload of a checkpoint file."""
     path = Path(path)
+    return _parse(path, _file_bytes(path))
+
+
+def read_verified_bytes(path: str | Path) -> bytes:
+    """A checkpoint file's bytes, read once and verified, to copy it whole: a file
+    replaced between a check and a later read could not slip through."""
+    path = Path(path)
+    data = _file_bytes(path)
+    _parse(path, data)
+    return data
+
+
+def _file_bytes(path: Path) -> bytes:
     if not path.is_file():
         raise CheckpointError(f"No checkpoint at {path}.")
-    data = path.read_bytes()
+    return path.read_bytes()
+
+
+def _parse(path: Path, data: bytes) -> tuple[dict[str, Any], bytes]:
     n = len(MAGIC)
     if data[:n] != MAGIC:
         raise CheckpointError(

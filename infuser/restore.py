@@ -16,14 +16,10 @@ under the root is left as it is. The datasets are collected again by the grid
 from __future__ import annotations
 
 import dataclasses
-import os
-import shutil
-import tempfile
 from pathlib import Path
 
 from . import runs
-from .checkpoint import CheckpointError
-from .checkpoint import read as read_checkpoint
+from .checkpoint import CheckpointError, read_verified_bytes, write_bytes_atomic
 from .presets import PROTOCOLS
 
 CHECKPOINTS = "checkpoints"
@@ -63,17 +59,8 @@ def _needed_later(grid: Path, run: Path) -> bool:
     return is_t0 or is_drop_finetune or not (run / runs.RESULT).exists()
 
 
-def _copy_atomic(src: Path, dst: Path) -> None:
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=dst.parent, prefix=f".{dst.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        shutil.copyfile(src, tmp)
-        os.replace(tmp, dst)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+def _copy(src: Path, dst: Path) -> None:
+    write_bytes_atomic(dst, src.read_bytes())
 
 
 def _json_files(run: Path) -> list[Path]:
@@ -102,10 +89,9 @@ def keep(root: str | Path, results: str | Path, grid_name: str) -> list[Path]:
             # is the only one left.
             continue
         # Verified before it replaces a good copy: a torn file is refused.
-        read_checkpoint(ckpt)
-        _copy_atomic(ckpt, target)
+        write_bytes_atomic(target, read_verified_bytes(ckpt))
         for p in _json_files(run):
-            _copy_atomic(p, Path(results) / RUNS / grid_name / rel / p.name)
+            _copy(p, Path(results) / RUNS / grid_name / rel / p.name)
         kept.append(target)
     return kept
 
@@ -136,18 +122,18 @@ def restore(results: str | Path, root: str | Path) -> Restored:
                 continue
             if ckpt.exists():
                 try:
-                    read_checkpoint(ckpt)
+                    data = read_verified_bytes(ckpt)
                 except CheckpointError as e:
                     raise CheckpointError(
                         f"Refusing to restore {rel} of {grid.name}: {e}"
                     ) from None
-                _copy_atomic(ckpt, target / runs.CHECKPOINT)
+                write_bytes_atomic(target / runs.CHECKPOINT, data)
             for p in _json_files(run):
-                _copy_atomic(p, target / p.name)
+                _copy(p, target / p.name)
             (finished if done else resumable).append(target)
         # Dropped-BC's per-p_drop evaluations sit beside the runs.
         for p in sorted((grid / "dropped").glob("*/*.json")):
             target = root / grid.name / p.relative_to(grid)
             if not target.exists():
-                _copy_atomic(p, target)
+                _copy(p, target)
     return Restored(finished, resumable, skipped)
