@@ -45,10 +45,6 @@ from .streams import Episode
 from .train import TrainConfig, stop_reason, train
 
 
-def grid_dir(root: str | Path, env: str, preset_name: str) -> Path:
-    return Path(root) / f"{env}-{preset_name}"
-
-
 @dataclasses.dataclass(frozen=True)
 class Cell:
     """One training run of a grid. `after`: the positions, in the grid's list of
@@ -111,7 +107,7 @@ class Grid:
         )
         self.env, self.exp, self.seeds, self.log = env, exp, seeds, log
         self.root = Path(root)
-        self.dir = grid_dir(root, env, exp.name)
+        self.dir = runs.grid_dir(root, env, exp.name)
         self.data = runs.data_dir(self.dir)
         cfg = dataclasses.replace(
             envs.default_config(env), **exp.env_overrides.get(env, {})

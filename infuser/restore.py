@@ -16,6 +16,7 @@ under the root is left as it is. The datasets are collected again by the grid
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from pathlib import Path
 
 from . import runs
@@ -45,18 +46,28 @@ def _run_dirs(grid: Path) -> list[Path]:
     )
 
 
-def _needed_later(grid: Path, run: Path) -> bool:
-    rel = run.relative_to(grid).parts
-    env = grid.name.split("-", 1)[0]
+def _needed_later(grid: Path) -> Callable[[Path], bool]:
+    """Whether a run of `grid` is one that later cells or a resume still need."""
+    env, _ = runs.grid_parts(grid)
     if env not in PROTOCOLS:
         raise ValueError(
             f"{grid} is not a grid directory: expected ENV-PRESET with ENV one of "
             f"{', '.join(sorted(PROTOCOLS))}, got {grid.name!r}."
         )
-    t0 = f"T{PROTOCOLS[env].Ts[0]}"
-    is_t0 = rel[0] == "throttled" and rel[-1] == t0
-    is_drop_finetune = rel[0] == "dropped" and rel[-1] == "finetune"
-    return is_t0 or is_drop_finetune or not (run / runs.RESULT).exists()
+    T0 = PROTOCOLS[env].Ts[0]
+
+    def needed(run: Path) -> bool:
+        model = run.parent.name
+        return (
+            run
+            in (
+                runs.throttled(grid, model, T0),
+                runs.dropped_finetune(grid, model),
+            )
+            or not (run / runs.RESULT).exists()
+        )
+
+    return needed
 
 
 def _copy(src: Path, dst: Path) -> None:
@@ -75,12 +86,13 @@ def keep(root: str | Path, results: str | Path, grid_name: str) -> list[Path]:
     if not grid.is_dir():
         raise FileNotFoundError(f"No grid {grid_name!r} under {root}.")
     dest = Path(results) / CHECKPOINTS / grid_name
+    needed = _needed_later(grid)
     kept = []
     for run in _run_dirs(grid):
         rel = run.relative_to(grid)
         target = dest / rel / runs.CHECKPOINT
         ckpt = run / runs.CHECKPOINT
-        if not _needed_later(grid, run):
+        if not needed(run):
             if target.exists():
                 target.unlink()
             continue

@@ -7,6 +7,7 @@ in them: the one place that knows these paths.
     RUN/result.json      a finished run's figures (the grid)
     RUN/checkpoint.ckpt  weights, optimiser and schedule state (train)
 
+    GRID = ROOT/{env}-{preset}
     GRID/data/                                 the expert dataset
     GRID/throttled/{model}/T{T}/               one run per model and T
     GRID/dropped/{model}/finetune/             the run trained with drops
@@ -26,6 +27,16 @@ METRICS = "metrics.jsonl"
 EVALS = "evals.jsonl"
 RESULT = "result.json"
 CHECKPOINT = "checkpoint.ckpt"
+
+
+def grid_dir(root: str | Path, env: str, preset_name: str) -> Path:
+    return Path(root) / f"{env}-{preset_name}"
+
+
+def grid_parts(grid: Path) -> tuple[str, str]:
+    """(env, preset name) of a grid directory made by `grid_dir`."""
+    env, _, preset_name = grid.name.partition("-")
+    return env, preset_name
 
 
 def data_dir(grid: Path) -> Path:

@@ -60,7 +60,7 @@ def build_report(
     by_env: dict[str, dict[str, tuple[Any, LossRows]]] = {}
     records: list[dict[str, Any]] = []  # summary.json
     for grid in grids:
-        env, preset_name = grid.name.split("-", 1)
+        env, preset_name = runs.grid_parts(grid)
         if env not in PROTOCOLS:
             continue
         # A grid with no finished T0 run (only data collected for a diagnostic, or

@@ -63,7 +63,7 @@ def summary_records(root: Path) -> list[dict[str, Any]]:
     else its last evaluations' mean), or one Dropped-BC (mode, p_drop) point."""
     records = []
     for grid in sorted(p for p in Path(root).iterdir() if p.is_dir() and "-" in p.name):
-        env, preset_name = grid.name.split("-", 1)
+        env, preset_name = runs.grid_parts(grid)
         if env in PROTOCOLS:
             records += grid_records(
                 grid,
