@@ -34,7 +34,7 @@ from .ensemble import load_policy
 from .evaluate import evaluate_checkpoint, expert_rollouts, summarise
 from .executors import EXECUTORS, make_executor
 from .experiment import Grid, check_drop_modes, parse_models
-from .experts import make_expert
+from .experts import check_expert_for, make_expert
 from .presets import PRESETS, get_preset
 from .restore import keep as keep_grid
 from .restore import restore as restore_grids
@@ -385,8 +385,7 @@ def cmd_expert_eval(args) -> dict[str, Any]:
         )
 
     name = args.expert or args.env
-    if name.split("-", 1)[0] != args.env:
-        raise ValueError(f"--expert {name} is not an expert for {args.env}.")
+    check_expert_for(name, args.env)
     expert = make_expert(name, make_env())
     seeds = seed_ranges.seeds(seed_ranges.EXPERT_EVAL, args.episodes)
     t = time.perf_counter()

@@ -19,7 +19,7 @@ import numpy as np
 from rich.progress import Progress
 
 from .. import envs
-from ..experts import make_expert
+from ..experts import check_expert_for, make_expert
 from ..streams import Episode, Stream
 from . import dataset
 
@@ -134,8 +134,7 @@ def collect_to_store(
     if dart:
         meta["dart"] = dart
     if expert is not None and expert != name:
-        if expert.split("-", 1)[0] != name:
-            raise ValueError(f"Expert {expert!r} is not an expert for {name!r}.")
+        check_expert_for(expert, name)
         meta["expert"] = expert
     dataset.create_or_open(
         out, meta, config_defaults=dataclasses.asdict(type(config)())

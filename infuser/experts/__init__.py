@@ -8,6 +8,7 @@ from typing import Any
 import numpy as np
 
 from .mlp_expert import MLPExpert as MLPExpert
+from .mlp_expert import check_expert_for as check_expert_for
 from .mlp_expert import load_expert as load_expert
 
 

@@ -20,6 +20,7 @@ from .mlp_expert import (
     MLPShape,
     base_inputs,
     drop_inputs,
+    expert_name,
     feature_flags,
     features,
     forward,
@@ -141,7 +142,7 @@ def train_expert(
     variable = env_name == "vbic" and not blind
     base = base_inputs(variable)
     shape = MLPShape(inputs=base + (EXTRA_FEATURES if extended else 0))
-    name = f"{env_name}-blind" if blind else env_name
+    name = expert_name(env_name, blind)
     rng = np.random.default_rng(seed)
     theta = rng.normal(0, 1, shape.size) / np.sqrt(shape.inputs) * 0.5
     seeing = MLPShape(inputs=shape.inputs + len(PARAMETER_COLUMNS))
@@ -322,7 +323,7 @@ def train_staged(
     blind = {st.blind for st in stages}
     if len(blind) != 1:
         raise ValueError("All stages train the same expert: blind in all or none.")
-    name = f"{env_name}-blind" if blind.pop() else env_name
+    name = expert_name(env_name, blind.pop())
     history = out / f"{name}_expert_history.json"
     for i, st in enumerate(stages):
         log(f"{env_name} stage {i + 1}/{len(stages)}: {st}")

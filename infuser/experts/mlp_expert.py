@@ -9,6 +9,7 @@ be evaluated in lockstep with one matrix product per control step.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 from pathlib import Path
 from typing import Any
@@ -26,6 +27,21 @@ EXTRA_FEATURES = 5
 
 def base_inputs(variable: bool) -> int:
     return 10 if variable else 8
+
+
+def expert_name(env: str, blind: bool = False) -> str:
+    """The name a shipped expert's weights go by: `vbic`, or `vbic-blind`."""
+    return f"{env}-blind" if blind else env
+
+
+def expert_env(name: str) -> str:
+    """The environment a named expert acts in: `vbic` for `vbic-blind`."""
+    return name.partition("-")[0]
+
+
+def check_expert_for(name: str, env: str) -> None:
+    if expert_env(name) != env:
+        raise ValueError(f"Expert {name!r} is not an expert for {env!r}.")
 
 
 # Where the episode's parameters (ball mass, string length) sit among the features.
@@ -140,17 +156,22 @@ class MLPExpert:
     shape: MLPShape
     theta: np.ndarray
 
+    @functools.cached_property
+    def _flags(self) -> tuple[bool, bool]:
+        # Once, not on every control step.
+        return feature_flags(self.env, self.shape.inputs)
+
     @property
     def variable(self) -> bool:
         """Whether it reads the episode's ball mass and string length."""
-        return feature_flags(self.env, self.shape.inputs)[0]
+        return self._flags[0]
 
     @property
     def extended(self) -> bool:
-        return feature_flags(self.env, self.shape.inputs)[1]
+        return self._flags[1]
 
     def __call__(self, info: dict[str, Any]) -> np.ndarray:
-        x = features(info["privileged"], self.variable, self.extended)[None]
+        x = features(info["privileged"], *self._flags)[None]
         return forward(self.shape, self.theta[None], x)[0].astype(np.float32)
 
     def save(self, path: Path, meta: dict[str, Any]) -> None:
@@ -163,7 +184,7 @@ class MLPExpert:
 def load_expert(name: str, directory: Path = WEIGHTS_DIR) -> MLPExpert:
     """The shipped expert `name`: an environment's, or `vbic-blind`."""
     base = directory / f"{name}_expert"
-    env = name.split("-", 1)[0]
+    env = expert_env(name)
     try:
         meta = json.loads(base.with_suffix(".json").read_text())
         with np.load(base.with_suffix(".npz"), allow_pickle=False) as z:
