@@ -217,6 +217,31 @@ _CPU_CONVERGED = dataclasses.replace(
 _CPU_CONVERGED_STEPS = dataclasses.replace(
     _CPU_CONVERGED, name="cpu-converged-steps", finetune_on_steps=True
 )
+
+
+def _batch_64(p: ExperimentPreset, env: str, **changes: Any) -> ExperimentPreset:
+    """`p` with `env`'s batch halved from 128 to 64 and its step counts and
+    evaluation spacing doubled, so that it sees the same windows."""
+    e = p.for_env(env)
+    return dataclasses.replace(
+        p,
+        protocol_overrides={
+            **p.protocol_overrides,
+            env: {**p.protocol_overrides.get(env, {}), "batch_size": 64},
+        },
+        per_env={
+            **p.per_env,
+            env: {
+                **p.per_env.get(env, {}),
+                "steps_t0": 2 * e.steps_t0,
+                "steps_finetune": 2 * e.steps_finetune,
+                "eval_every": 2 * e.eval_every,
+            },
+        },
+        **changes,
+    )
+
+
 # `cpu-converged-steps` with BiC's batch halved to 64: its step takes about half as
 # long, and on `cpu-long` it reached held-out loss 0.0082 in 477 s where the code
 # of 389cf26 at batch 128 took 2192 (benchmarks.time_to_loss, both in one run).
@@ -224,18 +249,8 @@ _CPU_CONVERGED_STEPS = dataclasses.replace(
 # number of windows. Its held-out loss is still read every 100 steps, and a
 # reading costs the same at either batch: its InFuser T0 spent 3429 s of wall
 # time on a 3000 s budget of training steps, where batch 128 spent 3258 s.
-_CPU_CONVERGED_B64 = dataclasses.replace(
-    _CPU_CONVERGED_STEPS,
-    name="cpu-converged-b64",
-    protocol_overrides={
-        **_CPU_CONVERGED.protocol_overrides,
-        "bic": {**_CPU_CONVERGED.protocol_overrides["bic"], "batch_size": 64},
-    },
-    per_env={
-        **_CPU_CONVERGED.per_env,
-        "bic": {"steps_t0": 48_000, "steps_finetune": 12_000, "eval_every": 6000},
-    },
-)
+_CPU_CONVERGED_B64 = _batch_64(_CPU_CONVERGED_STEPS, "bic", name="cpu-converged-b64")
+
 # `cpu-converged` on BiC data with DART noise 0.1 on the expert's executed
 # actions (its clean actions recorded), so the data hold the way back to the
 # expert's path: on 100 episodes each, the noisy expert still succeeded in 0.97 at
@@ -308,18 +323,11 @@ _CPU_CONVERGED_PROPRIO_DART = dataclasses.replace(
 # about 4x sooner), and with the hybrid reset's memory, which can carry the ball's
 # mass and the string's length (fixed per episode, shown by no single interval)
 # from one interval to the next.
-_CPU_CONVERGED_B64_PROPRIO_DART_MEMORY = dataclasses.replace(
+_CPU_CONVERGED_B64_PROPRIO_DART_MEMORY = _batch_64(
     _CPU_CONVERGED_PROPRIO_MEMORY,
+    "vbic",
     name="cpu-converged-b64-proprio-dart-memory",
     dart={**_CPU_CONVERGED_PROPRIO.dart, "vbic": 0.2},
-    protocol_overrides={
-        **_CPU_CONVERGED.protocol_overrides,
-        "vbic": {"batch_size": 64},
-    },
-    per_env={
-        **_CPU_CONVERGED.per_env,
-        "vbic": {"steps_t0": 48_000, "steps_finetune": 12_000, "eval_every": 6000},
-    },
     finetune_on_steps=True,
 )
 
