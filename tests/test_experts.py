@@ -137,6 +137,27 @@ def test_a_blind_vbic_expert_acts_as_the_privileged_one_at_nominal_parameters():
     assert not np.allclose(blind(info), full(info), atol=1e-6)
 
 
+def test_a_blind_experts_features_hold_nothing_of_the_episodes_parameters():
+    """Everything a blind expert reads is the same whatever the ball's mass and the
+    string's length: the slack among its extended features is measured against the
+    nominal string, as a robot that is not told the length would."""
+    from infuser.experts.mlp_expert import features
+
+    env = envs.make("vbic", render=False)
+    _, info = env.reset(seed=3)
+    for _ in range(30):
+        _, _, _, _, info = env.step(np.array([0.5, -0.3], np.float32))
+    p = info["privileged"]
+    seen = features(p, False, True)
+    for mass, length in [(0.05, 0.21), (0.08, 0.39)]:
+        other = {**p, "ball_mass": mass, "string_length": length}
+        np.testing.assert_array_equal(features(other, False, True), seen)
+    # The privileged expert's slack does follow the length.
+    assert features({**p, "string_length": 0.21}, True, True)[12] != features(
+        {**p, "string_length": 0.39}, True, True
+    )[12]
+
+
 @pytest.mark.parametrize(
     "env, inputs, flags",
     [

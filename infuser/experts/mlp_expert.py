@@ -16,6 +16,8 @@ from typing import Any
 
 import numpy as np
 
+from ..envs.ball_in_cup import NOMINAL_STRING
+
 WEIGHTS_DIR = Path(__file__).parent / "weights"
 _NOMINAL_MASS = 0.0654498469497874
 
@@ -83,6 +85,9 @@ def features(
             * 3.0
         )
     if extended:
+        # A blind expert measures slack against the nominal string: the episode's
+        # length is as hidden from it as from the policy.
+        length = priv["string_length"] if variable else NOMINAL_STRING
         r = ball - cup - _ANCHOR
         v = priv["ball_vel"] - priv["cup_vel"]
         d = max(float(np.hypot(*r)), 1e-6)
@@ -91,7 +96,7 @@ def features(
             r / d,
             np.array(
                 [
-                    5.0 * (d / priv["string_length"] - 1.0),
+                    5.0 * (d / length - 1.0),
                     ang / 10.0,
                     float(r @ v) / d / 3.0,
                 ]
