@@ -697,6 +697,29 @@ def cmd_diagnose_ceiling(args) -> dict[str, Any]:
     return result
 
 
+def cmd_diagnose_hidden(args) -> list[dict[str, Any]]:
+    from .experts.hidden import hidden_parameter_rows
+
+    if args.episodes < 1:
+        raise ValueError(f"--episodes must be at least 1, got {args.episodes}.")
+    seeds = seed_ranges.seeds(seed_ranges.EXPERT_EVAL, args.episodes)
+    rows = hidden_parameter_rows(seeds)
+    console.print(
+        f"vBiC's privileged expert told the episode's parameters as below "
+        f"({args.episodes} held-out episodes each; 'seen': the longest "
+        "ball-to-anchor distance so far in the episode):"
+    )
+    for row in rows:
+        console.print(
+            f"  mass {row['mass']:<8} length {row['length']:<8} success "
+            f"{row['success']:.3f}  r_max {row['r_max_mean']:.3f} ± "
+            f"{row['r_max_se']:.3f} (s.e.)"
+        )
+    if args.out:
+        write_json_atomic(Path(args.out), {"env": "vbic", "rows": rows})
+    return rows
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="infuser", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -1025,6 +1048,14 @@ def _add_diagnose(sub: Any) -> None:
     dc.add_argument("--out", default=None, help="write the figures as JSON")
     dc.add_argument("--root", default="runs/diagnose", help="where data is collected")
     dc.set_defaults(func=cmd_diagnose_ceiling)
+    dh = ds.add_parser(
+        "hidden",
+        help="vBiC's privileged expert told nominal (or seen) values of the "
+        "episode's ball mass and string length instead of the true ones",
+    )
+    dh.add_argument("--episodes", type=int, default=200)
+    dh.add_argument("--out", default=None, help="write the figures as JSON")
+    dh.set_defaults(func=cmd_diagnose_hidden)
 
 
 def _add_demo(sub: Any) -> None:

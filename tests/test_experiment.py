@@ -110,6 +110,24 @@ def test_a_report_rebuilt_from_the_committed_json_alone_keeps_every_table(
     ]
 
 
+def test_a_restored_grid_whose_dataset_is_not_yet_collected_keeps_its_gif(
+    grid, tmp_path
+):
+    """`infuser experiment restore` brings back checkpoints but not the dataset a
+    GIF's environment settings are read from: the report keeps the earlier GIF."""
+    out = tmp_path / "results"
+    first = build_report(grid.dir.parent, out, command="test", gifs=1).read_text()
+    restored = tmp_path / "restored"
+    shutil.copytree(grid.dir.parent, restored, ignore=shutil.ignore_patterns("data"))
+    assert any(restored.rglob("*.ckpt"))
+    second = build_report(restored, out, command="test", gifs=1).read_text()
+    gif = "rollouts_oscillator_smoke.gif"
+    assert (out / gif).exists()
+    assert [x for x in second.splitlines() if gif in x] == [
+        x for x in first.splitlines() if gif in x
+    ]
+
+
 def test_a_grid_with_no_finished_run_is_left_out_of_the_report(grid, tmp_path):
     root = tmp_path / "root"
     shutil.copytree(grid.dir / "throttled", root / "oscillator-smoke" / "throttled")

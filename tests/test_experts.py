@@ -153,9 +153,10 @@ def test_a_blind_experts_features_hold_nothing_of_the_episodes_parameters():
         other = {**p, "ball_mass": mass, "string_length": length}
         np.testing.assert_array_equal(features(other, False, True), seen)
     # The privileged expert's slack does follow the length.
-    assert features({**p, "string_length": 0.21}, True, True)[12] != features(
-        {**p, "string_length": 0.39}, True, True
-    )[12]
+    assert (
+        features({**p, "string_length": 0.21}, True, True)[12]
+        != features({**p, "string_length": 0.39}, True, True)[12]
+    )
 
 
 @pytest.mark.parametrize(
@@ -180,3 +181,35 @@ def test_an_impossible_expert_input_count_is_refused():
 
     with pytest.raises(ValueError, match="No bic expert takes 10 features"):
         feature_flags("bic", 10)
+
+
+def test_an_expert_told_the_true_parameters_scores_as_the_expert_itself():
+    """The substitution loop against `expert_rollouts`, an independent loop: told
+    everything, the expert's r_max on every episode is the expert's own."""
+    from infuser.experts.hidden import Substitution, run_substituted
+
+    expert = load_expert("vbic")
+    seeds = [20_000_000 + i for i in range(6)]
+    rolls = expert_rollouts(lambda: envs.make("vbic", render=False), expert, seeds)
+    np.testing.assert_array_equal(
+        run_substituted(expert, Substitution(), seeds),
+        [r.reward_max for r in rolls],
+    )
+
+
+def test_a_substituted_expert_is_told_nominal_or_seen_values():
+    from infuser.experts.hidden import Substitution, told
+    from infuser.experts.mlp_expert import NOMINAL_MASS
+
+    priv = {"ball_mass": 0.05, "string_length": 0.25, "cup_pos": np.zeros(2)}
+    both = told(priv, Substitution(mass="nominal", length="nominal"), 0.1)
+    assert both["ball_mass"] == NOMINAL_MASS and both["string_length"] == 0.3
+    seen = told(priv, Substitution(length="seen"), 0.21)
+    assert seen["ball_mass"] == 0.05 and seen["string_length"] == 0.21
+    assert priv["string_length"] == 0.25  # the environment's own state untouched
+    with pytest.raises(ValueError, match="length is 'true', 'nominal' or 'seen'"):
+        Substitution(length="guessed")
+    with pytest.raises(ValueError, match="Only an expert that reads mass"):
+        from infuser.experts.hidden import run_substituted
+
+        run_substituted(load_expert("bic"), Substitution(), [0])

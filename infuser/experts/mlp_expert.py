@@ -19,11 +19,11 @@ import numpy as np
 from ..envs.ball_in_cup import NOMINAL_STRING
 
 WEIGHTS_DIR = Path(__file__).parent / "weights"
-_NOMINAL_MASS = 0.0654498469497874
+NOMINAL_MASS = 0.0654498469497874
 
 
 # The string runs from the ball to a site 0.108 m below the cup body's origin.
-_ANCHOR = np.array([0.0, -0.108])
+ANCHOR = np.array([0.0, -0.108])
 EXTRA_FEATURES = 5
 
 
@@ -78,7 +78,7 @@ def features(
         f.append(
             np.array(
                 [
-                    priv["ball_mass"] / _NOMINAL_MASS - 1.0,
+                    priv["ball_mass"] / NOMINAL_MASS - 1.0,
                     priv["string_length"] / 0.3 - 1.0,
                 ]
             )
@@ -88,7 +88,7 @@ def features(
         # A blind expert measures slack against the nominal string: the episode's
         # length is as hidden from it as from the policy.
         length = priv["string_length"] if variable else NOMINAL_STRING
-        r = ball - cup - _ANCHOR
+        r = ball - cup - ANCHOR
         v = priv["ball_vel"] - priv["cup_vel"]
         d = max(float(np.hypot(*r)), 1e-6)
         ang = (r[0] * v[1] - r[1] * v[0]) / d**2
