@@ -18,7 +18,7 @@ import numpy as np
 
 from .. import envs
 from ..envs.ball_in_cup import NOMINAL_STRING
-from .mlp_expert import ANCHOR, NOMINAL_MASS, MLPExpert, load_expert
+from .mlp_expert import NOMINAL_MASS, MLPExpert, load_expert, string_vector
 
 
 @dataclasses.dataclass(frozen=True)
@@ -37,10 +37,6 @@ class Substitution:
                 f"length is 'true', 'nominal' or 'seen', got {self.length!r}."
             )
 
-    @property
-    def label(self) -> str:
-        return f"mass {self.mass}, length {self.length}"
-
 
 SUBSTITUTIONS = (
     Substitution(),
@@ -50,11 +46,6 @@ SUBSTITUTIONS = (
     Substitution(length="seen"),
     Substitution(mass="nominal", length="seen"),
 )
-
-
-def _ball_to_anchor(priv: dict[str, Any]) -> float:
-    r = priv["ball_pos"] - np.array([0.0, 0.6]) - priv["cup_pos"] - ANCHOR
-    return float(np.hypot(*r))
 
 
 def told(priv: dict[str, Any], sub: Substitution, longest: float) -> dict[str, Any]:
@@ -82,7 +73,7 @@ def run_substituted(
         longest, r_max = 0.0, -np.inf
         while True:
             priv = info["privileged"]
-            longest = max(longest, _ball_to_anchor(priv))
+            longest = max(longest, float(np.hypot(*string_vector(priv))))
             action = expert({**info, "privileged": told(priv, sub, longest)})
             _, r, term, trunc, info = env.step(action)
             r_max = max(r_max, float(r))

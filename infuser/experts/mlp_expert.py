@@ -23,8 +23,13 @@ NOMINAL_MASS = 0.0654498469497874
 
 
 # The string runs from the ball to a site 0.108 m below the cup body's origin.
-ANCHOR = np.array([0.0, -0.108])
+_ANCHOR = np.array([0.0, -0.108])
 EXTRA_FEATURES = 5
+
+
+def string_vector(priv: dict[str, Any]) -> np.ndarray:
+    """From the string's anchor under the cup to the ball (x, z)."""
+    return priv["ball_pos"] - np.array([0.0, 0.6]) - priv["cup_pos"] - _ANCHOR
 
 
 def base_inputs(variable: bool) -> int:
@@ -79,7 +84,7 @@ def features(
             np.array(
                 [
                     priv["ball_mass"] / NOMINAL_MASS - 1.0,
-                    priv["string_length"] / 0.3 - 1.0,
+                    priv["string_length"] / NOMINAL_STRING - 1.0,
                 ]
             )
             * 3.0
@@ -88,7 +93,7 @@ def features(
         # A blind expert measures slack against the nominal string: the episode's
         # length is as hidden from it as from the policy.
         length = priv["string_length"] if variable else NOMINAL_STRING
-        r = ball - cup - ANCHOR
+        r = string_vector(priv)
         v = priv["ball_vel"] - priv["cup_vel"]
         d = max(float(np.hypot(*r)), 1e-6)
         ang = (r[0] * v[1] - r[1] * v[0]) / d**2
