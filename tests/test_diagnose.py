@@ -88,3 +88,21 @@ def test_the_ceiling_command_holds_episodes_out(tmp_path, capsys):
     capsys.readouterr()
     assert main(args + ["--held-out", "1.0"]) == 2
     assert "leaves no episodes to train on" in capsys.readouterr().out
+
+
+def test_the_hidden_parameter_command_writes_every_row(tmp_path, capsys):
+    out = tmp_path / "h.json"
+    assert main(["diagnose", "hidden", "--episodes", "2", "--out", str(out)]) == 0
+    rows = json.loads(out.read_text())["rows"]
+    assert [(r["mass"], r["length"]) for r in rows] == [
+        ("true", "true"),
+        ("nominal", "true"),
+        ("true", "nominal"),
+        ("nominal", "nominal"),
+        ("true", "seen"),
+        ("nominal", "seen"),
+    ]
+    assert all(r["episodes"] == 2 and 0 <= r["success"] <= 1 for r in rows)
+    capsys.readouterr()
+    assert main(["diagnose", "hidden", "--episodes", "0"]) == 2
+    assert "--episodes must be at least 1, got 0" in capsys.readouterr().out
