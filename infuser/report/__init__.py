@@ -144,12 +144,13 @@ def _rollouts_gif(env: str, grid: Path, path: Path, rollouts: int) -> str | None
     for T in reversed(PROTOCOLS[env].Ts):
         ckpt = runs.throttled(grid, "infuser", T) / runs.CHECKPOINT
         if (ckpt.parent / runs.RESULT).exists():
-            if not ckpt.exists() or not runs.data_dir(grid).exists():
+            data = runs.data_dir(grid)
+            if not ckpt.exists() or not data.exists():
                 # Results restored from the committed JSON keep no checkpoint,
                 # and a restored checkpoint's dataset is collected only when its
                 # grid runs again: the GIF an earlier build recorded stays.
                 return None
-            cfg = {**metadata(runs.data_dir(grid))["env_config"], "T": T}
+            cfg = {**metadata(data)["env_config"], "T": T}
             checkpoint_gif(path, ckpt, env, cfg, rollouts)
             return f"InFuser (seed 0) at T = {T}"
     return None
