@@ -128,6 +128,20 @@ def test_a_restored_grid_whose_dataset_is_not_yet_collected_keeps_its_gif(
     ]
 
 
+def test_a_gif_is_recorded_again_only_when_what_it_shows_changes(grid, tmp_path):
+    out = tmp_path / "results"
+    build_report(grid.dir.parent, out, command="test", gifs=1)
+    gif = out / "rollouts_oscillator_smoke.gif"
+    first = gif.stat().st_mtime_ns
+    build_report(grid.dir.parent, out, command="test", gifs=1)
+    assert gif.stat().st_mtime_ns == first
+    # Two rollouts instead of one: another GIF.
+    build_report(grid.dir.parent, out, command="test", gifs=2)
+    assert gif.stat().st_mtime_ns != first
+    entry = json.loads((out / "rollouts.json").read_text())[gif.name]
+    assert entry["source"].split()[1] == "2"
+
+
 def test_a_grid_with_no_finished_run_is_left_out_of_the_report(grid, tmp_path):
     root = tmp_path / "root"
     shutil.copytree(grid.dir / "throttled", root / "oscillator-smoke" / "throttled")

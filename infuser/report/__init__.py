@@ -6,6 +6,8 @@ the Markdown in `tables` and the figures in `plots`."""
 
 from __future__ import annotations
 
+import hashlib
+import json
 import shutil
 import time
 from pathlib import Path
@@ -52,9 +54,11 @@ def build_report(
         "ours. – marks a run that has not finished.",
         "",
     ]
-    # A grid whose checkpoints are gone keeps the GIF an earlier build recorded.
+    # What each GIF shows and what it was recorded from: a grid whose checkpoints
+    # are gone keeps the GIF an earlier build recorded, and one whose checkpoint
+    # has not changed is not rolled out again.
     captions_path = out / "rollouts.json"
-    captions: dict[str, str] = load_json(captions_path) or {}
+    recorded: dict[str, Any] = load_json(captions_path) or {}
     grids = sorted(p for p in root.iterdir() if p.is_dir() and "-" in p.name)
     # env -> preset -> (Throttled results, T0 loss rows per model)
     by_env: dict[str, dict[str, tuple[Any, LossRows]]] = {}
@@ -124,23 +128,27 @@ def build_report(
             lines += ["No Dropped-BC runs yet.", ""]
         if gifs:
             gif = out / f"rollouts_{env}_{preset_name}.gif"
-            what = _rollouts_gif(env, grid, gif, gifs)
-            if what:
-                captions[gif.name] = f"{what}, recorded {time.strftime('%Y-%m-%d')}"
-            if gif.exists() and gif.name in captions:
-                caption = captions[gif.name]
+            entry = _rollouts_gif(env, grid, gif, gifs, recorded.get(gif.name))
+            if entry:
+                recorded[gif.name] = entry
+            if gif.exists() and gif.name in recorded:
+                caption = _caption(recorded[gif.name])
                 lines += [f"Rollouts: {caption}: ![rollouts]({gif.name})", ""]
         copy_evaluations(grid, out / "runs" / grid.name)
     lines += preset_tables(by_env)
-    write_json_atomic(captions_path, captions)
+    write_json_atomic(captions_path, recorded)
     write_json_atomic(out / "summary.json", records)
     path = out / "report.md"
     path.write_text("\n".join(lines) + "\n")
     return path
 
 
-def _rollouts_gif(env: str, grid: Path, path: Path, rollouts: int) -> str | None:
-    """Rollouts of InFuser at the largest T it finished; its caption."""
+def _rollouts_gif(
+    env: str, grid: Path, path: Path, rollouts: int, before: Any
+) -> dict[str, str] | None:
+    """Rollouts of InFuser at the largest T it finished, recorded into `path`
+    unless `before` (what the GIF there was recorded from) says it is the same
+    checkpoint, settings and rollouts; the GIF's caption and source."""
     for T in reversed(PROTOCOLS[env].Ts):
         ckpt = runs.throttled(grid, "infuser", T) / runs.CHECKPOINT
         if (ckpt.parent / runs.RESULT).exists():
@@ -151,9 +159,23 @@ def _rollouts_gif(env: str, grid: Path, path: Path, rollouts: int) -> str | None
                 # grid runs again: the GIF an earlier build recorded stays.
                 return None
             cfg = {**metadata(data)["env_config"], "T": T}
+            digest = hashlib.sha256(ckpt.read_bytes()).hexdigest()
+            source = f"{digest} {rollouts} {json.dumps(cfg, sort_keys=True)}"
+            same = isinstance(before, dict) and before.get("source") == source
+            if same and path.exists():
+                return dict(before)
             checkpoint_gif(path, ckpt, env, cfg, rollouts)
-            return f"InFuser (seed 0) at T = {T}"
+            day = time.strftime("%Y-%m-%d")
+            return {
+                "caption": f"InFuser (seed 0) at T = {T}, recorded {day}",
+                "source": source,
+            }
     return None
+
+
+def _caption(entry: Any) -> str:
+    # Builds before sources were recorded kept the caption alone.
+    return entry if isinstance(entry, str) else str(entry["caption"])
 
 
 def copy_evaluations(grid: Path, dest: Path) -> None:
