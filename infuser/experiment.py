@@ -188,7 +188,9 @@ class Grid:
             constant_lr=cell.constant_lr,
             max_steps=steps,
             eval_every=min(e.eval_every, 100),
-            checkpoint_every=e.eval_every,
+            # Often enough that a run cut off (a session's end) loses minutes,
+            # not an evaluation interval; resuming is exact, so results match.
+            checkpoint_every=min(e.eval_every, 1000),
             seeds=self.seeds,
             p_drop=p_drop,
             stop_on=e.stop_on,
