@@ -57,8 +57,8 @@ def build_report(
     # What each GIF shows and what it was recorded from: a grid whose checkpoints
     # are gone keeps the GIF an earlier build recorded, and one whose checkpoint
     # has not changed is not rolled out again.
-    captions_path = out / "rollouts.json"
-    recorded: dict[str, Any] = load_json(captions_path) or {}
+    recorded_path = out / "rollouts.json"
+    recorded: dict[str, Any] = load_json(recorded_path) or {}
     grids = sorted(p for p in root.iterdir() if p.is_dir() and "-" in p.name)
     # env -> preset -> (Throttled results, T0 loss rows per model)
     by_env: dict[str, dict[str, tuple[Any, LossRows]]] = {}
@@ -136,7 +136,7 @@ def build_report(
                 lines += [f"Rollouts: {caption}: ![rollouts]({gif.name})", ""]
         copy_evaluations(grid, out / "runs" / grid.name)
     lines += preset_tables(by_env)
-    write_json_atomic(captions_path, recorded)
+    write_json_atomic(recorded_path, recorded)
     write_json_atomic(out / "summary.json", records)
     path = out / "report.md"
     path.write_text("\n".join(lines) + "\n")
@@ -161,9 +161,9 @@ def _rollouts_gif(
             cfg = {**metadata(data)["env_config"], "T": T}
             digest = hashlib.sha256(ckpt.read_bytes()).hexdigest()
             source = f"{digest} {rollouts} {json.dumps(cfg, sort_keys=True)}"
-            same = isinstance(before, dict) and before.get("source") == source
-            if same and path.exists():
-                return dict(before)
+            if isinstance(before, dict) and before.get("source") == source:
+                if path.exists():
+                    return before
             checkpoint_gif(path, ckpt, env, cfg, rollouts)
             day = time.strftime("%Y-%m-%d")
             return {
