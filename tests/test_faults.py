@@ -1,7 +1,9 @@
 """Environment and disk faults: an unstable simulation mid-rollout, and a full disk
 while a checkpoint or an episode is written."""
 
+import asyncio
 import errno
+import time
 
 import numpy as np
 import pytest
@@ -122,10 +124,24 @@ def test_a_full_disk_during_an_episode_write_keeps_the_others(tmp_path, monkeypa
         )
 
     write(0), write(1)
-    # The disk fills up a few chunk files into the third episode.
-    _full_disk_after(monkeypatch, zarr.storage.LocalStore, "set", 4)
+    # The disk fills up a few chunk files into the third episode. zarr writes an
+    # array's chunks concurrently and does not wait for the others when one fails,
+    # so the chunk writes already under way are made slow: they land after the
+    # error has reached the caller, as they do on a loaded machine.
+    real = zarr.storage.LocalStore.set
+    seen = [0]
+
+    async def slow_then_full(self, key, value):
+        seen[0] += 1
+        if seen[0] >= 4:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        await asyncio.sleep(0.3)
+        return await real(self, key, value)
+
+    monkeypatch.setattr(zarr.storage.LocalStore, "set", slow_then_full)
     with pytest.raises(OSError, match="No space left.*episode 2 .*intact"):
         write(2)
+    time.sleep(0.6)  # any write still under way would have landed by now
     monkeypatch.undo()
     assert complete_indices(out) == [0, 1]
     assert not [p for p in (out / "episodes").iterdir() if p.name.startswith(".")]

@@ -14,6 +14,7 @@ is absent is always a fault.
 
 from __future__ import annotations
 
+import asyncio
 import json
 import os
 import re
@@ -25,6 +26,7 @@ from typing import Any, cast
 
 import numpy as np
 import zarr
+from zarr.core.sync import sync
 
 from ..streams import Episode, Stream
 
@@ -149,7 +151,23 @@ def write_episode(
         ) from e
     finally:
         if tmp.exists():
+            _settle_zarr_writes()
             shutil.rmtree(tmp, ignore_errors=True)
+
+
+async def _pending_tasks_done() -> None:
+    me = asyncio.current_task()
+    others = [t for t in asyncio.all_tasks() if t is not me]
+    await asyncio.gather(*others, return_exceptions=True)
+
+
+def _settle_zarr_writes() -> None:
+    """Wait for the chunk writes zarr still has under way.
+
+    zarr writes an array's chunks concurrently on its own event loop and raises as
+    soon as one fails, leaving the others running: removed before they finish, the
+    temporary group would be recreated by the late ones and left behind."""
+    sync(_pending_tasks_done())
 
 
 def metadata(path: str | Path) -> dict[str, Any]:
