@@ -50,7 +50,7 @@ typecheck: $(STAMP)
 	$(BIN)/mypy infuser
 
 pytest: $(STAMP)
-	MUJOCO_GL=egl $(BIN)/python -m pytest -q
+	MUJOCO_GL=egl $(BIN)/python -m pytest -q --durations=15
 
 test: lint typecheck pytest
 
