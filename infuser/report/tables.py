@@ -31,11 +31,13 @@ def claim(env: str, res: dict[str, dict[int, dict[str, Any]]]) -> list[str]:
     Ts = PROTOCOLS[env].Ts
     lines = []
     for key in ("r_max", "r_sum"):
+        verdicts: list[str | None] = []
         for T in Ts[1:]:
             ours = res.get("infuser", {}).get(T)
             others = {m: res.get(m, {}).get(T) for m in MODELS if m != "infuser"}
             if ours is None or any(v is None for v in others.values()):
                 lines.append(f"- {METRICS[key]}, T = {T}: not all four models ran.")
+                verdicts.append(None)
                 continue
             beats = []
             for m, r in others.items():
@@ -44,12 +46,22 @@ def claim(env: str, res: dict[str, dict[int, dict[str, Any]]]) -> list[str]:
                 sigma = max(ours[f"{key}_std"], r[f"{key}_std"])
                 beats.append((m, gap > sigma, gap, sigma))
             verdict = "yes" if all(b for _, b, _, _ in beats) else "no"
+            verdicts.append(verdict)
             detail = ", ".join(
                 f"{MODEL_NAMES[m]} {g:+.3f} (σ {s:.3f})" for m, _, g, s in beats
             )
             lines.append(
                 f"- {METRICS[key]}, T = {T}: **{verdict}** (InFuser minus {detail})"
             )
+        # The paper's claim is for every T above T0 at once: one "no" settles it,
+        # while a missing cell leaves a "yes" open.
+        if "no" in verdicts:
+            overall = "no"
+        elif None in verdicts:
+            overall = "not yet known (not every cell ran)"
+        else:
+            overall = "yes"
+        lines.append(f"- {METRICS[key]}, every T > {Ts[0]}: **{overall}**")
     return lines
 
 
