@@ -74,18 +74,28 @@ def test_an_unstable_simulation_fails_its_rollout_and_the_rest_go_on(getkey):
     assert stats["failed"] == 1 and stats["rollouts"] == 3
 
 
-def _full_disk_after(monkeypatch, target, name, calls: int):
-    """Make `target.name` raise ENOSPC from its `calls`-th call on."""
+def _full_disk_after(monkeypatch, target, name, calls: int, *, slow: float = 0.0):
+    """Make `target.name` raise ENOSPC from its `calls`-th call on. With `slow`,
+    `target.name` is a coroutine function and each call before that one waits
+    `slow` seconds before it writes."""
     real = getattr(target, name)
     seen = [0]
 
-    def fake(*args, **kwargs):
+    def full():
         seen[0] += 1
         if seen[0] >= calls:
             raise OSError(errno.ENOSPC, "No space left on device")
+
+    def fake(*args, **kwargs):
+        full()
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(target, name, fake)
+    async def slow_fake(*args, **kwargs):
+        full()
+        await asyncio.sleep(slow)
+        return await real(*args, **kwargs)
+
+    monkeypatch.setattr(target, name, slow_fake if slow else fake)
 
 
 def test_a_full_disk_during_a_checkpoint_write_keeps_the_previous(
@@ -128,17 +138,7 @@ def test_a_full_disk_during_an_episode_write_keeps_the_others(tmp_path, monkeypa
     # array's chunks concurrently and does not wait for the others when one fails,
     # so the chunk writes already under way are made slow: they land after the
     # error has reached the caller, as they do on a loaded machine.
-    real = zarr.storage.LocalStore.set
-    seen = [0]
-
-    async def slow_then_full(self, key, value):
-        seen[0] += 1
-        if seen[0] >= 4:
-            raise OSError(errno.ENOSPC, "No space left on device")
-        await asyncio.sleep(0.3)
-        return await real(self, key, value)
-
-    monkeypatch.setattr(zarr.storage.LocalStore, "set", slow_then_full)
+    _full_disk_after(monkeypatch, zarr.storage.LocalStore, "set", 4, slow=0.3)
     with pytest.raises(OSError, match="No space left.*episode 2 .*intact"):
         write(2)
     time.sleep(0.6)  # any write still under way would have landed by now

@@ -151,23 +151,19 @@ def write_episode(
         ) from e
     finally:
         if tmp.exists():
-            _settle_zarr_writes()
+            sync(_zarr_writes_settled())
             shutil.rmtree(tmp, ignore_errors=True)
 
 
-async def _pending_tasks_done() -> None:
+async def _zarr_writes_settled() -> None:
+    """Wait, on zarr's event loop, for the chunk writes still under way there.
+
+    zarr writes an array's chunks concurrently and raises as soon as one fails,
+    leaving the others running: removed before they finish, the temporary group
+    would be recreated by the late ones and left behind."""
     me = asyncio.current_task()
     others = [t for t in asyncio.all_tasks() if t is not me]
     await asyncio.gather(*others, return_exceptions=True)
-
-
-def _settle_zarr_writes() -> None:
-    """Wait for the chunk writes zarr still has under way.
-
-    zarr writes an array's chunks concurrently on its own event loop and raises as
-    soon as one fails, leaving the others running: removed before they finish, the
-    temporary group would be recreated by the late ones and left behind."""
-    sync(_pending_tasks_done())
 
 
 def metadata(path: str | Path) -> dict[str, Any]:

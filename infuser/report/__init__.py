@@ -161,9 +161,9 @@ def _rollouts_gif(
             cfg = {**metadata(data)["env_config"], "T": T}
             digest = hashlib.sha256(ckpt.read_bytes()).hexdigest()
             source = f"{digest} {rollouts} {json.dumps(cfg, sort_keys=True)}"
-            if isinstance(before, dict) and before.get("source") == source:
-                if path.exists():
-                    return before
+            same = isinstance(before, dict) and before.get("source") == source
+            if same and path.exists():
+                return before
             checkpoint_gif(path, ckpt, env, cfg, rollouts)
             day = time.strftime("%Y-%m-%d")
             return {
