@@ -19,14 +19,43 @@ def _conv(
     # convolutions several times faster than per-image (vmapped) NCHW ones, and
     # the weights keep Equinox's layout, so checkpoints are unchanged.
     assert conv.bias is not None
-    y = jax.lax.conv_general_dilated(
-        h,
-        conv.weight,
-        conv.stride,
-        conv.padding,
-        dimension_numbers=("NHWC", "OIHW", "NHWC"),
-    )
+    if conv.stride != (1, 1):
+        y = _strided_conv(conv, h)
+    else:
+        y = jax.lax.conv_general_dilated(
+            h,
+            conv.weight,
+            conv.stride,
+            conv.padding,
+            dimension_numbers=("NHWC", "OIHW", "NHWC"),
+        )
     return y + conv.bias.reshape(1, 1, 1, -1)
+
+
+def _strided_conv(
+    conv: eqx.nn.Conv2d, h: Float[Array, "B H W c"]
+) -> Float[Array, "B H2 W2 c2"]:
+    # A strided convolution as its taps gathered by strided slices, then one
+    # matmul (im2col). XLA:CPU's strided convolutions, and their gradients, run
+    # far below its matmuls at these channel counts: each strided layer of the
+    # `cpu` encoder took 8-77% less time this way, forward and backward. Stride-1
+    # ones stay convolutions: as im2col they took 1.5-2x as long.
+    assert conv.dilation == (1, 1) and conv.groups == 1
+    assert not isinstance(conv.padding, str), "the encoder pads explicitly"
+    cout, cin, kh, kw = conv.weight.shape
+    sh, sw = conv.stride
+    (pt, pb), (pl, pr) = ((int(a), int(b)) for a, b in conv.padding)
+    h = jnp.pad(h, ((0, 0), (pt, pb), (pl, pr), (0, 0)))
+    B, H, W, _ = h.shape
+    Ho, Wo = (H - kh) // sh + 1, (W - kw) // sw + 1
+    taps = [
+        h[:, i : i + sh * (Ho - 1) + 1 : sh, j : j + sw * (Wo - 1) + 1 : sw, :]
+        for i in range(kh)
+        for j in range(kw)
+    ]
+    cols = taps[0] if len(taps) == 1 else jnp.concatenate(taps, axis=-1)
+    w = jnp.transpose(conv.weight, (2, 3, 1, 0)).reshape(kh * kw * cin, cout)
+    return jnp.dot(cols.reshape(-1, kh * kw * cin), w).reshape(B, Ho, Wo, cout)
 
 
 def pool_images(images: Any, factor: int) -> Any:

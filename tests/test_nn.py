@@ -8,7 +8,7 @@ import pytest
 
 from infuser.config import EncoderConfig
 from infuser.loss import batch_loss, window_loss
-from infuser.nn import ImageEncoder, pool_images
+from infuser.nn import ImageEncoder, _conv, pool_images
 from infuser.policies import embed, embed_batch
 
 from .helpers import tiny_policy, window_inputs
@@ -74,6 +74,31 @@ def test_batched_encoder_gradients_match(getkey):
     g2 = eqx.filter_grad(theirs)(enc)
     for a, b in zip(jax.tree.leaves(g1), jax.tree.leaves(g2), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize(
+    "kernel,stride,padding,size",
+    [(3, 2, 1, 9), (3, 2, 1, 8), (1, 2, 0, 7), (3, 3, 0, 11), (5, 2, 2, 10)],
+)
+def test_strided_convolution_matches_equinox(kernel, stride, padding, size, getkey):
+    conv = eqx.nn.Conv2d(3, 5, kernel, stride=stride, padding=padding, key=getkey())
+    h = jax.random.normal(getkey(), (4, size, size, 3))
+    want = jax.vmap(lambda im: conv(jnp.transpose(im, (2, 0, 1))))(h)
+    got = _conv(conv, h)
+    np.testing.assert_allclose(got, jnp.transpose(want, (0, 2, 3, 1)), atol=1e-5)
+
+    def ours(c):
+        return jnp.sum(jnp.sin(_conv(c, h)))
+
+    def theirs(c):
+        return jnp.sum(jnp.sin(jax.vmap(lambda im: c(jnp.transpose(im, (2, 0, 1))))(h)))
+
+    for a, b in zip(
+        jax.tree.leaves(eqx.filter_grad(ours)(conv)),
+        jax.tree.leaves(eqx.filter_grad(theirs)(conv)),
+        strict=True,
+    ):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
 
 
 def test_batch_loss_is_the_mean_of_window_losses(getkey):
