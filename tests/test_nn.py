@@ -87,15 +87,19 @@ def test_strided_convolution_matches_equinox(kernel, stride, padding, size, getk
     got = _conv(conv, h)
     np.testing.assert_allclose(got, jnp.transpose(want, (0, 2, 3, 1)), atol=1e-5)
 
-    def ours(c):
-        return jnp.sum(jnp.sin(_conv(c, h)))
+    def ours(cx):
+        c, x = cx
+        return jnp.sum(jnp.sin(_conv(c, x)))
 
-    def theirs(c):
-        return jnp.sum(jnp.sin(jax.vmap(lambda im: c(jnp.transpose(im, (2, 0, 1))))(h)))
+    def theirs(cx):
+        c, x = cx
+        return jnp.sum(jnp.sin(jax.vmap(lambda im: c(jnp.transpose(im, (2, 0, 1))))(x)))
 
+    # The gradients of the weights, the bias and the input (what the layer below
+    # receives).
     for a, b in zip(
-        jax.tree.leaves(eqx.filter_grad(ours)(conv)),
-        jax.tree.leaves(eqx.filter_grad(theirs)(conv)),
+        jax.tree.leaves(eqx.filter_grad(ours)((conv, h))),
+        jax.tree.leaves(eqx.filter_grad(theirs)((conv, h))),
         strict=True,
     ):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
