@@ -53,7 +53,7 @@ def _strided_conv(
         for i in range(kh)
         for j in range(kw)
     ]
-    cols = taps[0] if len(taps) == 1 else jnp.concatenate(taps, axis=-1)
+    cols = jnp.concatenate(taps, axis=-1)
     w = jnp.transpose(conv.weight, (2, 3, 1, 0)).reshape(kh * kw * cin, cout)
     return jnp.dot(cols.reshape(-1, kh * kw * cin), w).reshape(B, Ho, Wo, cout)
 
