@@ -3,7 +3,6 @@ and a worker killed mid-cell costs nothing but time. Ray runs in a child process
 (tests/ray_grid.py says why); the local executor's reference runs here."""
 
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -31,8 +30,7 @@ def on_ray(tmp_path_factory):
     out = tmp_path_factory.mktemp("ray")
     proc = subprocess.run(
         [sys.executable, "-m", "tests.ray_grid", str(out)],
-        cwd=ROOT,
-        env=dict(os.environ, PYTHONPATH=str(ROOT)),
+        cwd=ROOT,  # where `-m tests.ray_grid` finds the tests package
         capture_output=True,
         text=True,
         timeout=900,
