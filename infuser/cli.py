@@ -635,13 +635,17 @@ def cmd_diagnose_ceiling(args) -> dict[str, Any]:
             "episodes to train on or none to hold out."
         )
     spec = ActionSpec(**meta["action"])
-    cfg = CeilingConfig(width=args.width, steps=args.steps)
+    if args.recurrent < 0:
+        raise ValueError(f"--recurrent is a GRU width >= 0, got {args.recurrent}.")
+    cfg = CeilingConfig(width=args.width, steps=args.steps, recurrent=args.recurrent)
     cut = envs.success_threshold(meta["env"])
     # Held-out rollouts: the seeds of `infuser eval`, apart from collection's.
     seeds = seed_ranges.seeds(seed_ranges.CLI_EVAL, args.rollouts)
     per_seed = []
     for k in range(args.seeds):
-        net = train_ceiling(f[~test], u[~test], spec, cfg, seed=k)
+        net = train_ceiling(
+            f[~test], u[~test], spec, cfg, seed=k, episode=episode[~test]
+        )
         r_max, r_sum = ceiling_rollouts(
             net, meta["env"], meta["env_config"], seeds, previous=args.previous_image
         )
@@ -650,8 +654,8 @@ def cmd_diagnose_ceiling(args) -> dict[str, Any]:
             "r_max_mean": float(r_max.mean()),
             "r_max_se": float(r_max.std() / np.sqrt(len(r_max))),
             "r_sum_mean": float(r_sum.mean()),
-            "train_loss": bc_loss(net, f[~test], u[~test], spec),
-            "held_out_loss": bc_loss(net, f[test], u[test], spec)
+            "train_loss": bc_loss(net, f[~test], u[~test], spec, episode[~test]),
+            "held_out_loss": bc_loss(net, f[test], u[test], spec, episode[test])
             if test.any()
             else None,
         }
@@ -679,6 +683,7 @@ def cmd_diagnose_ceiling(args) -> dict[str, Any]:
             else []
         ),
         "previous_image": args.previous_image,
+        "recurrent": args.recurrent,
         "config": dataclasses.asdict(cfg),
         "rollouts_per_seed": len(seeds),
         "per_seed": per_seed,
@@ -688,7 +693,9 @@ def cmd_diagnose_ceiling(args) -> dict[str, Any]:
         "r_max_std": float(rmax.std()),
     }
     console.print(
-        f"{meta['env']} perfect-perception ceiling: success {succ.mean():.3f} ± "
+        f"{meta['env']} perfect-perception"
+        + (f" recurrent (GRU {args.recurrent})" if args.recurrent else "")
+        + f" ceiling: success {succ.mean():.3f} ± "
         f"{succ.std():.3f}, r_max {rmax.mean():.3f} ± {rmax.std():.3f} (σ across "
         f"{args.seeds} seeds, {len(seeds)} rollouts each)"
     )
@@ -1044,6 +1051,14 @@ def _add_diagnose(sub: Any) -> None:
         action="store_true",
         help="also what the image before the last showed: the ceiling of a policy "
         "with memory",
+    )
+    dc.add_argument(
+        "--recurrent",
+        type=int,
+        default=0,
+        metavar="H",
+        help="put a GRU of width H under the MLP, trained through whole episodes: "
+        "the ceiling of a policy that remembers everything the episode showed",
     )
     dc.add_argument("--out", default=None, help="write the figures as JSON")
     dc.add_argument("--root", default="runs/diagnose", help="where data is collected")

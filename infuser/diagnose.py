@@ -8,12 +8,18 @@ image. It is then run closed loop. No image policy of the same observation can b
 expected to do better, so its success and r_max are the figure the image-based
 policies approach, and a low one says the task or its observation is the limit, not
 the policy.
+
+The recurrent ceiling (`CeilingConfig.recurrent`) puts a GRU under the same MLP and
+trains it through whole episodes: it sees every input the episode has shown so far,
+the most any policy with memory can know. Beside the feed-forward figure it says
+how much of a task's gap memory across intervals could close (vBiC's ball mass and
+string length are in no single interval, but the history can reveal them).
 """
 
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import equinox as eqx
@@ -21,6 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from jaxtyping import Array, Float
 
 from . import envs
 from .actions import ActionSpec
@@ -44,6 +51,10 @@ class CeilingConfig:
     steps: int = 5000
     batch_size: int = 512
     lr: float = 1e-3
+    # GRU width of the recurrent ceiling; 0: feed-forward. Recurrent training
+    # takes `episode_batch` whole episodes a step in place of `batch_size` steps.
+    recurrent: int = 0
+    episode_batch: int = 16
 
 
 def _shown(env: str) -> tuple[str, ...]:
@@ -125,63 +136,142 @@ class _Net(eqx.Module):
         return self.mlp(self.norm.x(f))
 
 
+class _RecurrentNet(eqx.Module):
+    """The MLP of `_Net` on the inputs and a GRU's state, which has taken in every
+    input of the episode so far."""
+
+    cell: eqx.nn.GRUCell
+    mlp: eqx.nn.MLP
+    norm: Normaliser
+
+    def step(
+        self, h: Float[Array, " H"], f: Float[Array, " f"]
+    ) -> tuple[Float[Array, " H"], Float[Array, " out"]]:
+        g = self.norm.x(f)
+        h = self.cell(g, h)
+        return h, self.mlp(jnp.concatenate([g, h]))
+
+    def episode(self, f: Float[Array, "K f"]) -> Float[Array, "K out"]:
+        h0 = jnp.zeros(self.cell.hidden_size, f.dtype)
+        # A lambda, not the bound method: scan would hash the module's arrays.
+        return jax.lax.scan(lambda h, x: self.step(h, x), h0, f)[1]
+
+
+Ceiling = _Net | _RecurrentNet
+
+
+def episodes(
+    f: np.ndarray, u: np.ndarray, episode: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per-step rows (`dataset_arrays`, each episode's steps contiguous and in
+    order) as zero-padded episodes [E, K, *] and the mask of real steps [E, K]."""
+    starts = np.flatnonzero(np.r_[True, episode[1:] != episode[:-1]])
+    if len(np.unique(episode)) != len(starts):
+        raise ValueError("Each episode's rows must be contiguous.")
+    lengths = np.diff(np.r_[starts, len(episode)])
+    E, K = len(starts), int(lengths.max())
+    F = np.zeros((E, K, f.shape[1]), np.float32)
+    U = np.zeros((E, K, u.shape[1]), np.float32)
+    mask = np.arange(K)[None, :] < lengths[:, None]
+    F[mask], U[mask] = f, u
+    return F, U, mask
+
+
 def _loss(net: _Net, f, u, spec: ActionSpec):
     raw = jax.vmap(net)(f)
     target = net.norm.u(u)
     return jnp.mean(jax.vmap(lambda r, t: pointwise_loss(r, t, spec))(raw, target))
 
 
+def _episode_loss(net: _RecurrentNet, f, u, mask, spec: ActionSpec):
+    """Mean loss over the real steps of [E, K] padded episodes."""
+    raw = jax.vmap(net.episode)(f)
+    target = net.norm.u(u)
+    each = jax.vmap(jax.vmap(lambda r, t: pointwise_loss(r, t, spec)))(raw, target)
+    return jnp.sum(jnp.where(mask, each, 0.0)) / jnp.maximum(jnp.sum(mask), 1)
+
+
 def train_ceiling(
-    f: np.ndarray, u: np.ndarray, spec: ActionSpec, cfg: CeilingConfig, *, seed: int
-) -> _Net:
-    net = _Net(
-        eqx.nn.MLP(
-            f.shape[1],
-            spec.out_dim,
-            cfg.width,
-            cfg.layers - 1,
-            key=jax.random.key(seed),
-        ),
-        Normaliser.fit_arrays(f, u, spec),
-    )
+    f: np.ndarray,
+    u: np.ndarray,
+    spec: ActionSpec,
+    cfg: CeilingConfig,
+    *,
+    seed: int,
+    episode: np.ndarray | None = None,
+) -> Ceiling:
+    """Behaviour cloning on per-step rows; the recurrent ceiling also needs each
+    row's `episode` (as `dataset_arrays` gives it) to train through episodes."""
+    norm = Normaliser.fit_arrays(f, u, spec)
+    k_cell, k_mlp = jax.random.split(jax.random.key(seed))
+    H = cfg.recurrent
+    mlp = eqx.nn.MLP(f.shape[1] + H, spec.out_dim, cfg.width, cfg.layers - 1, key=k_mlp)
+    net: Ceiling
+    loss: Callable[..., jax.Array]
+    if H:
+        if episode is None:
+            raise ValueError("The recurrent ceiling needs each row's episode.")
+        net = _RecurrentNet(eqx.nn.GRUCell(f.shape[1], H, key=k_cell), mlp, norm)
+        data: tuple[np.ndarray, ...] = episodes(f, u, episode)
+        loss, batch = _episode_loss, cfg.episode_batch
+    else:
+        net, data, loss, batch = _Net(mlp, norm), (f, u), _loss, cfg.batch_size
     opt = optax.adam(optax.cosine_decay_schedule(cfg.lr, cfg.steps))
     state = opt.init(eqx.filter(net, eqx.is_array))
 
     @eqx.filter_jit
-    def step(net, state, fb, ub):
-        grads = eqx.filter_grad(_loss)(net, fb, ub, spec)
+    def step(net, state, *b):
+        grads = eqx.filter_grad(loss)(net, *b, spec)
         updates, state = opt.update(grads, state, eqx.filter(net, eqx.is_array))
         return eqx.apply_updates(net, updates), state
 
     rng = np.random.default_rng(seed)
     for _ in range(cfg.steps):
-        idx = rng.integers(0, len(f), cfg.batch_size)
-        net, state = step(net, state, jnp.asarray(f[idx]), jnp.asarray(u[idx]))
+        idx = rng.integers(0, len(data[0]), batch)
+        net, state = step(net, state, *(jnp.asarray(a[idx]) for a in data))
     return net
 
 
 _jitted_loss = eqx.filter_jit(_loss)
+_jitted_episode_loss = eqx.filter_jit(_episode_loss)
 
 
-def bc_loss(net: _Net, f: np.ndarray, u: np.ndarray, spec: ActionSpec) -> float:
+def bc_loss(
+    net: Ceiling,
+    f: np.ndarray,
+    u: np.ndarray,
+    spec: ActionSpec,
+    episode: np.ndarray | None = None,
+) -> float:
     """The behaviour-cloning loss of `net` on (inputs, stored actions): beside the
     closed-loop score, a low loss with a low score says the net imitates the data
     by a shortcut that fails once its own actions make the inputs."""
+    if isinstance(net, _RecurrentNet):
+        if episode is None:
+            raise ValueError("The recurrent ceiling's loss needs each row's episode.")
+        F, U, mask = (jnp.asarray(a) for a in episodes(f, u, episode))
+        return float(_jitted_episode_loss(net, F, U, mask, spec))
     return float(_jitted_loss(net, jnp.asarray(f), jnp.asarray(u), spec))
 
 
 @eqx.filter_jit
-def _forward(net: _Net, f: jax.Array) -> jax.Array:
-    return jax.vmap(net)(f)
+def _forward(net: Ceiling, h: jax.Array, f: jax.Array) -> tuple[jax.Array, jax.Array]:
+    if isinstance(net, _RecurrentNet):
+        return jax.vmap(net.step)(h, f)
+    return h, jax.vmap(net)(f)
 
 
-def _act(net: _Net, f: np.ndarray, spec: ActionSpec) -> np.ndarray:
-    """Stored-form actions (binary dims as 0/1) for a batch of inputs."""
-    return net.norm.action(_forward(net, jnp.asarray(f)), spec)
+def _act(
+    net: Ceiling, h: jax.Array, f: np.ndarray, spec: ActionSpec
+) -> tuple[jax.Array, np.ndarray]:
+    """The next memory [B, H] and stored-form actions (binary dims as 0/1) for a
+    batch of inputs."""
+    h, raw = _forward(net, h, jnp.asarray(f))
+    return h, net.norm.action(raw, spec)
 
 
 def rollouts(
-    net: _Net,
+    net: Ceiling,
     env: str,
     env_config: dict[str, Any],
     seeds: Sequence[int],
@@ -204,6 +294,8 @@ def rollouts(
     since = np.zeros(len(es))
     alive = np.ones(len(es), bool)
     rewards: list[list[float]] = [[] for _ in es]
+    H = net.cell.hidden_size if isinstance(net, _RecurrentNet) else 0
+    h = jnp.zeros((len(es), H))
     while alive.any():
         # Every environment's inputs, finished ones too, so the batch keeps one
         # shape and the network compiles once.
@@ -216,7 +308,8 @@ def rollouts(
             else None,
             has_before,
         )
-        acts = spec.for_env(_act(net, f, spec))
+        h, acts = _act(net, h, f, spec)
+        acts = spec.for_env(acts)
         for b in np.flatnonzero(alive):
             a = acts[b]
             obs[b], r, term, trunc, info = es[b].step(a)

@@ -1,5 +1,6 @@
 """The perfect-perception ceiling: its training inputs are what a live rollout
-sees, and on a task whose image shows everything it reaches the expert."""
+sees, on a task whose image shows everything it reaches the expert, and its
+recurrent form recalls what an episode showed only at its start."""
 
 import json
 
@@ -7,13 +8,16 @@ import numpy as np
 import pytest
 
 from infuser import envs
+from infuser.actions import ActionSpec
 from infuser.cli import main
 from infuser.data import collect_to_store
 from infuser.data.collect import episode_seed
 from infuser.diagnose import (
     IMAGE_SHOWS,
     CeilingConfig,
+    bc_loss,
     dataset_arrays,
+    episodes,
     features,
     rollouts,
     train_ceiling,
@@ -74,6 +78,45 @@ def test_ceiling_of_the_oscillator_reaches_the_expert(tmp_path):
     assert np.mean(r_max > cut) >= 0.9, r_max
 
 
+def test_episodes_pad_rows_in_order():
+    episode = np.array([4, 4, 4, 7, 9, 9])
+    f = np.arange(12, dtype=np.float32).reshape(6, 2)
+    u = -np.arange(6, dtype=np.float32)[:, None]
+    F, U, mask = episodes(f, u, episode)
+    assert F.shape == (3, 3, 2) and U.shape == (3, 3, 1)
+    np.testing.assert_array_equal(mask, [[1, 1, 1], [1, 0, 0], [1, 1, 0]])
+    np.testing.assert_array_equal(F[2, :2], [[8, 9], [10, 11]])
+    np.testing.assert_array_equal(F[1, 1:], 0)
+    np.testing.assert_array_equal(U[0, :, 0], [0, -1, -2])
+    with pytest.raises(ValueError, match="contiguous"):
+        episodes(f, u, np.array([4, 4, 7, 4, 9, 9]))
+
+
+def test_the_recurrent_ceiling_recalls_what_only_the_first_step_showed():
+    # The action is a number shown at each episode's first step and never again:
+    # no function of the current input can give it after step 0, but a memory can.
+    rng = np.random.default_rng(0)
+    E, K = 256, 6
+    code = rng.normal(size=E).astype(np.float32)
+    f = np.zeros((E, K, 2), np.float32)
+    f[:, 0, 0], f[:, :, 1] = code, np.arange(K)
+    u = np.repeat(code[:, None, None], K, axis=1)
+    rows = f.reshape(E * K, 2), u.reshape(E * K, 1), np.repeat(np.arange(E), K)
+    spec = ActionSpec(continuous=1, binary=0)
+    train, test = (slice(0, 192 * K), slice(192 * K, None))
+    losses = {}
+    for H in (0, 32):
+        cfg = CeilingConfig(width=32, steps=600, recurrent=H, lr=3e-3)
+        net = train_ceiling(
+            *(a[train] for a in rows[:2]), spec, cfg, seed=0, episode=rows[2][train]
+        )
+        losses[H] = bc_loss(net, *(a[test] for a in rows[:2]), spec, rows[2][test])
+    # Feed-forward: right at step 0 only, so its loss stays near the number's
+    # normalised variance; the GRU carries the number on.
+    assert losses[0] > 0.6, losses
+    assert losses[32] < 0.1, losses
+
+
 def test_the_ceiling_command_holds_episodes_out(tmp_path, capsys):
     cfg = OscillatorConfig(image_size=16, N=5, max_steps=40)
     collect_to_store("oscillator", cfg, 10, tmp_path / "d", seed=0, progress=False)
@@ -88,6 +131,14 @@ def test_the_ceiling_command_holds_episodes_out(tmp_path, capsys):
     capsys.readouterr()
     assert main(args + ["--held-out", "1.0"]) == 2
     assert "leaves no episodes to train on" in capsys.readouterr().out
+    assert (
+        main(args + ["--held-out", "0.2", "--recurrent", "8", "--out", str(out)]) == 0
+    )
+    res = json.loads(out.read_text())
+    assert res["recurrent"] == 8 and res["per_seed"][0]["held_out_loss"] > 0
+    assert "recurrent (GRU 8) ceiling" in capsys.readouterr().out
+    assert main(args + ["--recurrent", "-1"]) == 2
+    assert "--recurrent is a GRU width >= 0, got -1" in capsys.readouterr().out
 
 
 def test_the_hidden_parameter_command_writes_every_row(tmp_path, capsys):
