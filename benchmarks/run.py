@@ -216,11 +216,11 @@ def train_steps_per_s(
             jnp.asarray(w.u),
         )
 
-    models, opt_state, loss = run(batches[0], models, opt_state)
+    models, opt_state, loss, _ = run(batches[0], models, opt_state)
     loss.block_until_ready()
     t0 = time.perf_counter()
     for idx in batches[1:]:
-        models, opt_state, loss = run(idx, models, opt_state)
+        models, opt_state, loss, _ = run(idx, models, opt_state)
     loss.block_until_ready()
     return steps / (time.perf_counter() - t0)
 

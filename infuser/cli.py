@@ -128,6 +128,7 @@ def cmd_train(args) -> dict[str, Any]:
         p_drop=args.p_drop,
         stall_epochs=args.stall_epochs,
         stop_epochs=args.stop_epochs,
+        stored_memory=args.stored_memory,
     )
     out = Path(args.out)
     t = time.perf_counter()
@@ -776,6 +777,13 @@ def _add_train(sub: Any) -> None:
         default=0,
         help="hybrid reset with memory: each interval passes this many numbers of "
         "its final latent on to the next (0: the paper's reset)",
+    )
+    t.add_argument(
+        "--stored-memory",
+        action="store_true",
+        help="with --memory: train each window's predecessor from the memory it "
+        "last received rather than from zero, so the memory can carry a whole "
+        "episode's history",
     )
     t.add_argument("--T", type=int, default=2, help="control steps per image")
     t.add_argument("--batch-size", type=int, default=128)

@@ -199,6 +199,7 @@ class Grid:
             max_seconds=e.budget(finetune=init_from is not None),
             anneal=e.anneal,
             total_steps=steps,
+            stored_memory=e.stored_memory,
         )
         pc = self.policy_config(model)
         evals = runs.read_jsonl(run_dir / runs.EVALS, repair=True)

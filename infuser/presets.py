@@ -61,6 +61,7 @@ class ExperimentPreset:
     encoder_width: int | None = None
     width: int | None = None  # fusion and decoder widths
     memory: int = 0  # PolicyConfig.memory: the hybrid reset with memory
+    stored_memory: bool = False  # TrainConfig.stored_memory
     # Per environment, the environment config and EnvProtocol fields this preset
     # changes from their defaults.
     env_overrides: Mapping[str, Mapping[str, Any]] = dataclasses.field(
@@ -111,6 +112,8 @@ class ExperimentPreset:
         parts = [k for k in OBSERVATION_OPTIONS if e.env_overrides.get(env, {}).get(k)]
         if e.memory:
             parts.append(f"memory={e.memory}")
+        if e.stored_memory:
+            parts.append("stored")
         return "+".join(parts) or "default"
 
     def for_env(self, env: str) -> ExperimentPreset:
@@ -331,6 +334,16 @@ _CPU_CONVERGED_B64_PROPRIO_DART_MEMORY = _batch_64(
     finetune_on_steps=True,
 )
 
+# The same, the memory trained from what each predecessor last received rather
+# than from zero: a GRU under the ceiling's MLP, trained through whole episodes,
+# reached r_max 0.94 where the feed-forward ceiling reached 0.78
+# (results/ceiling), so the history holds what vBiC's hidden parameters take.
+_CPU_CONVERGED_B64_PROPRIO_DART_STORED_MEMORY = dataclasses.replace(
+    _CPU_CONVERGED_B64_PROPRIO_DART_MEMORY,
+    name="cpu-converged-b64-proprio-dart-stored-memory",
+    stored_memory=True,
+)
+
 PRESETS = {
     p.name: p
     for p in (
@@ -350,6 +363,7 @@ PRESETS = {
         _CPU_CONVERGED_PROPRIO_MEMORY,
         _CPU_CONVERGED_PROPRIO_DART,
         _CPU_CONVERGED_B64_PROPRIO_DART_MEMORY,
+        _CPU_CONVERGED_B64_PROPRIO_DART_STORED_MEMORY,
         # The image-resolution ablation: `cpu` on the full 64 px images.
         dataclasses.replace(_CPU, name="cpu-fullres", pool=1),
         # The data-size ablation: `cpu-long` on the paper's 1000 episodes, where

@@ -27,6 +27,8 @@ METRICS = "metrics.jsonl"
 EVALS = "evals.jsonl"
 RESULT = "result.json"
 CHECKPOINT = "checkpoint.ckpt"
+# Stored memory (TrainConfig.stored_memory) at the checkpoint's step.
+RECEIVED = "received.npz"
 
 
 def grid_dir(root: str | Path, env: str, preset_name: str) -> Path:

@@ -23,6 +23,7 @@ checkpoint ends with the same weights as one that was never interrupted.
 from __future__ import annotations
 
 import dataclasses
+import io
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -40,7 +41,7 @@ from . import checkpoint as ckpt
 from . import runs
 from .config import PolicyConfig
 from .ensemble import checked_header, make_ensemble, member, untrained
-from .loss import batch_loss_embedded
+from .loss import batch_loss_embedded, window_loss_embedded
 from .nn import pool_images
 from .normalise import Normaliser
 from .policies import AbstractPolicy, embed_batch, passed_memory
@@ -89,6 +90,14 @@ class TrainConfig:
     # Devices to split the ensemble and the batch over (infuser.sharding); the
     # weights agree with one device's to float round-off.
     devices: int = 1
+    # For a policy with memory: each window's predecessor starts from the memory it
+    # last received (kept per window and refreshed whenever the window is drawn)
+    # instead of from zero, so the memory can carry what many intervals showed, as
+    # it does when deployed; the gradient still reaches back one interval (stored
+    # state, as in recurrent replay). The held-out loss then chains every episode's
+    # memory exactly. A task whose hidden parameters only a history reveals (vBiC's
+    # ball mass and string length) needs it.
+    stored_memory: bool = False
 
     def __post_init__(self) -> None:
         checks = {
@@ -138,17 +147,43 @@ class _Arrays:
         prev = windows.prev if memory else None
         return _Arrays(image, windows.tau, windows.x, windows.u, prev)
 
-    def gather(self, idx: np.ndarray) -> tuple[np.ndarray, ...]:
+    def gather(
+        self, idx: np.ndarray, received: np.ndarray | None = None
+    ) -> tuple[np.ndarray, ...]:
         """(image, tau, x, u) at `idx`, then with memory each predecessor's (image,
         tau, x) and whether it exists (an episode's first window has none and runs
-        with zero memory; its own window stands in, masked)."""
+        with zero memory; its own window stands in, masked); with `received`
+        ([members, windows, mem], stored memory), also the memory each predecessor
+        received, [members, *idx.shape, mem]."""
         out = tuple(a[idx] for a in (self.image, self.tau, self.x, self.u))
         if self.prev is None:
             return out
         p = self.prev[idx]
         has = p >= 0
         q = np.where(has, p, idx)
-        return out + (self.image[q], self.tau[q], self.x[q], has)
+        out += (self.image[q], self.tau[q], self.x[q], has)
+        if received is None:
+            return out
+        if q.ndim == 2:  # [members, batch]: each member's own windows
+            m = np.take_along_axis(received, q[..., None], axis=1)
+        else:
+            m = received[:, q]
+        return out + (np.where(has[..., None], m, 0.0).astype(np.float32),)
+
+    def depth(self) -> np.ndarray:
+        """Each window's place in its episode's chain (0: no predecessor)."""
+        assert self.prev is not None
+        d = np.full(len(self.prev), -1, np.int64)
+        for w in range(len(d)):  # iterative: chains can be longer than the stack
+            chain = [w]
+            while d[chain[-1]] < 0 and self.prev[chain[-1]] >= 0:
+                chain.append(int(self.prev[chain[-1]]))
+            base = 0 if d[chain[-1]] < 0 else d[chain[-1]]
+            if d[chain[-1]] < 0:
+                d[chain[-1]] = 0
+            for k, c in enumerate(reversed(chain[:-1]), start=1):
+                d[c] = base + k
+        return d
 
     def batch(self, idx: np.ndarray) -> tuple[jax.Array, ...]:
         """[members, batch] indices -> device arrays, one leading axis per member."""
@@ -187,9 +222,34 @@ def ensemble_loss(
     Members are independent, so the gradient of the sum is each member's own.
 
     `previous`, for a policy with memory: each window's predecessor (image, tau, x)
-    and whether it exists (`_Arrays.gather`). The predecessor runs from zero memory
-    and passes its memory on, so the gradient reaches the memory through one
+    and whether it exists (`_Arrays.gather`), and with stored memory what the
+    predecessor received. The predecessor runs from that memory (else zero) and
+    passes its memory on, so the gradient reaches the memory through one
     interval: truncated backpropagation through time, one interval deep."""
+    total, losses, _ = _ensemble_loss(
+        models,
+        image,
+        tau,
+        x,
+        u,
+        *previous,
+        penalty_weight=penalty_weight,
+        pooled=pooled,
+    )
+    return total, losses
+
+
+def _ensemble_loss(
+    models: AbstractPolicy,
+    image: Array,
+    tau: Float[Array, "E B K"],
+    x: Float[Array, "E B K n"],
+    u: Float[Array, "E B T m"],
+    *previous: Array,
+    penalty_weight: float | Array,
+    pooled: bool = False,
+) -> tuple[Array, Float[Array, " E"], Float[Array, "E B mem"] | None]:
+    """`ensemble_loss`, and with memory the memory each window received."""
     # The encoder is unrolled over members: vmapping a convolution over weight sets
     # makes XLA:CPU run it as a grouped convolution, about 3x slower than one
     # batched NHWC convolution per member. The rest (small matmuls) is vmapped.
@@ -212,32 +272,47 @@ def ensemble_loss(
             )
 
         losses = eqx.filter_vmap(one)(models, z_s, tau, x, u)
-        return jnp.sum(losses), losses
-    prev_image, prev_tau, prev_x, has_prev = previous
+        return jnp.sum(losses), losses, None
+    prev_image, prev_tau, prev_x, has_prev, *stored = previous
     z_prev = embedded(prev_image)
+    # What each predecessor received: a constant of this step (stored state).
+    received = (
+        jax.lax.stop_gradient(stored[0])
+        if stored
+        else jnp.zeros((*has_prev.shape, models.config.memory), tau.dtype)
+    )
 
-    def with_memory(model, z, t, xx, uu, zp, tp, xp, has):
-        m = jax.vmap(lambda a, b, c: passed_memory(model, a, b, c))(zp, tp, xp)
+    def with_memory(model, z, t, xx, uu, zp, tp, xp, has, got):
+        m = jax.vmap(lambda a, b, c, g: passed_memory(model, a, b, c, memory=g))(
+            zp, tp, xp, got
+        )
         m = jnp.where(has[:, None], m, 0.0)
-        return batch_loss_embedded(
+        loss = batch_loss_embedded(
             model, z, t, xx, uu, penalty_weight=penalty_weight, memory=m
         )
+        return loss, m
 
-    losses = eqx.filter_vmap(with_memory)(
-        models, z_s, tau, x, u, z_prev, prev_tau, prev_x, has_prev
+    losses, m = eqx.filter_vmap(with_memory)(
+        models, z_s, tau, x, u, z_prev, prev_tau, prev_x, has_prev, received
     )
-    return jnp.sum(losses), losses
+    return jnp.sum(losses), losses, m
+
+
+def _loss_and_memory(*args, **kwargs):
+    total, losses, m = _ensemble_loss(*args, **kwargs)
+    return total, (losses, m)
 
 
 @eqx.filter_jit
 def _train_step(models, opt_state, lr, penalty_weight, image, tau, x, u, *previous):
-    """One step of every member; images already pooled by the encoder's factor."""
-    (_, loss), grads = eqx.filter_value_and_grad(ensemble_loss, has_aux=True)(
+    """One step of every member; images already pooled by the encoder's factor.
+    Also returns the memory each window received (None without memory)."""
+    (_, (loss, m)), grads = eqx.filter_value_and_grad(_loss_and_memory, has_aux=True)(
         models, image, tau, x, u, *previous, penalty_weight=penalty_weight, pooled=True
     )
 
     models, opt_state = eqx.filter_vmap(_update)(models, opt_state, lr, grads)
-    return models, opt_state, loss
+    return models, opt_state, loss, m
 
 
 def _update(model, state, lr, grads):
@@ -254,11 +329,37 @@ def _eval_loss(models, *arrays):
     return ensemble_loss(models, *each, penalty_weight=0.0, pooled=True)[1]
 
 
+@eqx.filter_jit
+def _chain_link(models, image, tau, x, u, p_image, p_tau, p_x, has, received):
+    """Every member's loss on each of the same windows [members, B], its
+    predecessors starting from `received` ([members, B, mem]), and the memory each
+    window received."""
+    members = jax.tree_util.tree_leaves(models)[0].shape[0]
+
+    def one(i):
+        model = member(models, i)
+        z = embed_batch(model, image, pooled=True)
+        zp = embed_batch(model, p_image, pooled=True)
+        m = jax.vmap(lambda a, b, c, g: passed_memory(model, a, b, c, memory=g))(
+            zp, p_tau, p_x, received[i]
+        )
+        m = jnp.where(has[:, None], m, 0.0)
+        losses = jax.vmap(
+            lambda a, b, c, d, g: window_loss_embedded(model, a, b, c, d, g)
+        )(z, tau, x, u, m)
+        return losses, m
+
+    losses, m = zip(*(one(i) for i in range(members)), strict=True)
+    return jnp.stack(losses), jnp.stack(m)
+
+
 def evaluate_loss(
-    models: AbstractPolicy, windows: Windows, chunk: int = 256
+    models: AbstractPolicy, windows: Windows, chunk: int = 256, *, chained: bool = False
 ) -> np.ndarray:
-    """Mean held-out BC loss of every ensemble member."""
-    return _held_out_loss(models, _held_out(models, windows), chunk)
+    """Mean held-out BC loss of every ensemble member; `chained`: a policy with
+    memory receives what its episode's chain of intervals passes on, as deployed
+    (else each predecessor starts from zero memory)."""
+    return _held_out_loss(models, _held_out(models, windows), chunk, chained=chained)
 
 
 def _held_out(models: AbstractPolicy, windows: Windows) -> _Arrays:
@@ -267,8 +368,15 @@ def _held_out(models: AbstractPolicy, windows: Windows) -> _Arrays:
 
 
 def _held_out_loss(
-    models: AbstractPolicy, arrays: _Arrays, chunk: int, mesh: Any = None
+    models: AbstractPolicy,
+    arrays: _Arrays,
+    chunk: int,
+    mesh: Any = None,
+    *,
+    chained: bool = False,
 ) -> np.ndarray:
+    if chained and arrays.prev is not None:
+        return _chained_loss(models, arrays, chunk, mesh)
     n = len(arrays.u)
     total = None
     for lo in range(0, n, chunk):
@@ -281,6 +389,33 @@ def _held_out_loss(
         total = part if total is None else total + part
     assert total is not None
     return total / n
+
+
+def _chained_loss(
+    models: AbstractPolicy, arrays: _Arrays, chunk: int, mesh: Any = None
+) -> np.ndarray:
+    """The held-out loss with each episode's memory chained from its first window:
+    the windows at each place in the chain run together, after those before them,
+    so each window is run once as itself and once as a predecessor."""
+    members = jax.tree_util.tree_leaves(models)[0].shape[0]
+    depth = arrays.depth()
+    received = np.zeros((members, len(depth), models.config.memory), np.float32)
+    levels = [np.flatnonzero(depth == d) for d in range(int(depth.max()) + 1)]
+    # One chunk size for every call, so the loss compiles once.
+    size = min(chunk, max(len(lv) for lv in levels))
+    total = np.zeros(members)
+    for level in levels:
+        for lo in range(0, len(level), size):
+            real = level[lo : lo + size]
+            # Padded with copies of a real window, whose results are dropped.
+            idx = np.concatenate([real, np.full(size - len(real), real[0])])
+            batch = arrays.gather(idx, received)
+            if mesh is not None and jax.process_count() > 1:
+                batch = put_replicated(batch, mesh)
+            losses, m = _chain_link(models, *batch)
+            total += to_host(losses)[:, : len(real)].sum(axis=1)
+            received[:, real] = to_host(m)[:, : len(real)]
+    return total / len(depth)
 
 
 ANNEAL_FLOOR = 0.02
@@ -451,6 +586,10 @@ def train(
     base_windows = make_windows(train_eps, cfg.T)
     test_windows = make_windows(test_eps, cfg.T) if test_eps else None
 
+    if cfg.stored_memory and policy_cfg.memory == 0:
+        raise ValueError(
+            "stored_memory needs a policy with memory (PolicyConfig.memory > 0)."
+        )
     if resume and (run_dir / runs.CHECKPOINT).exists():
         models, opt_state, step, schedule = _resumed(run_dir, policy_cfg, cfg)
     else:
@@ -464,6 +603,8 @@ def train(
         models, opt_state = put_members((models, opt_state), mesh)
     test_arrays = None if test_windows is None else _held_out(models, test_windows)
     feed = _Feed(cfg, policy_cfg, train_eps, base_windows, mesh)
+    if step:
+        feed.resume_received(run_dir / runs.RECEIVED, step)
     steps_per_epoch = feed.steps_per_epoch
 
     bar = Progress(
@@ -498,7 +639,7 @@ def train(
             lr = _lr(cfg, step, steps_per_epoch, schedule.max_lr, schedule.seconds)
             lr = np.where(schedule.stopped, 0.0, lr)
             lr_in = np.asarray(lr, np.float32)
-            models, opt_state, loss = _train_step(
+            models, opt_state, loss, received = _train_step(
                 models,
                 opt_state,
                 jnp.asarray(lr_in) if mesh is None else put_members(lr_in, mesh),
@@ -508,6 +649,7 @@ def train(
             # The step runs asynchronously: gather the next batch meanwhile.
             if step + 1 < cfg.max_steps:
                 batch = feed.batch(step + 1)
+            feed.store(step, received)
             loss = np.asarray(to_host(loss), np.float64)
             if not np.all(np.isfinite(loss)):
                 raise FloatingPointError(
@@ -527,7 +669,9 @@ def train(
                 rate = (step - s_last) / max(now - t_last, 1e-9)
                 t_last, s_last = now, step
                 test = (
-                    _held_out_loss(models, test_arrays, 256, mesh).tolist()
+                    _held_out_loss(
+                        models, test_arrays, 256, mesh, chained=cfg.stored_memory
+                    ).tolist()
                     if test_arrays is not None
                     else None
                 )
@@ -547,6 +691,8 @@ def train(
             # A held-out reading may just have stopped the run: save it now.
             stop = _why_stopped(cfg, schedule, step)
             if step % cfg.checkpoint_every == 0 or done or stop is not None:
+                # The stored memory first: a checkpoint never points past it.
+                feed.save_received(run_dir / runs.RECEIVED, step)
                 _save(run_dir, models, opt_state, step, schedule, policy_cfg, cfg, stop)
             bar.update(
                 task,
@@ -631,9 +777,16 @@ class _Feed:
         self.cfg, self.episodes, self.windows, self.mesh = cfg, episodes, windows, mesh
         self.pool = policy_cfg.encoder.pool
         self.memory = policy_cfg.memory > 0
+        self.memory_width = policy_cfg.memory
         self.steps_per_epoch = max(1, len(windows) // cfg.batch_size)
         self._arrays: dict[int, _Arrays] = {}
         self._order: dict[int, np.ndarray] = {}
+        # Stored memory: what each window of the current epoch's arrays last
+        # received, [members, windows, mem]; and each gathered step's indices
+        # until its result is stored.
+        self._received: np.ndarray | None = None
+        self._drawn: dict[int, tuple[int, np.ndarray]] = {}
+        self._resumed: dict[int, np.ndarray] = {}
 
     def _epoch_arrays(self, epoch: int) -> _Arrays:
         cfg = self.cfg
@@ -645,7 +798,38 @@ class _Feed:
                 rng = np.random.default_rng([cfg.seed, 11, epoch])
                 w = make_windows(self.episodes, cfg.T, p_drop=cfg.p_drop, rng=rng)
             self._arrays[key] = _Arrays.of(w, self.pool, memory=self.memory)
+            if cfg.stored_memory:
+                # Windows re-drawn with image drops are new chains: start afresh,
+                # unless a resumed run saved these very windows' memory.
+                shape = (cfg.seeds, len(w), self.memory_width)
+                saved = self._resumed.pop(key, None)
+                ok = saved is not None and saved.shape == shape
+                self._received = saved if ok else np.zeros(shape, np.float32)
         return self._arrays[key]
+
+    def save_received(self, path: Path, step: int) -> None:
+        if self._received is None or not is_writer():
+            return
+        epoch = step // self.steps_per_epoch
+        buf = io.BytesIO()
+        key = epoch if self.cfg.p_drop else 0
+        np.savez(buf, received=self._received, step=step, key=key)
+        ckpt.write_bytes_atomic(path, buf.getvalue())
+
+    def resume_received(self, path: Path, step: int) -> None:
+        """The stored memory saved with the checkpoint of `step`, if it is there;
+        else the run goes on from zero memory, which refills within epochs."""
+        if not self.cfg.stored_memory or not path.exists():
+            return
+        try:
+            with np.load(path) as z:
+                if int(z["step"]) == step:
+                    self._resumed[int(z["key"])] = np.asarray(z["received"])
+        except (OSError, ValueError, KeyError) as e:
+            raise ckpt.CheckpointError(
+                f"{path}: stored memory unreadable ({e}); delete it to resume "
+                "from zero memory."
+            ) from None
 
     def batch(self, step: int) -> tuple[jax.Array, ...]:
         cfg = self.cfg
@@ -657,6 +841,20 @@ class _Feed:
             )
         arrays = self._epoch_arrays(epoch)
         idx = self._order[epoch][within]
+        if self._received is not None:
+            self._drawn[step] = (epoch if cfg.p_drop else 0, idx)
+        host = arrays.gather(idx, self._received)
         if self.mesh is not None:
-            return put_batch(arrays.gather(idx), self.mesh)
-        return arrays.batch(idx)
+            return put_batch(host, self.mesh)
+        return tuple(jnp.asarray(a) for a in host)
+
+    def store(self, step: int, received: Any) -> None:
+        """Keep what the windows of `step`'s batch received (stored memory)."""
+        drawn = self._drawn.pop(step, None)
+        if drawn is None or self._received is None:
+            return
+        key, idx = drawn
+        if key not in self._arrays:  # the epoch's windows were re-drawn since
+            return
+        m = np.asarray(to_host(received), np.float32)
+        np.put_along_axis(self._received, idx[..., None], m, axis=1)

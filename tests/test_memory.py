@@ -6,15 +6,19 @@ The reference is a chain of batched windows written out by hand: window k runs
 The online controller and the lockstep evaluator must act exactly like it.
 """
 
+import dataclasses
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from infuser import runs
 from infuser.actions import ActionSpec
 from infuser.controller import Controller
-from infuser.ensemble import make_ensemble
+from infuser.ensemble import make_ensemble, member
+from infuser.loss import window_loss_embedded
 from infuser.normalise import Normaliser
 from infuser.policies import embed, flow, passed_memory
 from infuser.streams import Episode, Stream, make_windows
@@ -172,3 +176,94 @@ def test_training_with_memory_learns_what_only_the_previous_image_showed(tmp_pat
     # 7/8 of windows that have a predecessor).
     assert loss[0] > 0.2, loss
     assert loss[4] < 0.3 * loss[0], loss
+
+
+def test_the_chained_held_out_loss_is_each_episode_chain_written_out(getkey):
+    cfg = tiny_config("infuser", sensor_dim=2, samples_per_step=2, memory=3)
+    T = 2
+    eps = _recall_episodes(3, 5, T, 2, seed=4)
+    windows = make_windows(eps, T)
+    ens = _loud_ensemble(cfg, windows, getkey)
+    got = evaluate_loss(ens, windows, chunk=2, chained=True)
+    passed, loss_of = (
+        eqx.filter_jit(passed_memory),
+        eqx.filter_jit(window_loss_embedded),
+    )
+    want = []
+    for i in range(2):
+        policy, memory, losses = member(ens, i), {}, []
+        for w in range(len(windows)):  # each window after its predecessor
+            p = int(windows.prev[w])
+            m = jnp.zeros(cfg.memory)
+            if p >= 0:
+                m = passed(
+                    policy,
+                    embed(policy, jnp.asarray(windows.image[p])),
+                    jnp.asarray(windows.tau[p]),
+                    jnp.asarray(windows.x[p]),
+                    memory=memory[p],
+                )
+            memory[w] = m
+            losses.append(
+                loss_of(
+                    policy,
+                    embed(policy, jnp.asarray(windows.image[w])),
+                    jnp.asarray(windows.tau[w]),
+                    jnp.asarray(windows.x[w]),
+                    jnp.asarray(windows.u[w]),
+                    memory=m,
+                )
+            )
+        want.append(np.mean(losses))
+    np.testing.assert_allclose(got, want, rtol=1e-5)
+    # One interval deep from zero memory is another figure: the chain matters.
+    one_deep = evaluate_loss(ens, windows, chunk=2)
+    assert np.abs(one_deep - got).max() > 1e-3 * np.abs(got).max()
+
+
+def _loud_ensemble(cfg, windows, getkey):
+    return _loud(make_ensemble(cfg, Normaliser.fit(windows, cfg.action), 2, 0))
+
+
+def test_stored_memory_converges_to_the_chain_when_the_weights_stand_still(
+    tmp_path,
+):
+    # At a rate of 1e-12 the weights do not move; each epoch draws every window
+    # once, after which what it received is its predecessor's memory from what
+    # the predecessor last received. So after an episode's length in epochs the
+    # stored memory must be the chain written out, window by window.
+    T, N, intervals = 2, 2, 4
+    eps = _recall_episodes(6, intervals, T, N, seed=2)
+    pc = tiny_config("infuser", sensor_dim=2, samples_per_step=N, memory=3)
+    pc = dataclasses.replace(pc, action=ActionSpec(1))
+    windows = make_windows(eps, T)
+    tc = TrainConfig(
+        T=T,
+        batch_size=6,
+        seeds=2,
+        max_steps=4 * (intervals + 1),  # steps per epoch: 24 windows / 6
+        eval_every=1000,
+        checkpoint_every=1000,
+        min_lr=1e-12,
+        constant_lr=True,
+        test_fraction=0.0,
+        stored_memory=True,
+    )
+    models = train(tmp_path, pc, tc, eps, progress=False)
+    with np.load(tmp_path / runs.RECEIVED) as z:
+        stored = z["received"]
+    passed = eqx.filter_jit(passed_memory)
+    for i in range(2):
+        policy, want = member(models, i), np.zeros((len(windows), pc.memory))
+        for w in range(len(windows)):
+            p = int(windows.prev[w])
+            if p >= 0:
+                want[w] = passed(
+                    policy,
+                    embed(policy, jnp.asarray(windows.image[p])),
+                    jnp.asarray(windows.tau[p]),
+                    jnp.asarray(windows.x[p]),
+                    memory=jnp.asarray(want[p], jnp.float32),
+                )
+        assert np.abs(want).max() > 1e-3
+        np.testing.assert_allclose(stored[i], want, rtol=1e-4, atol=1e-6)
