@@ -638,7 +638,16 @@ def cmd_diagnose_ceiling(args) -> dict[str, Any]:
     spec = ActionSpec(**meta["action"])
     if args.recurrent < 0:
         raise ValueError(f"--recurrent is a GRU width >= 0, got {args.recurrent}.")
-    cfg = CeilingConfig(width=args.width, steps=args.steps, recurrent=args.recurrent)
+    if args.truncate and not args.recurrent:
+        raise ValueError("--truncate trains the recurrent ceiling: give --recurrent.")
+    if args.truncate < 0:
+        raise ValueError(f"--truncate is a segment length >= 0, got {args.truncate}.")
+    cfg = CeilingConfig(
+        width=args.width,
+        steps=args.steps,
+        recurrent=args.recurrent,
+        truncate=args.truncate,
+    )
     cut = envs.success_threshold(meta["env"])
     # Held-out rollouts: the seeds of `infuser eval`, apart from collection's.
     seeds = seed_ranges.seeds(seed_ranges.CLI_EVAL, args.rollouts)
@@ -685,6 +694,7 @@ def cmd_diagnose_ceiling(args) -> dict[str, Any]:
         ),
         "previous_image": args.previous_image,
         "recurrent": args.recurrent,
+        "truncate": args.truncate,
         "config": dataclasses.asdict(cfg),
         "rollouts_per_seed": len(seeds),
         "per_seed": per_seed,
@@ -696,6 +706,7 @@ def cmd_diagnose_ceiling(args) -> dict[str, Any]:
     console.print(
         f"{meta['env']} perfect-perception"
         + (f" recurrent (GRU {args.recurrent})" if args.recurrent else "")
+        + (f" truncated to {args.truncate} steps" if args.truncate else "")
         + f" ceiling: success {succ.mean():.3f} ± "
         f"{succ.std():.3f}, r_max {rmax.mean():.3f} ± {rmax.std():.3f} (σ across "
         f"{args.seeds} seeds, {len(seeds)} rollouts each)"
@@ -1067,6 +1078,14 @@ def _add_diagnose(sub: Any) -> None:
         metavar="H",
         help="put a GRU of width H under the MLP, trained through whole episodes: "
         "the ceiling of a policy that remembers everything the episode showed",
+    )
+    dc.add_argument(
+        "--truncate",
+        type=int,
+        default=0,
+        metavar="L",
+        help="with --recurrent: train on segments of L control steps, each from "
+        "the state its first step last received (as a policy's stored memory)",
     )
     dc.add_argument("--out", default=None, help="write the figures as JSON")
     dc.add_argument("--root", default="runs/diagnose", help="where data is collected")

@@ -55,6 +55,12 @@ class CeilingConfig:
     # takes `episode_batch` whole episodes a step in place of `batch_size` steps.
     recurrent: int = 0
     episode_batch: int = 16
+    # Truncated training of the recurrent ceiling: segments of this many control
+    # steps, each run from the state its first step last received (stored
+    # state), `batch_size` steps a batch. 0: through whole episodes. It asks
+    # whether a memory trained as a policy's memory is (one interval of gradient
+    # from a stored state) can still learn what the whole-episode GRU learns.
+    truncate: int = 0
 
 
 def _shown(env: str) -> tuple[str, ...]:
@@ -217,6 +223,9 @@ def train_ceiling(
     else:
         net, data, loss, batch = _Net(mlp, norm), (f, u), _loss, cfg.batch_size
     opt = optax.adam(optax.cosine_decay_schedule(cfg.lr, cfg.steps))
+    if H and cfg.truncate:
+        assert isinstance(net, _RecurrentNet)
+        return _train_truncated(net, data, opt, spec, cfg, seed)
     state = opt.init(eqx.filter(net, eqx.is_array))
 
     @eqx.filter_jit
@@ -229,6 +238,70 @@ def train_ceiling(
     for _ in range(cfg.steps):
         idx = rng.integers(0, len(data[0]), batch)
         net, state = step(net, state, *(jnp.asarray(a[idx]) for a in data))
+    return net
+
+
+def _segment_loss(net: _RecurrentNet, h0, f, u, mask, spec: ActionSpec):
+    """Mean loss over the real steps of [B, L] segments run from states `h0`
+    (constants: stored state), and the state after each step [B, L, H]."""
+
+    def run(h, fs):
+        def one(h, x):
+            h, out = net.step(h, x)
+            return h, (h, out)
+
+        return jax.lax.scan(one, h, fs)[1]
+
+    hs, raw = jax.vmap(run)(jax.lax.stop_gradient(h0), f)
+    target = net.norm.u(u)
+    each = jax.vmap(jax.vmap(lambda r, t: pointwise_loss(r, t, spec)))(raw, target)
+    loss = jnp.sum(jnp.where(mask, each, 0.0)) / jnp.maximum(jnp.sum(mask), 1)
+    return loss, hs
+
+
+def _train_truncated(
+    net: _RecurrentNet,
+    data: tuple[np.ndarray, ...],
+    opt: optax.GradientTransformation,
+    spec: ActionSpec,
+    cfg: CeilingConfig,
+    seed: int,
+) -> _RecurrentNet:
+    F, U, mask = data
+    E, K = mask.shape
+    L, H = cfg.truncate, cfg.recurrent
+    lengths = mask.sum(axis=1)
+    # The state each step of each episode last received; zero at every start.
+    stored = np.zeros((E, K + 1, H), np.float32)
+    state = opt.init(eqx.filter(net, eqx.is_array))
+
+    @eqx.filter_jit
+    def step(net, state, h0, f, u, m):
+        (_, hs), grads = eqx.filter_value_and_grad(_segment_loss, has_aux=True)(
+            net, h0, f, u, m, spec
+        )
+        updates, state = opt.update(grads, state, eqx.filter(net, eqx.is_array))
+        return eqx.apply_updates(net, updates), state, hs
+
+    rng = np.random.default_rng(seed)
+    B = max(1, cfg.batch_size // L)
+    for _ in range(cfg.steps):
+        e = rng.integers(0, E, B)
+        start = (rng.random(B) * lengths[e]).astype(np.int64)
+        steps = start[:, None] + np.arange(L)[None, :]
+        real = steps < lengths[e][:, None]
+        at = np.minimum(steps, K - 1)
+        net, state, hs = step(
+            net,
+            state,
+            jnp.asarray(stored[e, start]),
+            jnp.asarray(F[e[:, None], at]),
+            jnp.asarray(U[e[:, None], at]),
+            jnp.asarray(real),
+        )
+        # What each next step receives, for the segments that start there later.
+        nb, j = np.nonzero(real)
+        stored[e[nb], steps[nb, j] + 1] = np.asarray(hs)[nb, j]
     return net
 
 

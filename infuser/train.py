@@ -174,14 +174,15 @@ class _Arrays:
         """Each window's place in its episode's chain (0: no predecessor)."""
         assert self.prev is not None
         d = np.full(len(self.prev), -1, np.int64)
-        for w in range(len(d)):  # iterative: chains can be longer than the stack
-            chain = [w]
-            while d[chain[-1]] < 0 and self.prev[chain[-1]] >= 0:
-                chain.append(int(self.prev[chain[-1]]))
-            base = 0 if d[chain[-1]] < 0 else d[chain[-1]]
-            if d[chain[-1]] < 0:
-                d[chain[-1]] = 0
-            for k, c in enumerate(reversed(chain[:-1]), start=1):
+        for w in range(len(d)):
+            # Walk back to a window already placed (or the chain's start), then
+            # place the walk; a loop, since chains can outgrow the stack.
+            walk, v = [], w
+            while v >= 0 and d[v] < 0:
+                walk.append(v)
+                v = int(self.prev[v])
+            base = -1 if v < 0 else d[v]
+            for k, c in enumerate(reversed(walk), start=1):
                 d[c] = base + k
         return d
 

@@ -105,16 +105,19 @@ def test_the_recurrent_ceiling_recalls_what_only_the_first_step_showed():
     spec = ActionSpec(continuous=1, binary=0)
     train, test = (slice(0, 192 * K), slice(192 * K, None))
     losses = {}
-    for H in (0, 32):
-        cfg = CeilingConfig(width=32, steps=600, recurrent=H, lr=3e-3)
+    # (GRU width, segment length): feed-forward; whole episodes; segments of two
+    # steps from stored states, which must pass the number on across segments.
+    for H, L in ((0, 0), (32, 0), (32, 2)):
+        cfg = CeilingConfig(width=32, steps=600, recurrent=H, lr=3e-3, truncate=L)
         net = train_ceiling(
             *(a[train] for a in rows[:2]), spec, cfg, seed=0, episode=rows[2][train]
         )
-        losses[H] = bc_loss(net, *(a[test] for a in rows[:2]), spec, rows[2][test])
+        losses[H, L] = bc_loss(net, *(a[test] for a in rows[:2]), spec, rows[2][test])
     # Feed-forward: right at step 0 only, so its loss stays near the number's
     # normalised variance; the GRU carries the number on.
-    assert losses[0] > 0.6, losses
-    assert losses[32] < 0.1, losses
+    assert losses[0, 0] > 0.6, losses
+    assert losses[32, 0] < 0.1, losses
+    assert losses[32, 2] < 0.1, losses
 
 
 def test_the_ceiling_command_holds_episodes_out(tmp_path, capsys):
@@ -139,6 +142,8 @@ def test_the_ceiling_command_holds_episodes_out(tmp_path, capsys):
     assert "recurrent (GRU 8) ceiling" in capsys.readouterr().out
     assert main(args + ["--recurrent", "-1"]) == 2
     assert "--recurrent is a GRU width >= 0, got -1" in capsys.readouterr().out
+    assert main(args + ["--truncate", "2"]) == 2
+    assert "--truncate trains the recurrent ceiling" in capsys.readouterr().out
 
 
 def test_the_hidden_parameter_command_writes_every_row(tmp_path, capsys):

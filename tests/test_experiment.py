@@ -251,6 +251,8 @@ def test_a_presets_variant_names_what_it_changes_in_the_observation():
     proprio = get_preset("cpu-converged-proprio-memory")
     assert proprio.variant("vbic") == "proprio_in_stream+memory=16"
     assert proprio.variant("cc") == "memory=16"
+    stored = get_preset("cpu-converged-b64-proprio-dart-stored-memory")
+    assert stored.variant("vbic") == "proprio_in_stream+memory=16+stored"
 
 
 @pytest.mark.parametrize(

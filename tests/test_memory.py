@@ -13,6 +13,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from infuser import runs
 from infuser.actions import ActionSpec
@@ -22,7 +24,7 @@ from infuser.loss import window_loss_embedded
 from infuser.normalise import Normaliser
 from infuser.policies import embed, flow, passed_memory
 from infuser.streams import Episode, Stream, make_windows
-from infuser.train import TrainConfig, ensemble_loss, evaluate_loss, train
+from infuser.train import TrainConfig, _Arrays, ensemble_loss, evaluate_loss, train
 
 from .helpers import tiny_config, tiny_policy
 
@@ -267,3 +269,19 @@ def test_stored_memory_converges_to_the_chain_when_the_weights_stand_still(
                 )
         assert np.abs(want).max() > 1e-3
         np.testing.assert_allclose(stored[i], want, rtol=1e-4, atol=1e-6)
+
+
+@given(st.lists(st.integers(1, 6), min_size=1, max_size=5), st.randoms())
+def test_each_windows_depth_is_its_place_in_its_episode(lengths, rnd):
+    # Episodes of these lengths, their windows stored in a random order.
+    places = [k for n in lengths for k in range(n)]
+    order = list(range(len(places)))
+    rnd.shuffle(order)
+    slot = {w: i for i, w in enumerate(order)}  # window w is stored at slot[w]
+    prev = np.full(len(places), -1)
+    for w, k in enumerate(places):
+        if k:
+            prev[slot[w]] = slot[w - 1]
+    zeros = np.zeros(len(places))
+    depth = _Arrays(zeros, zeros, zeros, zeros, prev).depth()
+    np.testing.assert_array_equal(depth[[slot[w] for w in range(len(places))]], places)
