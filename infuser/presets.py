@@ -336,7 +336,7 @@ _CPU_CONVERGED_B64_PROPRIO_DART_MEMORY = _batch_64(
 
 # The same, the memory trained from what each predecessor last received rather
 # than from zero: a GRU under the ceiling's MLP, trained through whole episodes,
-# reached r_max 0.94 where the feed-forward ceiling reached 0.78
+# reached r_max 0.955 where the feed-forward ceiling reached 0.780
 # (results/ceiling), so the history holds what vBiC's hidden parameters take.
 _CPU_CONVERGED_B64_PROPRIO_DART_STORED_MEMORY = dataclasses.replace(
     _CPU_CONVERGED_B64_PROPRIO_DART_MEMORY,

@@ -218,8 +218,9 @@ def ensemble_loss(
     *previous: Array,
     penalty_weight: float | Array,
     pooled: bool = False,
-) -> tuple[Array, Float[Array, " E"]]:
-    """The sum of every member's `batch_loss` on its own batch, and the losses.
+) -> tuple[Array, Float[Array, " E"], Float[Array, "E B mem"] | None]:
+    """The sum of every member's `batch_loss` on its own batch, the losses, and
+    with memory the memory each window received ([E, B, mem]; else None).
     Members are independent, so the gradient of the sum is each member's own.
 
     `previous`, for a policy with memory: each window's predecessor (image, tau, x)
@@ -227,30 +228,6 @@ def ensemble_loss(
     predecessor received. The predecessor runs from that memory (else zero) and
     passes its memory on, so the gradient reaches the memory through one
     interval: truncated backpropagation through time, one interval deep."""
-    total, losses, _ = _ensemble_loss(
-        models,
-        image,
-        tau,
-        x,
-        u,
-        *previous,
-        penalty_weight=penalty_weight,
-        pooled=pooled,
-    )
-    return total, losses
-
-
-def _ensemble_loss(
-    models: AbstractPolicy,
-    image: Array,
-    tau: Float[Array, "E B K"],
-    x: Float[Array, "E B K n"],
-    u: Float[Array, "E B T m"],
-    *previous: Array,
-    penalty_weight: float | Array,
-    pooled: bool = False,
-) -> tuple[Array, Float[Array, " E"], Float[Array, "E B mem"] | None]:
-    """`ensemble_loss`, and with memory the memory each window received."""
     # The encoder is unrolled over members: vmapping a convolution over weight sets
     # makes XLA:CPU run it as a grouped convolution, about 3x slower than one
     # batched NHWC convolution per member. The rest (small matmuls) is vmapped.
@@ -300,7 +277,7 @@ def _ensemble_loss(
 
 
 def _loss_and_memory(*args, **kwargs):
-    total, losses, m = _ensemble_loss(*args, **kwargs)
+    total, losses, m = ensemble_loss(*args, **kwargs)
     return total, (losses, m)
 
 

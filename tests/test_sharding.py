@@ -45,7 +45,8 @@ TRAIN = textwrap.dedent(
     env = OscillatorConfig(image_size=8, N=3, max_steps=12)
     eps = collect_episodes("oscillator", env, 4)
     result = {}
-    for memory in (0, 2):
+    for memory, stored in ((0, False), (2, False), (2, True)):
+      name = f"{memory}s" if stored else str(memory)
       pc = PolicyConfig(
           model="infuser", image_shape=(8, 8, 3), sensor_dim=4, samples_per_step=3,
           action=ActionSpec(2), encoder=EncoderConfig(width=4, embed=8),
@@ -53,10 +54,10 @@ TRAIN = textwrap.dedent(
       )
       tc = TrainConfig(
           T=2, batch_size=8, seeds=2, max_steps=6, eval_every=3, min_lr=3e-3,
-          constant_lr=True, devices=devices,
+          constant_lr=True, devices=devices, stored_memory=stored,
       )
-      models = train(f"{out}/m{memory}", pc, tc, eps, progress=False)
-      result[memory] = [np.asarray(a).tolist() for a in
+      models = train(f"{out}/m{name}", pc, tc, eps, progress=False)
+      result[name] = [np.asarray(a).tolist() for a in
                         jax.tree_util.tree_leaves(models) if hasattr(a, "shape")]
     print(json.dumps(result))
     """
@@ -71,7 +72,8 @@ def _parse(stdout: str) -> dict[str, list[np.ndarray]]:
 
 
 def _weights(devices: int, tmp_path) -> dict[str, list[np.ndarray]]:
-    """Weights after training without memory ("0") and with ("2")."""
+    """Weights after training without memory ("0"), with ("2"), and with stored
+    memory ("2s")."""
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")
     env["JAX_PLATFORMS"] = "cpu"
     out = subprocess.run(
@@ -136,7 +138,7 @@ def test_training_on_two_and_four_devices_gives_one_devices_weights(
     one, one_dir = one_device
     for devices in (2, 4):
         split = _weights(devices, tmp_path / str(devices))
-        for memory in ("0", "2"):
+        for memory in ("0", "2", "2s"):
             assert len(split[memory]) == len(one[memory])
             for a, b in zip(one[memory], split[memory], strict=True):
                 np.testing.assert_allclose(a, b, rtol=2e-4, atol=2e-5)
@@ -156,7 +158,7 @@ def _losses(run):
 def test_training_over_two_processes_gives_one_processes_weights(tmp_path, one_device):
     one, one_dir = one_device
     both = _two_process_weights(tmp_path / "two")
-    for memory in ("0", "2"):
+    for memory in ("0", "2", "2s"):
         for got in both:  # each process ends with the whole ensemble
             assert len(got[memory]) == len(one[memory])
             for a, b in zip(one[memory], got[memory], strict=True):
