@@ -157,10 +157,16 @@ class _RecurrentNet(eqx.Module):
         h = self.cell(g, h)
         return h, self.mlp(jnp.concatenate([g, h]))
 
-    def episode(self, f: Float[Array, "K f"]) -> Float[Array, "K out"]:
-        h0 = jnp.zeros(self.cell.hidden_size, f.dtype)
-        # A lambda, not the bound method: scan would hash the module's arrays.
-        return jax.lax.scan(lambda h, x: self.step(h, x), h0, f)[1]
+    def run(
+        self, h: Float[Array, " H"], f: Float[Array, "K f"]
+    ) -> tuple[Float[Array, "K H"], Float[Array, "K out"]]:
+        """From state `h` over K steps: the state after each step, and the outputs."""
+
+        def one(h, x):
+            h, out = self.step(h, x)
+            return h, (h, out)
+
+        return jax.lax.scan(one, h, f)[1]
 
 
 Ceiling = _Net | _RecurrentNet
@@ -190,11 +196,10 @@ def _loss(net: _Net, f, u, spec: ActionSpec):
 
 
 def _episode_loss(net: _RecurrentNet, f, u, mask, spec: ActionSpec):
-    """Mean loss over the real steps of [E, K] padded episodes."""
-    raw = jax.vmap(net.episode)(f)
-    target = net.norm.u(u)
-    each = jax.vmap(jax.vmap(lambda r, t: pointwise_loss(r, t, spec)))(raw, target)
-    return jnp.sum(jnp.where(mask, each, 0.0)) / jnp.maximum(jnp.sum(mask), 1)
+    """Mean loss over the real steps of [E, K] padded episodes: segments that
+    start from zero state."""
+    h0 = jnp.zeros((f.shape[0], net.cell.hidden_size), f.dtype)
+    return _segment_loss(net, h0, f, u, mask, spec)[0]
 
 
 def train_ceiling(
@@ -212,6 +217,7 @@ def train_ceiling(
     k_cell, k_mlp = jax.random.split(jax.random.key(seed))
     H = cfg.recurrent
     mlp = eqx.nn.MLP(f.shape[1] + H, spec.out_dim, cfg.width, cfg.layers - 1, key=k_mlp)
+    opt = optax.adam(optax.cosine_decay_schedule(cfg.lr, cfg.steps))
     net: Ceiling
     loss: Callable[..., jax.Array]
     if H:
@@ -219,13 +225,11 @@ def train_ceiling(
             raise ValueError("The recurrent ceiling needs each row's episode.")
         net = _RecurrentNet(eqx.nn.GRUCell(f.shape[1], H, key=k_cell), mlp, norm)
         data: tuple[np.ndarray, ...] = episodes(f, u, episode)
+        if cfg.truncate:
+            return _train_truncated(net, data, opt, spec, cfg, seed)
         loss, batch = _episode_loss, cfg.episode_batch
     else:
         net, data, loss, batch = _Net(mlp, norm), (f, u), _loss, cfg.batch_size
-    opt = optax.adam(optax.cosine_decay_schedule(cfg.lr, cfg.steps))
-    if H and cfg.truncate:
-        assert isinstance(net, _RecurrentNet)
-        return _train_truncated(net, data, opt, spec, cfg, seed)
     state = opt.init(eqx.filter(net, eqx.is_array))
 
     @eqx.filter_jit
@@ -245,14 +249,7 @@ def _segment_loss(net: _RecurrentNet, h0, f, u, mask, spec: ActionSpec):
     """Mean loss over the real steps of [B, L] segments run from states `h0`
     (constants: stored state), and the state after each step [B, L, H]."""
 
-    def run(h, fs):
-        def one(h, x):
-            h, out = net.step(h, x)
-            return h, (h, out)
-
-        return jax.lax.scan(one, h, fs)[1]
-
-    hs, raw = jax.vmap(run)(jax.lax.stop_gradient(h0), f)
+    hs, raw = jax.vmap(net.run)(jax.lax.stop_gradient(h0), f)
     target = net.norm.u(u)
     each = jax.vmap(jax.vmap(lambda r, t: pointwise_loss(r, t, spec)))(raw, target)
     loss = jnp.sum(jnp.where(mask, each, 0.0)) / jnp.maximum(jnp.sum(mask), 1)

@@ -23,6 +23,7 @@ checkpoint ends with the same weights as one that was never interrupted.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import io
 import time
 from collections.abc import Sequence
@@ -170,6 +171,13 @@ class _Arrays:
             m = received[:, q]
         return out + (np.where(has[..., None], m, 0.0).astype(np.float32),)
 
+    @functools.cached_property
+    def levels(self) -> list[np.ndarray]:
+        """The windows at each place in their episodes' chains, in order (held
+        out windows are fixed, so every held-out reading reuses them)."""
+        depth = self.depth()
+        return [np.flatnonzero(depth == d) for d in range(int(depth.max()) + 1)]
+
     def depth(self) -> np.ndarray:
         """Each window's place in its episode's chain (0: no predecessor)."""
         assert self.prev is not None
@@ -186,9 +194,11 @@ class _Arrays:
                 d[c] = base + k
         return d
 
-    def batch(self, idx: np.ndarray) -> tuple[jax.Array, ...]:
+    def batch(
+        self, idx: np.ndarray, received: np.ndarray | None = None
+    ) -> tuple[jax.Array, ...]:
         """[members, batch] indices -> device arrays, one leading axis per member."""
-        return tuple(jnp.asarray(a) for a in self.gather(idx))
+        return tuple(jnp.asarray(a) for a in self.gather(idx, received))
 
 
 def split_episodes(
@@ -261,10 +271,7 @@ def ensemble_loss(
     )
 
     def with_memory(model, z, t, xx, uu, zp, tp, xp, has, got):
-        m = jax.vmap(lambda a, b, c, g: passed_memory(model, a, b, c, memory=g))(
-            zp, tp, xp, got
-        )
-        m = jnp.where(has[:, None], m, 0.0)
+        m = _passed_on(model, zp, tp, xp, has, got)
         loss = batch_loss_embedded(
             model, z, t, xx, uu, penalty_weight=penalty_weight, memory=m
         )
@@ -274,6 +281,15 @@ def ensemble_loss(
         models, z_s, tau, x, u, z_prev, prev_tau, prev_x, has_prev, received
     )
     return jnp.sum(losses), losses, m
+
+
+def _passed_on(model, zp, tp, xp, has, got) -> Float[Array, "B mem"]:
+    """What each window's predecessor (embedded `zp`, `tp`, `xp`, starting from
+    `got`) passes on; zero for a window with none."""
+    m = jax.vmap(lambda a, b, c, g: passed_memory(model, a, b, c, memory=g))(
+        zp, tp, xp, got
+    )
+    return jnp.where(has[:, None], m, 0.0)
 
 
 def _loss_and_memory(*args, **kwargs):
@@ -318,10 +334,7 @@ def _chain_link(models, image, tau, x, u, p_image, p_tau, p_x, has, received):
         model = member(models, i)
         z = embed_batch(model, image, pooled=True)
         zp = embed_batch(model, p_image, pooled=True)
-        m = jax.vmap(lambda a, b, c, g: passed_memory(model, a, b, c, memory=g))(
-            zp, p_tau, p_x, received[i]
-        )
-        m = jnp.where(has[:, None], m, 0.0)
+        m = _passed_on(model, zp, p_tau, p_x, has, received[i])
         losses = jax.vmap(
             lambda a, b, c, d, g: window_loss_embedded(model, a, b, c, d, g)
         )(z, tau, x, u, m)
@@ -376,9 +389,8 @@ def _chained_loss(
     the windows at each place in the chain run together, after those before them,
     so each window is run once as itself and once as a predecessor."""
     members = jax.tree_util.tree_leaves(models)[0].shape[0]
-    depth = arrays.depth()
-    received = np.zeros((members, len(depth), models.config.memory), np.float32)
-    levels = [np.flatnonzero(depth == d) for d in range(int(depth.max()) + 1)]
+    n, levels = len(arrays.u), arrays.levels
+    received = np.zeros((members, n, models.config.memory), np.float32)
     # One chunk size for every call, so the loss compiles once.
     size = min(chunk, max(len(lv) for lv in levels))
     total = np.zeros(members)
@@ -393,7 +405,7 @@ def _chained_loss(
             losses, m = _chain_link(models, *batch)
             total += to_host(losses)[:, : len(real)].sum(axis=1)
             received[:, real] = to_host(m)[:, : len(real)]
-    return total / len(depth)
+    return total / n
 
 
 ANNEAL_FLOOR = 0.02
@@ -754,7 +766,6 @@ class _Feed:
     ):
         self.cfg, self.episodes, self.windows, self.mesh = cfg, episodes, windows, mesh
         self.pool = policy_cfg.encoder.pool
-        self.memory = policy_cfg.memory > 0
         self.memory_width = policy_cfg.memory
         self.steps_per_epoch = max(1, len(windows) // cfg.batch_size)
         self._arrays: dict[int, _Arrays] = {}
@@ -766,16 +777,21 @@ class _Feed:
         self._drawn: dict[int, tuple[int, np.ndarray]] = {}
         self._resumed: dict[int, np.ndarray] = {}
 
+    def _key(self, epoch: int) -> int:
+        """Which windows an epoch trains on: its own when images drop, else one
+        set for the whole run."""
+        return epoch if self.cfg.p_drop else 0
+
     def _epoch_arrays(self, epoch: int) -> _Arrays:
         cfg = self.cfg
-        key = epoch if cfg.p_drop else 0
+        key = self._key(epoch)
         if key not in self._arrays:
             self._arrays.clear()
             w = self.windows
             if cfg.p_drop:
                 rng = np.random.default_rng([cfg.seed, 11, epoch])
                 w = make_windows(self.episodes, cfg.T, p_drop=cfg.p_drop, rng=rng)
-            self._arrays[key] = _Arrays.of(w, self.pool, memory=self.memory)
+            self._arrays[key] = _Arrays.of(w, self.pool, memory=self.memory_width > 0)
             if cfg.stored_memory:
                 # Windows re-drawn with image drops are new chains: start afresh,
                 # unless a resumed run saved these very windows' memory.
@@ -788,9 +804,8 @@ class _Feed:
     def save_received(self, path: Path, step: int) -> None:
         if self._received is None or not is_writer():
             return
-        epoch = step // self.steps_per_epoch
         buf = io.BytesIO()
-        key = epoch if self.cfg.p_drop else 0
+        key = self._key(step // self.steps_per_epoch)
         np.savez(buf, received=self._received, step=step, key=key)
         ckpt.write_bytes_atomic(path, buf.getvalue())
 
@@ -820,11 +835,10 @@ class _Feed:
         arrays = self._epoch_arrays(epoch)
         idx = self._order[epoch][within]
         if self._received is not None:
-            self._drawn[step] = (epoch if cfg.p_drop else 0, idx)
-        host = arrays.gather(idx, self._received)
+            self._drawn[step] = (self._key(epoch), idx)
         if self.mesh is not None:
-            return put_batch(host, self.mesh)
-        return tuple(jnp.asarray(a) for a in host)
+            return put_batch(arrays.gather(idx, self._received), self.mesh)
+        return arrays.batch(idx, self._received)
 
     def store(self, step: int, received: Any) -> None:
         """Keep what the windows of `step`'s batch received (stored memory)."""

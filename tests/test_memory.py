@@ -180,12 +180,12 @@ def test_training_with_memory_learns_what_only_the_previous_image_showed(tmp_pat
     assert loss[4] < 0.3 * loss[0], loss
 
 
-def test_the_chained_held_out_loss_is_each_episode_chain_written_out(getkey):
+def test_the_chained_held_out_loss_is_each_episode_chain_written_out():
     cfg = tiny_config("infuser", sensor_dim=2, samples_per_step=2, memory=3)
     T = 2
     eps = _recall_episodes(3, 5, T, 2, seed=4)
     windows = make_windows(eps, T)
-    ens = _loud_ensemble(cfg, windows, getkey)
+    ens = _loud_ensemble(cfg, windows)
     got = evaluate_loss(ens, windows, chunk=2, chained=True)
     passed, loss_of = (
         eqx.filter_jit(passed_memory),
@@ -223,7 +223,7 @@ def test_the_chained_held_out_loss_is_each_episode_chain_written_out(getkey):
     assert np.abs(one_deep - got).max() > 1e-3 * np.abs(got).max()
 
 
-def _loud_ensemble(cfg, windows, getkey):
+def _loud_ensemble(cfg, windows):
     return _loud(make_ensemble(cfg, Normaliser.fit(windows, cfg.action), 2, 0))
 
 
