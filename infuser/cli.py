@@ -129,6 +129,7 @@ def cmd_train(args) -> dict[str, Any]:
         stall_epochs=args.stall_epochs,
         stop_epochs=args.stop_epochs,
         stored_memory=args.stored_memory,
+        chain=args.chain,
     )
     out = Path(args.out)
     t = time.perf_counter()
@@ -795,6 +796,14 @@ def _add_train(sub: Any) -> None:
         help="with --memory: train each window's predecessor from the memory it "
         "last received rather than from zero, so the memory can carry a whole "
         "episode's history",
+    )
+    t.add_argument(
+        "--chain",
+        type=int,
+        default=0,
+        metavar="L",
+        help="with --stored-memory: train on chains of L consecutive windows, "
+        "the gradient through all of them (batch-size // L chains a step)",
     )
     t.add_argument("--T", type=int, default=2, help="control steps per image")
     t.add_argument("--batch-size", type=int, default=128)

@@ -200,6 +200,7 @@ class Grid:
             anneal=e.anneal,
             total_steps=steps,
             stored_memory=e.stored_memory,
+            chain=e.chain,
         )
         pc = self.policy_config(model)
         evals = runs.read_jsonl(run_dir / runs.EVALS, repair=True)

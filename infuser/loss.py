@@ -14,7 +14,13 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float, Scalar
 
 from .actions import ActionSpec
-from .policies import AbstractPolicy, embed, embed_batch, flow_embedded
+from .policies import (
+    AbstractPolicy,
+    embed,
+    embed_batch,
+    flow_embedded,
+    flow_passing_memory,
+)
 
 
 def pointwise_loss(
@@ -62,6 +68,24 @@ def window_loss_embedded(
 ) -> Scalar:
     """`window_loss` from the window image's embedding (and, for a policy with
     memory, what the interval before passed on)."""
+    return _window_loss(policy, z_s, tau, x, u, memory, pass_on=False)[0]
+
+
+def window_loss_and_memory(
+    policy: AbstractPolicy,
+    z_s: Float[Array, " e"],
+    tau: Float[Array, " K"],
+    x: Float[Array, "K n"],
+    u: Float[Array, "T m"],
+    memory: Float[Array, " mem"],
+) -> tuple[Scalar, Float[Array, " mem"]]:
+    """`window_loss_embedded` and the memory the window passes on, from one solve."""
+    loss, passed = _window_loss(policy, z_s, tau, x, u, memory, pass_on=True)
+    assert passed is not None
+    return loss, passed
+
+
+def _window_loss(policy, z_s, tau, x, u, memory, *, pass_on: bool):
     spec = policy.config.action
     target = policy.norm.u(u)
     T = u.shape[0]
@@ -69,13 +93,19 @@ def window_loss_embedded(
     def integrand(raw, t):
         return pointwise_loss(raw, linear_interpolant(target, t), spec)
 
-    outs, integral = flow_embedded(
-        policy, z_s, tau, x, integrand=integrand, memory=memory
-    )
+    passed = None
+    if pass_on:
+        outs, integral, passed = flow_passing_memory(
+            policy, z_s, tau, x, integrand=integrand, memory=memory
+        )
+    else:
+        outs, integral = flow_embedded(
+            policy, z_s, tau, x, integrand=integrand, memory=memory
+        )
     if T == 1:
         # The integral over [0, 0] is empty; its limit as an average is l at tau=0.
-        return pointwise_loss(outs[0], target[0], spec)
-    return integral / T
+        return pointwise_loss(outs[0], target[0], spec), passed
+    return integral / T, passed
 
 
 def batch_loss(

@@ -62,6 +62,7 @@ class ExperimentPreset:
     width: int | None = None  # fusion and decoder widths
     memory: int = 0  # PolicyConfig.memory: the hybrid reset with memory
     stored_memory: bool = False  # TrainConfig.stored_memory
+    chain: int = 0  # TrainConfig.chain
     # Per environment, the environment config and EnvProtocol fields this preset
     # changes from their defaults.
     env_overrides: Mapping[str, Mapping[str, Any]] = dataclasses.field(
@@ -114,6 +115,8 @@ class ExperimentPreset:
             parts.append(f"memory={e.memory}")
         if e.stored_memory:
             parts.append("stored")
+        if e.chain:
+            parts.append(f"chain={e.chain}")
         return "+".join(parts) or "default"
 
     def for_env(self, env: str) -> ExperimentPreset:
@@ -344,6 +347,16 @@ _CPU_CONVERGED_B64_PROPRIO_DART_STORED_MEMORY = dataclasses.replace(
     stored_memory=True,
 )
 
+# The same, the memory trained through chains of 8 intervals (16 control steps) of
+# stored memory, 8 chains a step: that stored memory alone gave InFuser's T0 0.647
+# is what the ceiling's GRU did when its gradient reached back 2 intervals
+# (0.769), where 8 intervals reached 0.864 (results/ceiling).
+_CPU_CONVERGED_B64_PROPRIO_DART_CHAIN = dataclasses.replace(
+    _CPU_CONVERGED_B64_PROPRIO_DART_STORED_MEMORY,
+    name="cpu-converged-b64-proprio-dart-chain8",
+    chain=8,
+)
+
 PRESETS = {
     p.name: p
     for p in (
@@ -364,6 +377,7 @@ PRESETS = {
         _CPU_CONVERGED_PROPRIO_DART,
         _CPU_CONVERGED_B64_PROPRIO_DART_MEMORY,
         _CPU_CONVERGED_B64_PROPRIO_DART_STORED_MEMORY,
+        _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN,
         # The image-resolution ablation: `cpu` on the full 64 px images.
         dataclasses.replace(_CPU, name="cpu-fullres", pool=1),
         # The data-size ablation: `cpu-long` on the paper's 1000 episodes, where

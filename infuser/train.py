@@ -42,7 +42,7 @@ from . import checkpoint as ckpt
 from . import runs
 from .config import PolicyConfig
 from .ensemble import checked_header, make_ensemble, member, untrained
-from .loss import batch_loss_embedded, window_loss_embedded
+from .loss import batch_loss_embedded, window_loss_and_memory, window_loss_embedded
 from .nn import pool_images
 from .normalise import Normaliser
 from .policies import AbstractPolicy, embed_batch, passed_memory
@@ -99,6 +99,20 @@ class TrainConfig:
     # memory exactly. A task whose hidden parameters only a history reveals (vBiC's
     # ball mass and string length) needs it.
     stored_memory: bool = False
+    # With stored memory: train on chains of `chain` consecutive windows of an
+    # episode (cut short where it ends), `batch_size // chain` chains a step,
+    # instead of each window after its one predecessor. A chain's first window
+    # starts from the memory it last received, each passes its memory to the next,
+    # every window is scored and the gradient runs back through the whole chain:
+    # truncated backpropagation through `chain` intervals. How deep the gradient
+    # reaches decides how much of the history a memory learns to keep
+    # (results/ceiling: 2 intervals of a GRU's 0.955 gave 0.769, 8 gave 0.864).
+    chain: int = 0
+
+    @property
+    def per_step(self) -> int:
+        """Samples a step trains on: windows, or with `chain` chains of them."""
+        return max(1, self.batch_size // self.chain) if self.chain else self.batch_size
 
     def __post_init__(self) -> None:
         checks = {
@@ -115,6 +129,9 @@ class TrainConfig:
             "max_seconds > 0": self.max_seconds is None or self.max_seconds > 0,
             "0 <= anneal <= 1": 0 <= self.anneal <= 1,
             "total_steps >= 1": self.total_steps is None or self.total_steps >= 1,
+            "chain == 0 or 2 <= chain <= batch_size": self.chain == 0
+            or 2 <= self.chain <= self.batch_size,
+            "stored_memory with chain > 0": self.chain == 0 or self.stored_memory,
         }
         bad = [k for k, ok in checks.items() if not ok]
         if bad:
@@ -200,6 +217,40 @@ class _Arrays:
         """[members, batch] indices -> device arrays, one leading axis per member."""
         return tuple(jnp.asarray(a) for a in self.gather(idx, received))
 
+    @functools.cached_property
+    def next(self) -> np.ndarray:
+        """Each window's successor in its episode (-1: the episode's last)."""
+        assert self.prev is not None
+        nxt = np.full(len(self.prev), -1, np.int64)
+        has = self.prev >= 0
+        nxt[self.prev[has]] = np.flatnonzero(has)
+        return nxt
+
+    def chains(
+        self, starts: np.ndarray, length: int, received: np.ndarray
+    ) -> tuple[tuple[np.ndarray, ...], np.ndarray]:
+        """The chains of `length` windows from `starts` ([members, S]) for
+        `chain_loss`: (image, tau, x, u) [members, S, length, ...], whether each
+        place holds a window (a chain is cut short where its episode ends; the
+        rest are copies of its first window), and the memory each first window
+        received. Also the windows whose received memory the chain computes,
+        [members, S, length + 1] (-1: none): the chain's own after the first,
+        then the window after its last."""
+        at = np.empty((*starts.shape, length + 1), np.int64)
+        at[..., 0] = starts
+        for j in range(1, length + 1):
+            before = at[..., j - 1]
+            at[..., j] = np.where(before >= 0, self.next[np.maximum(before, 0)], -1)
+        real = at[..., :length] >= 0
+        q = np.where(real, at[..., :length], starts[..., None])
+        assert self.prev is not None
+        first = np.take_along_axis(received, starts[..., None], axis=1)
+        first = np.where((self.prev[starts] >= 0)[..., None], first, 0.0)
+        out = tuple(a[q] for a in (self.image, self.tau, self.x, self.u))
+        out += (real, first.astype(np.float32))
+        at[..., 0] = -1  # what the first received stays as stored
+        return out, at
+
 
 def split_episodes(
     episodes: Sequence[Episode], test_fraction: float, seed: int
@@ -241,17 +292,7 @@ def ensemble_loss(
     # The encoder is unrolled over members: vmapping a convolution over weight sets
     # makes XLA:CPU run it as a grouped convolution, about 3x slower than one
     # batched NHWC convolution per member. The rest (small matmuls) is vmapped.
-    members = tau.shape[0]
-
-    def embedded(images):
-        return jnp.stack(
-            [
-                embed_batch(member(models, i), images[i], pooled=pooled)
-                for i in range(members)
-            ]
-        )
-
-    z_s = embedded(image)
+    z_s = _embedded(models, image, pooled)
     if not previous:
 
         def one(model, z, t, xx, uu):
@@ -262,7 +303,7 @@ def ensemble_loss(
         losses = eqx.filter_vmap(one)(models, z_s, tau, x, u)
         return jnp.sum(losses), losses, None
     prev_image, prev_tau, prev_x, has_prev, *stored = previous
-    z_prev = embedded(prev_image)
+    z_prev = _embedded(models, prev_image, pooled)
     # What each predecessor received: a constant of this step (stored state).
     received = (
         jax.lax.stop_gradient(stored[0])
@@ -283,6 +324,58 @@ def ensemble_loss(
     return jnp.sum(losses), losses, m
 
 
+def _embedded(models: AbstractPolicy, images: Array, pooled: bool) -> Array:
+    """Each member's images [E, B, ...] through its own encoder, [E, B, e]."""
+    return jnp.stack(
+        [
+            embed_batch(member(models, i), images[i], pooled=pooled)
+            for i in range(images.shape[0])
+        ]
+    )
+
+
+def chain_loss(
+    models: AbstractPolicy,
+    image: Array,
+    tau: Float[Array, "E S L K"],
+    x: Float[Array, "E S L K n"],
+    u: Float[Array, "E S L T m"],
+    real: Array,
+    received: Float[Array, "E S mem"],
+    *,
+    penalty_weight: float | Array,
+    pooled: bool = False,
+) -> tuple[Array, Float[Array, " E"], Float[Array, "E S L+1 mem"]]:
+    """`ensemble_loss` on chains of windows (`_Arrays.chains`): each chain's first
+    window starts from the memory it `received` (a constant of the step: stored
+    state), and each window passes its memory to the next. A member's loss is the
+    mean over its chains' real windows (`real` [E, S, L]) plus the penalty. Also
+    returns what each window received and what each chain's last passes on."""
+    E, S, L = real.shape
+    flat = image.reshape(E, S * L, *image.shape[3:])
+    z = _embedded(models, flat, pooled).reshape(E, S, L, -1)
+
+    def one(model, z, t, xx, uu, ok, m0):
+        def link(m, w):
+            zj, tj, xj, uj = w
+            loss, passed = jax.vmap(
+                lambda a, b, c, d, g: window_loss_and_memory(model, a, b, c, d, g)
+            )(zj, tj, xj, uj, m)
+            return passed, (loss, m)
+
+        by_place = tuple(jnp.swapaxes(a, 0, 1) for a in (z, t, xx, uu))
+        last, (losses, got) = jax.lax.scan(link, m0, by_place)
+        ok = ok.T
+        mean = jnp.sum(jnp.where(ok, losses, 0.0)) / jnp.maximum(jnp.sum(ok), 1)
+        got = jnp.concatenate([jnp.swapaxes(got, 0, 1), last[:, None]], axis=1)
+        return mean + penalty_weight * model.penalty(), got
+
+    losses, m = eqx.filter_vmap(one)(
+        models, z, tau, x, u, real, jax.lax.stop_gradient(received)
+    )
+    return jnp.sum(losses), losses, m
+
+
 def _passed_on(model, zp, tp, xp, has, got) -> Float[Array, "B mem"]:
     """What each window's predecessor (embedded `zp`, `tp`, `xp`, starting from
     `got`) passes on; zero for a window with none."""
@@ -292,18 +385,17 @@ def _passed_on(model, zp, tp, xp, has, got) -> Float[Array, "B mem"]:
     return jnp.where(has[:, None], m, 0.0)
 
 
-def _loss_and_memory(*args, **kwargs):
-    total, losses, m = ensemble_loss(*args, **kwargs)
-    return total, (losses, m)
-
-
 @eqx.filter_jit
-def _train_step(models, opt_state, lr, penalty_weight, image, tau, x, u, *previous):
-    """One step of every member; images already pooled by the encoder's factor.
-    Also returns the memory each window received (None without memory)."""
-    (_, (loss, m)), grads = eqx.filter_value_and_grad(_loss_and_memory, has_aux=True)(
-        models, image, tau, x, u, *previous, penalty_weight=penalty_weight, pooled=True
-    )
+def _train_step(models, opt_state, lr, penalty_weight, *batch, loss=ensemble_loss):
+    """One step of every member on `batch` for `loss` (`ensemble_loss` or
+    `chain_loss`); images already pooled by the encoder's factor. Also returns
+    the memory each window received (None without memory)."""
+
+    def total(models):
+        t, losses, m = loss(models, *batch, penalty_weight=penalty_weight, pooled=True)
+        return t, (losses, m)
+
+    (_, (loss, m)), grads = eqx.filter_value_and_grad(total, has_aux=True)(models)
 
     models, opt_state = eqx.filter_vmap(_update)(models, opt_state, lr, grads)
     return models, opt_state, loss, m
@@ -589,10 +681,11 @@ def train(
         step = 0
     mesh = None
     if cfg.devices > 1:
-        mesh = make_mesh(cfg.devices, cfg.seeds, min(cfg.batch_size, len(base_windows)))
+        mesh = make_mesh(cfg.devices, cfg.seeds, min(cfg.per_step, len(base_windows)))
         models, opt_state = put_members((models, opt_state), mesh)
     test_arrays = None if test_windows is None else _held_out(models, test_windows)
     feed = _Feed(cfg, policy_cfg, train_eps, base_windows, mesh)
+    loss_of = chain_loss if cfg.chain else ensemble_loss
     if step:
         feed.resume_received(run_dir / runs.RECEIVED, step)
     steps_per_epoch = feed.steps_per_epoch
@@ -635,11 +728,15 @@ def train(
                 jnp.asarray(lr_in) if mesh is None else put_members(lr_in, mesh),
                 cfg.penalty_weight,
                 *batch,
+                loss=loss_of,
             )
-            # The step runs asynchronously: gather the next batch meanwhile.
+            # The step runs asynchronously: gather the next batch meanwhile. With
+            # stored memory that batch starts from what this step's windows
+            # received, so it waits for the step: a resumed run, whose memory is
+            # saved after each step, then gathers the very same batches.
+            feed.store(step, received)
             if step + 1 < cfg.max_steps:
                 batch = feed.batch(step + 1)
-            feed.store(step, received)
             loss = np.asarray(to_host(loss), np.float64)
             if not np.all(np.isfinite(loss)):
                 raise FloatingPointError(
@@ -829,24 +926,34 @@ class _Feed:
         epoch, within = divmod(step, self.steps_per_epoch)
         if epoch not in self._order:
             self._order.clear()
+            # With chains: each member's chains start at its shuffle's windows.
             self._order[epoch] = _batches(
-                len(self.windows), cfg.batch_size, cfg.seed, cfg.seeds, epoch
+                len(self.windows), cfg.per_step, cfg.seed, cfg.seeds, epoch
             )
         arrays = self._epoch_arrays(epoch)
         idx = self._order[epoch][within]
+        if cfg.chain:
+            assert self._received is not None
+            out, computed = arrays.chains(idx, cfg.chain, self._received)
+        else:
+            out, computed = arrays.gather(idx, self._received), idx
         if self._received is not None:
-            self._drawn[step] = (self._key(epoch), idx)
+            self._drawn[step] = (self._key(epoch), computed)
         if self.mesh is not None:
-            return put_batch(arrays.gather(idx, self._received), self.mesh)
-        return arrays.batch(idx, self._received)
+            return put_batch(out, self.mesh)
+        return tuple(jnp.asarray(a) for a in out)
 
     def store(self, step: int, received: Any) -> None:
         """Keep what the windows of `step`'s batch received (stored memory)."""
         drawn = self._drawn.pop(step, None)
         if drawn is None or self._received is None:
             return
-        key, idx = drawn
+        key, at = drawn
         if key not in self._arrays:  # the epoch's windows were re-drawn since
             return
         m = np.asarray(to_host(received), np.float32)
-        np.put_along_axis(self._received, idx[..., None], m, axis=1)
+        E, width = len(at), m.shape[-1]
+        at, m = at.reshape(E, -1), m.reshape(E, -1, width)
+        for i in range(E):
+            some = at[i] >= 0
+            self._received[i, at[i, some]] = m[i, some]

@@ -7,6 +7,7 @@ The online controller and the lockstep evaluator must act exactly like it.
 """
 
 import dataclasses
+import functools
 
 import equinox as eqx
 import jax
@@ -24,7 +25,14 @@ from infuser.loss import window_loss_embedded
 from infuser.normalise import Normaliser
 from infuser.policies import embed, flow, passed_memory
 from infuser.streams import Episode, Stream, make_windows
-from infuser.train import TrainConfig, _Arrays, ensemble_loss, evaluate_loss, train
+from infuser.train import (
+    TrainConfig,
+    _Arrays,
+    chain_loss,
+    ensemble_loss,
+    evaluate_loss,
+    train,
+)
 
 from .helpers import tiny_config, tiny_policy
 
@@ -227,29 +235,33 @@ def _loud_ensemble(cfg, windows):
     return _loud(make_ensemble(cfg, Normaliser.fit(windows, cfg.action), 2, 0))
 
 
+@pytest.mark.parametrize("chain", [0, 3])
 def test_stored_memory_converges_to_the_chain_when_the_weights_stand_still(
-    tmp_path,
+    chain, tmp_path
 ):
-    # At a rate of 1e-12 the weights do not move; each epoch draws every window
-    # once, after which what it received is its predecessor's memory from what
-    # the predecessor last received. So after an episode's length in epochs the
-    # stored memory must be the chain written out, window by window.
+    # At a rate of 1e-12 the weights do not move. Each window's stored memory is
+    # then its predecessor's memory from what the predecessor last received, so
+    # once every window has been drawn after its predecessor was (an episode's
+    # length in epochs of single windows; chains start at random windows, so
+    # more) the stored memory must be the chain written out, window by window.
     T, N, intervals = 2, 2, 4
     eps = _recall_episodes(6, intervals, T, N, seed=2)
     pc = tiny_config("infuser", sensor_dim=2, samples_per_step=N, memory=3)
     pc = dataclasses.replace(pc, action=ActionSpec(1))
     windows = make_windows(eps, T)
+    epochs = intervals + 1 if chain == 0 else 4 * intervals
     tc = TrainConfig(
         T=T,
         batch_size=6,
         seeds=2,
-        max_steps=4 * (intervals + 1),  # steps per epoch: 24 windows / 6
+        max_steps=4 * epochs,  # steps per epoch: 24 windows / 6
         eval_every=1000,
         checkpoint_every=1000,
         min_lr=1e-12,
         constant_lr=True,
         test_fraction=0.0,
         stored_memory=True,
+        chain=chain,
     )
     models = train(tmp_path, pc, tc, eps, progress=False)
     with np.load(tmp_path / runs.RECEIVED) as z:
@@ -269,6 +281,161 @@ def test_stored_memory_converges_to_the_chain_when_the_weights_stand_still(
                 )
         assert np.abs(want).max() > 1e-3
         np.testing.assert_allclose(stored[i], want, rtol=1e-4, atol=1e-6)
+
+
+def test_a_chains_loss_and_gradient_are_the_chain_written_out():
+    cfg = tiny_config(
+        "infuser", sensor_dim=2, samples_per_step=2, action=ActionSpec(1), memory=3
+    )
+    T, L = 2, 3
+    eps = _recall_episodes(3, 5, T, 2, seed=5)
+    windows = make_windows(eps, T)
+    ens = _loud_ensemble(cfg, windows)
+    arrays = _Arrays.of(windows, ens.encoder.pool, memory=True)
+    # 5 windows to an episode: chains from an episode's start, from its middle,
+    # cut short by its end, and two that overlap.
+    starts = np.array([[0, 6, 13], [3, 10, 2]])
+    rng = np.random.default_rng(0)
+    received = rng.normal(size=(2, len(windows), cfg.memory)).astype(np.float32)
+    batch, at = arrays.chains(starts, L, received)
+    batch = tuple(jnp.asarray(a) for a in batch)
+
+    def ours(models):
+        return chain_loss(models, *batch, penalty_weight=0.0, pooled=True)
+
+    (_, (losses, got)), grads = eqx.filter_value_and_grad(
+        lambda m: (lambda t, ls, g: (t, (ls, g)))(*ours(m)), has_aux=True
+    )(ens)
+
+    def written_out(policy, i):
+        """Each chain by hand: windows follow one another within an episode."""
+        scores, memory = [], {}
+        for c, s in enumerate(starts[i]):
+            first = int(windows.prev[s]) < 0
+            m = jnp.zeros(cfg.memory) if first else jnp.asarray(received[i, s])
+            w = int(s)
+            for _ in range(L):
+                z = embed(policy, jnp.asarray(windows.image[w]))
+                args = (jnp.asarray(windows.tau[w]), jnp.asarray(windows.x[w]))
+                scores.append(
+                    window_loss_embedded(
+                        policy, z, *args, jnp.asarray(windows.u[w]), memory=m
+                    )
+                )
+                m = passed_memory(policy, z, *args, memory=m)
+                w += 1
+                if w == len(windows) or int(windows.prev[w]) != w - 1:
+                    break
+                memory[c, w] = m
+        return jnp.mean(jnp.stack(scores)), memory
+
+    for i in range(2):
+        policy = member(ens, i)
+        (want, memory), want_grads = eqx.filter_jit(
+            eqx.filter_value_and_grad(functools.partial(written_out, i=i), has_aux=True)
+        )(policy)
+        np.testing.assert_allclose(losses[i], want, rtol=1e-5)
+        for a, b in zip(
+            jax.tree_util.tree_leaves(member(grads, i)),
+            jax.tree_util.tree_leaves(want_grads),
+            strict=True,
+        ):
+            np.testing.assert_allclose(a, b, rtol=2e-4, atol=1e-6)
+        # What each chain computed for each window it reached, and the one after
+        # (chains may overlap: each has its own figure).
+        for (c, j), w in np.ndenumerate(at[i]):
+            if w >= 0:
+                np.testing.assert_allclose(got[i, c, j], memory[c, w], rtol=1e-5)
+        reached = {(c, int(w)) for (c, _), w in np.ndenumerate(at[i]) if w >= 0}
+        assert reached == set(memory)
+
+
+def test_chains_need_stored_memory_and_two_windows():
+    with pytest.raises(ValueError, match="stored_memory with chain"):
+        TrainConfig(T=2, chain=4)
+    with pytest.raises(ValueError, match="2 <= chain <= batch_size"):
+        TrainConfig(T=2, chain=1, stored_memory=True)
+    with pytest.raises(ValueError, match="2 <= chain <= batch_size"):
+        TrainConfig(T=2, chain=8, batch_size=4, stored_memory=True)
+
+
+def _first_image_episodes(count, intervals, T, N, seed):
+    """As `_recall_episodes`, but only the episode's first image has a grey level
+    (the rest are mid-grey) and every action after the first interval is that
+    level: a memory must keep it throughout, and no image names the episode."""
+    out = []
+    for ep in _recall_episodes(count, intervals, T, N, seed):
+        pixels = ep.images.values.copy()
+        pixels[1:] = 127
+        target = np.full(intervals * T, pixels[0, 0, 0, 0] / 127.5 - 1.0, np.float32)
+        target[:T] = 0.0
+        out.append(
+            dataclasses.replace(
+                ep,
+                images=Stream(ep.images.t, pixels, "image"),
+                actions=Stream(ep.actions.t, target[:, None]),
+            )
+        )
+    return out
+
+
+@pytest.mark.parametrize("chain", [0, 6])
+def test_stored_memory_learns_what_only_the_episodes_first_image_showed(
+    chain, tmp_path
+):
+    # Each window after its predecessor (chain 0) or whole episodes as chains:
+    # either way stored memory must carry the first image through five intervals.
+    T, N, intervals = 2, 2, 6
+    eps = _first_image_episodes(48, intervals, T, N, seed=0)
+    held_out = make_windows(_first_image_episodes(6, intervals, T, N, seed=1), T)
+    pc = tiny_config(
+        "infuser", sensor_dim=2, samples_per_step=N, action=ActionSpec(1), memory=4
+    )
+    tc = TrainConfig(
+        T=T,
+        batch_size=36,
+        seeds=3,
+        max_steps=1600,
+        eval_every=1000,
+        min_lr=1e-3,
+        constant_lr=True,
+        test_fraction=0.0,
+        stored_memory=True,
+        chain=chain,
+    )
+    models = train(tmp_path, pc, tc, eps, progress=False)
+    loss = float(np.median(evaluate_loss(models, held_out, chained=True)))
+    # Without memory the best is the normalised action's variance, about 1.
+    assert loss < 0.5, loss
+
+
+def test_a_chain_trained_run_resumes_with_the_same_weights(tmp_path):
+    T, N = 2, 2
+    eps = _recall_episodes(6, 4, T, N, seed=3)
+    pc = tiny_config(
+        "infuser", sensor_dim=2, samples_per_step=N, action=ActionSpec(1), memory=3
+    )
+    full = TrainConfig(
+        T=T,
+        batch_size=6,
+        seeds=2,
+        max_steps=12,
+        eval_every=4,
+        checkpoint_every=5,
+        test_fraction=0.0,
+        stored_memory=True,
+        chain=3,
+    )
+    straight = train(tmp_path / "a", pc, full, eps, progress=False)
+    cut = dataclasses.replace(full, max_steps=5)
+    train(tmp_path / "b", pc, cut, eps, progress=False)
+    resumed = train(tmp_path / "b", pc, full, eps, resume=True, progress=False)
+    for a, b in zip(
+        jax.tree_util.tree_leaves(straight),
+        jax.tree_util.tree_leaves(resumed),
+        strict=True,
+    ):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
 @given(st.lists(st.integers(1, 6), min_size=1, max_size=5), st.randoms())

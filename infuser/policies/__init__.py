@@ -14,6 +14,7 @@ from .base import embed as embed
 from .base import embed_batch as embed_batch
 from .base import flow as flow
 from .base import flow_embedded as flow_embedded
+from .base import flow_passing_memory as flow_passing_memory
 from .base import online_memory as online_memory
 from .base import online_restart as online_restart
 from .base import online_start as online_start

@@ -201,8 +201,22 @@ def passed_memory(
 ) -> Float[Array, " mem"]:
     """The memory a window passes on to the interval after it: `Fusion.memory` of
     its latent at its last action."""
-    _, _, latent = _run(policy, context(policy, z_s, memory), tau, x, None)
-    return policy.fusion.memory(latent)
+    return flow_passing_memory(policy, z_s, tau, x, memory=memory)[2]
+
+
+def flow_passing_memory(
+    policy: AbstractPolicy,
+    z_s: Float[Array, " e"],
+    tau: Float[Array, " K"],
+    x: Float[Array, "K n"],
+    *,
+    integrand: Integrand | None = None,
+    memory: Float[Array, " mem"] | None = None,
+) -> tuple[Float[Array, "T out"], Scalar, Float[Array, " mem"]]:
+    """`flow_embedded` and `passed_memory` of one window from one solve, for a
+    chain of windows that both scores a window and passes its memory on."""
+    outs, total, latent = _run(policy, context(policy, z_s, memory), tau, x, integrand)
+    return outs, total, policy.fusion.memory(latent)
 
 
 def _run(
