@@ -19,7 +19,7 @@ from . import envs, runs
 from . import seeds as seed_ranges
 from .actions import ActionSpec
 from .checkpoint import CheckpointError, write_json_atomic
-from .config import DROP_MODES, MODELS, ndp_stable_substeps, policy_preset
+from .config import DROP_MODES, MEMORY_CELLS, MODELS, ndp_stable_substeps, policy_preset
 from .data import DatasetError, collect_episodes, collect_to_store, load_episodes
 from .data.dataset import metadata
 from .diagnose import (
@@ -96,6 +96,7 @@ def _policy_config(args, eps):
         action=spec,
         interpolation=args.interpolation,
         memory=args.memory,
+        memory_cell=args.memory_cell,
     )
     return dataclasses.replace(
         pc,
@@ -789,6 +790,14 @@ def _add_train(sub: Any) -> None:
         default=0,
         help="hybrid reset with memory: each interval passes this many numbers of "
         "its final latent on to the next (0: the paper's reset)",
+    )
+    t.add_argument(
+        "--memory-cell",
+        default="map",
+        choices=MEMORY_CELLS,
+        help="with --memory: how an interval makes the memory it passes on: a tanh "
+        "map of its final latent, or a GRU cell's update of the memory it started "
+        "with",
     )
     t.add_argument(
         "--stored-memory",

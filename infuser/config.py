@@ -15,6 +15,7 @@ from .solvers import REAL_STABILITY, SOLVERS
 # The four policies: each name's class is in policies.POLICIES, its display name here.
 MODEL_NAMES = {"infuser": "InFuser", "sb": "SB", "masb": "MA-SB", "ndp": "NDP"}
 MODELS = tuple(MODEL_NAMES)
+MEMORY_CELLS = ("map", "gru")
 # What happens when a due image does not come: "stale" restarts the interval on the
 # last image (the paper's policy), "continue" keeps integrating the latent.
 DropMode = Literal["stale", "continue"]
@@ -70,6 +71,11 @@ class PolicyConfig:
     # final latent, so z_o(0) = F_o(z_s, x(0), z_prev). 0 is the paper's reset,
     # which forgets everything but the new image.
     memory: int = 0
+    # How an interval makes the memory it passes on: "map", tanh of a linear map
+    # of its final latent; "gru", a GRU cell's update of the memory it started
+    # with from that latent, whose gates can keep what it held over many
+    # intervals instead of carrying it through every interval's latent.
+    memory_cell: str = "map"
 
     @property
     def context_dim(self) -> int:
@@ -79,6 +85,11 @@ class PolicyConfig:
     def __post_init__(self) -> None:
         if self.memory < 0:
             raise ValueError(f"memory must be >= 0, got {self.memory}.")
+        if self.memory_cell not in MEMORY_CELLS:
+            raise ValueError(
+                f"Unknown memory_cell {self.memory_cell!r}; "
+                f"expected one of {MEMORY_CELLS}."
+            )
         if self.model not in MODELS:
             raise ValueError(f"Unknown model {self.model!r}; expected one of {MODELS}.")
         if self.interpolation not in KINDS:

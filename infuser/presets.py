@@ -61,6 +61,7 @@ class ExperimentPreset:
     encoder_width: int | None = None
     width: int | None = None  # fusion and decoder widths
     memory: int = 0  # PolicyConfig.memory: the hybrid reset with memory
+    memory_cell: str = "map"  # PolicyConfig.memory_cell
     stored_memory: bool = False  # TrainConfig.stored_memory
     chain: int = 0  # TrainConfig.chain
     # Per environment, the environment config and EnvProtocol fields this preset
@@ -113,6 +114,8 @@ class ExperimentPreset:
         parts = [k for k in OBSERVATION_OPTIONS if e.env_overrides.get(env, {}).get(k)]
         if e.memory:
             parts.append(f"memory={e.memory}")
+        if e.memory and e.memory_cell != "map":
+            parts.append(e.memory_cell)
         if e.stored_memory:
             parts.append("stored")
         if e.chain:
@@ -357,6 +360,15 @@ _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN = dataclasses.replace(
     chain=8,
 )
 
+# The stored-memory preset with a GRU cell making the memory (memory_cell "gru"):
+# its update gate can keep what the memory holds over many intervals, where the
+# map must carry it through every interval's CDE latent.
+_CPU_CONVERGED_B64_PROPRIO_DART_GRU = dataclasses.replace(
+    _CPU_CONVERGED_B64_PROPRIO_DART_STORED_MEMORY,
+    name="cpu-converged-b64-proprio-dart-gru",
+    memory_cell="gru",
+)
+
 PRESETS = {
     p.name: p
     for p in (
@@ -378,6 +390,7 @@ PRESETS = {
         _CPU_CONVERGED_B64_PROPRIO_DART_MEMORY,
         _CPU_CONVERGED_B64_PROPRIO_DART_STORED_MEMORY,
         _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN,
+        _CPU_CONVERGED_B64_PROPRIO_DART_GRU,
         # The image-resolution ablation: `cpu` on the full 64 px images.
         dataclasses.replace(_CPU, name="cpu-fullres", pool=1),
         # The data-size ablation: `cpu-long` on the paper's 1000 episodes, where
@@ -456,7 +469,11 @@ def policy_config(
         pc.encoder, pool=exp.pool, width=exp.encoder_width or pc.encoder.width
     )
     pc = dataclasses.replace(
-        pc, encoder=encoder, solver=exp.solver or pc.solver, memory=exp.memory
+        pc,
+        encoder=encoder,
+        solver=exp.solver or pc.solver,
+        memory=exp.memory,
+        memory_cell=exp.memory_cell,
     )
     pc = dataclasses.replace(pc, substeps=ndp_stable_substeps(pc))
     if exp.width is not None:

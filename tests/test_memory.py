@@ -55,13 +55,18 @@ def _loud(policy):
     """Random weights large enough that the memory moves the actions well above
     float round-off (at the tiny policies' initial scale it moves SB's ~1e-5)."""
     layers = policy.fusion.net.layers
+    # The map's weight, or the GRU cell's from its input (the final latent).
+    field = "weight_ih" if policy.config.memory_cell == "gru" else "weight"
     return eqx.tree_at(
         lambda p: (
-            p.fusion.remember.weight,
+            getattr(p.fusion.remember, field),
             *(la.weight for la in p.fusion.net.layers),
         ),
         policy,
-        (policy.fusion.remember.weight * 10.0, *(la.weight * 2.5 for la in layers)),
+        (
+            getattr(policy.fusion.remember, field) * 10.0,
+            *(la.weight * 2.5 for la in layers),
+        ),
     )
 
 
@@ -80,9 +85,11 @@ def _reference(policy, images, t, x, T, chain=True):
     return np.concatenate(outs)
 
 
-@pytest.mark.parametrize("model", MODELS)
-def test_the_controller_chains_memory_like_the_batched_windows(model, getkey):
-    policy = _loud(tiny_policy(model, getkey(), memory=3))
+@pytest.mark.parametrize(
+    "model, cell", [(m, "map") for m in MODELS] + [("infuser", "gru")]
+)
+def test_the_controller_chains_memory_like_the_batched_windows(model, cell, getkey):
+    policy = _loud(tiny_policy(model, getkey(), memory=3, memory_cell=cell))
     T, intervals = 3, 3
     images, t, x = _episode(policy.config, intervals, T, getkey())
     ref = _reference(policy, images, t, x, T)
@@ -101,6 +108,33 @@ def test_the_controller_chains_memory_like_the_batched_windows(model, getkey):
     alone = _reference(policy, images, t, x, T, chain=False)
     np.testing.assert_allclose(alone[:T], ref[:T], rtol=1e-5, atol=1e-6)
     assert np.abs(alone[T:] - ref[T:]).max() > 1e-3  # 100x the tolerance above
+
+
+@pytest.mark.parametrize("model", MODELS)
+def test_a_gru_memory_with_its_update_gate_shut_passes_its_memory_on(model, getkey):
+    # A GRU's new state is h + (1 - z) * (candidate - h): with the update gate z
+    # at 1 the memory an interval started with is what it passes on, whatever it
+    # saw, so a memory can hold an episode's first reading to its end.
+    policy = tiny_policy(model, getkey(), memory=3, memory_cell="gru")
+    cell = policy.fusion.remember
+    shut = cell.bias.at[cell.hidden_size : 2 * cell.hidden_size].set(40.0)
+    policy = eqx.tree_at(lambda p: p.fusion.remember.bias, policy, shut)
+    T = 3
+    images, t, x = _episode(policy.config, 1, T, getkey())
+    N = policy.config.samples_per_step
+    tau, xs = (
+        jnp.asarray(t[: (T - 1) * N + 1], jnp.float32),
+        jnp.asarray(x[: (T - 1) * N + 1]),
+    )
+    z_s = embed(policy, jnp.asarray(images[0]))
+    m = jnp.asarray([0.5, -0.25, 0.75])
+    np.testing.assert_allclose(
+        passed_memory(policy, z_s, tau, xs, memory=m), m, atol=1e-6
+    )
+    # The gate open, the latent moves it.
+    opened = eqx.tree_at(lambda p: p.fusion.remember.bias, policy, shut.at[:].set(0.0))
+    moved = passed_memory(opened, z_s, tau, xs, memory=m)
+    assert np.abs(np.asarray(moved) - np.asarray(m)).max() > 1e-2
 
 
 def test_the_loss_reaches_the_memory_only_through_a_predecessor(getkey):
@@ -152,6 +186,26 @@ def _recall_episodes(count, intervals, T, N, seed):
             )
         )
     return eps
+
+
+def _recall_policy(memory):
+    """A tiny InFuser for the recall episodes (2 sensors, 2 samples a step)."""
+    return tiny_config(
+        "infuser", sensor_dim=2, samples_per_step=2, action=ActionSpec(1), memory=memory
+    )
+
+
+def _stored(T, **fields):
+    """Training with stored memory at a constant rate, nothing held out."""
+    base = dict(
+        T=T,
+        eval_every=1000,
+        checkpoint_every=1000,
+        constant_lr=True,
+        test_fraction=0.0,
+        stored_memory=True,
+    )
+    return TrainConfig(**{**base, **fields})
 
 
 def test_training_with_memory_learns_what_only_the_previous_image_showed(tmp_path):
@@ -246,22 +300,12 @@ def test_stored_memory_converges_to_the_chain_when_the_weights_stand_still(
     # more) the stored memory must be the chain written out, window by window.
     T, N, intervals = 2, 2, 4
     eps = _recall_episodes(6, intervals, T, N, seed=2)
-    pc = tiny_config("infuser", sensor_dim=2, samples_per_step=N, memory=3)
-    pc = dataclasses.replace(pc, action=ActionSpec(1))
+    pc = _recall_policy(3)
     windows = make_windows(eps, T)
     epochs = intervals + 1 if chain == 0 else 4 * intervals
-    tc = TrainConfig(
-        T=T,
-        batch_size=6,
-        seeds=2,
-        max_steps=4 * epochs,  # steps per epoch: 24 windows / 6
-        eval_every=1000,
-        checkpoint_every=1000,
-        min_lr=1e-12,
-        constant_lr=True,
-        test_fraction=0.0,
-        stored_memory=True,
-        chain=chain,
+    # Steps per epoch: 24 windows / 6.
+    tc = _stored(
+        T, batch_size=6, seeds=2, max_steps=4 * epochs, min_lr=1e-12, chain=chain
     )
     models = train(tmp_path, pc, tc, eps, progress=False)
     with np.load(tmp_path / runs.RECEIVED) as z:
@@ -284,9 +328,7 @@ def test_stored_memory_converges_to_the_chain_when_the_weights_stand_still(
 
 
 def test_a_chains_loss_and_gradient_are_the_chain_written_out():
-    cfg = tiny_config(
-        "infuser", sensor_dim=2, samples_per_step=2, action=ActionSpec(1), memory=3
-    )
+    cfg = _recall_policy(3)
     T, L = 2, 3
     eps = _recall_episodes(3, 5, T, 2, seed=5)
     windows = make_windows(eps, T)
@@ -379,30 +421,18 @@ def _first_image_episodes(count, intervals, T, N, seed):
     return out
 
 
-@pytest.mark.parametrize("chain", [0, 6])
+@pytest.mark.parametrize("chain, cell", [(0, "map"), (6, "map"), (0, "gru")])
 def test_stored_memory_learns_what_only_the_episodes_first_image_showed(
-    chain, tmp_path
+    chain, cell, tmp_path
 ):
-    # Each window after its predecessor (chain 0) or whole episodes as chains:
-    # either way stored memory must carry the first image through five intervals.
+    # Each window after its predecessor (chain 0) or whole episodes as chains,
+    # either memory cell: stored memory must carry the first image through five
+    # intervals.
     T, N, intervals = 2, 2, 6
     eps = _first_image_episodes(48, intervals, T, N, seed=0)
     held_out = make_windows(_first_image_episodes(6, intervals, T, N, seed=1), T)
-    pc = tiny_config(
-        "infuser", sensor_dim=2, samples_per_step=N, action=ActionSpec(1), memory=4
-    )
-    tc = TrainConfig(
-        T=T,
-        batch_size=36,
-        seeds=3,
-        max_steps=1600,
-        eval_every=1000,
-        min_lr=1e-3,
-        constant_lr=True,
-        test_fraction=0.0,
-        stored_memory=True,
-        chain=chain,
-    )
+    tc = _stored(T, batch_size=36, seeds=3, max_steps=1600, min_lr=1e-3, chain=chain)
+    pc = dataclasses.replace(_recall_policy(4), memory_cell=cell)
     models = train(tmp_path, pc, tc, eps, progress=False)
     loss = float(np.median(evaluate_loss(models, held_out, chained=True)))
     # Without memory the best is the normalised action's variance, about 1.
@@ -412,18 +442,14 @@ def test_stored_memory_learns_what_only_the_episodes_first_image_showed(
 def test_a_chain_trained_run_resumes_with_the_same_weights(tmp_path):
     T, N = 2, 2
     eps = _recall_episodes(6, 4, T, N, seed=3)
-    pc = tiny_config(
-        "infuser", sensor_dim=2, samples_per_step=N, action=ActionSpec(1), memory=3
-    )
-    full = TrainConfig(
-        T=T,
+    pc = _recall_policy(3)
+    full = _stored(
+        T,
         batch_size=6,
         seeds=2,
         max_steps=12,
         eval_every=4,
         checkpoint_every=5,
-        test_fraction=0.0,
-        stored_memory=True,
         chain=3,
     )
     straight = train(tmp_path / "a", pc, full, eps, progress=False)

@@ -15,10 +15,11 @@ class Fusion(eqx.Module):
     """F_o: (z_s, x) -> z_o = [MLP(z_s, x), x], so z_o carries x as a sub-vector.
 
     With `PolicyConfig.memory`, z_s is the context [image embedding, memory] and
-    `remember` maps an interval's final latent z_o to the next interval's memory."""
+    `remember` maps an interval's final latent z_o (and, as a GRU cell, the memory
+    the interval started with) to the next interval's memory."""
 
     net: eqx.nn.MLP
-    remember: eqx.nn.Linear | None
+    remember: eqx.nn.Linear | eqx.nn.GRUCell | None
 
     def __init__(self, cfg: PolicyConfig, *, key: PRNGKeyArray):
         self.net = mlp(
@@ -30,8 +31,9 @@ class Fusion(eqx.Module):
         )
         # Its own key folded from F_o's, so a policy without memory initialises
         # exactly as before the option existed.
+        cell = eqx.nn.GRUCell if cfg.memory_cell == "gru" else eqx.nn.Linear
         self.remember = (
-            eqx.nn.Linear(latent_dim(cfg), cfg.memory, key=jax.random.fold_in(key, 1))
+            cell(latent_dim(cfg), cfg.memory, key=jax.random.fold_in(key, 1))
             if cfg.memory
             else None
         )
@@ -41,10 +43,15 @@ class Fusion(eqx.Module):
     ) -> Float[Array, " d"]:
         return jnp.concatenate([self.net(jnp.concatenate([z_s, x])), x])
 
-    def memory(self, latent: Float[Array, " d"]) -> Float[Array, " mem"]:
-        """The memory an interval passes on (tanh: bounded along a long chain)."""
+    def memory(
+        self, latent: Float[Array, " d"], previous: Float[Array, " mem"]
+    ) -> Float[Array, " mem"]:
+        """The memory an interval passes on, from its final latent and the memory
+        it started with (either way in (-1, 1): bounded along a long chain)."""
         if self.remember is None:
             return jnp.zeros((0,), latent.dtype)
+        if isinstance(self.remember, eqx.nn.GRUCell):
+            return self.remember(latent, previous)
         return jnp.tanh(self.remember(latent))
 
 

@@ -215,8 +215,10 @@ def flow_passing_memory(
 ) -> tuple[Float[Array, "T out"], Scalar, Float[Array, " mem"]]:
     """`flow_embedded` and `passed_memory` of one window from one solve, for a
     chain of windows that both scores a window and passes its memory on."""
+    if memory is None:
+        memory = jnp.zeros((policy.config.memory,), z_s.dtype)
     outs, total, latent = _run(policy, context(policy, z_s, memory), tau, x, integrand)
-    return outs, total, policy.fusion.memory(latent)
+    return outs, total, policy.fusion.memory(latent, memory)
 
 
 def _run(
@@ -301,7 +303,7 @@ def online_memory(policy: AbstractPolicy, carry: OnlineState) -> Float[Array, " 
     action it stepped to (as `passed_memory` of the same samples)."""
     c = context(policy, carry.z_s, carry.memory)
     X = jnp.concatenate([carry.last_x, carry.last_tau[None]])
-    return policy.fusion.memory(policy.latent(c, carry.state, X))
+    return policy.fusion.memory(policy.latent(c, carry.state, X), carry.memory)
 
 
 def online_step(
