@@ -15,6 +15,10 @@ Each member's images go through the encoder as one batched NHWC convolution call
 pooled once when the training set is built, and the next batch is gathered on the
 host while the device runs the current step.
 
+A policy with memory trains each window after its predecessor, which starts from
+zero memory or, with `stored_memory`, from the memory it last received; `chain`
+trains chains of consecutive windows instead, the gradient through all of them.
+
 Data order comes from (seed, member, epoch) alone, and the checkpoint holds the
 weights, optimiser state, step and schedule state, so a run resumed from a
 checkpoint ends with the same weights as one that was never interrupted.
@@ -105,8 +109,9 @@ class TrainConfig:
     # starts from the memory it last received, each passes its memory to the next,
     # every window is scored and the gradient runs back through the whole chain:
     # truncated backpropagation through `chain` intervals. How deep the gradient
-    # reaches decides how much of the history a memory learns to keep
-    # (results/ceiling: 2 intervals of a GRU's 0.955 gave 0.769, 8 gave 0.864).
+    # reaches decides how much of the history a memory learns to keep: the GRU
+    # ceiling of results/ceiling reached r_max 0.769 trained through 2 intervals,
+    # 0.864 through 8 and 0.955 through whole episodes.
     chain: int = 0
 
     @property

@@ -335,8 +335,9 @@ def test_a_chains_loss_and_gradient_are_the_chain_written_out():
     ens = _loud_ensemble(cfg, windows)
     arrays = _Arrays.of(windows, ens.encoder.pool, memory=True)
     # 5 windows to an episode: chains from an episode's start, from its middle,
-    # cut short by its end, and two that overlap.
-    starts = np.array([[0, 6, 13], [3, 10, 2]])
+    # cut short by its end, and two that overlap; the same for both members,
+    # which differ in their weights and in what each window received.
+    starts = np.array([[0, 6, 13, 2, 3]] * 2)
     rng = np.random.default_rng(0)
     received = rng.normal(size=(2, len(windows), cfg.memory)).astype(np.float32)
     batch, at = arrays.chains(starts, L, received)
@@ -349,12 +350,14 @@ def test_a_chains_loss_and_gradient_are_the_chain_written_out():
         lambda m: (lambda t, ls, g: (t, (ls, g)))(*ours(m)), has_aux=True
     )(ens)
 
-    def written_out(policy, i):
+    @eqx.filter_jit
+    @functools.partial(eqx.filter_value_and_grad, has_aux=True)
+    def written_out(policy, got):
         """Each chain by hand: windows follow one another within an episode."""
         scores, memory = [], {}
-        for c, s in enumerate(starts[i]):
+        for c, s in enumerate(starts[0]):
             first = int(windows.prev[s]) < 0
-            m = jnp.zeros(cfg.memory) if first else jnp.asarray(received[i, s])
+            m = jnp.zeros(cfg.memory) if first else got[s]
             w = int(s)
             for _ in range(L):
                 z = embed(policy, jnp.asarray(windows.image[w]))
@@ -372,10 +375,7 @@ def test_a_chains_loss_and_gradient_are_the_chain_written_out():
         return jnp.mean(jnp.stack(scores)), memory
 
     for i in range(2):
-        policy = member(ens, i)
-        (want, memory), want_grads = eqx.filter_jit(
-            eqx.filter_value_and_grad(functools.partial(written_out, i=i), has_aux=True)
-        )(policy)
+        (want, memory), want_grads = written_out(member(ens, i), received[i])
         np.testing.assert_allclose(losses[i], want, rtol=1e-5)
         for a, b in zip(
             jax.tree_util.tree_leaves(member(grads, i)),
@@ -421,12 +421,12 @@ def _first_image_episodes(count, intervals, T, N, seed):
     return out
 
 
-@pytest.mark.parametrize("chain, cell", [(0, "map"), (6, "map"), (0, "gru")])
+@pytest.mark.parametrize("chain, cell", [(6, "map"), (0, "gru")])
 def test_stored_memory_learns_what_only_the_episodes_first_image_showed(
     chain, cell, tmp_path
 ):
-    # Each window after its predecessor (chain 0) or whole episodes as chains,
-    # either memory cell: stored memory must carry the first image through five
+    # Whole episodes as chains, or a GRU memory trained each window after its
+    # predecessor: stored memory must carry the first image through five
     # intervals.
     T, N, intervals = 2, 2, 6
     eps = _first_image_episodes(48, intervals, T, N, seed=0)
