@@ -360,12 +360,14 @@ _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN = dataclasses.replace(
     chain=8,
 )
 
-# The stored-memory preset with a GRU cell making the memory (memory_cell "gru"):
-# its update gate can keep what the memory holds over many intervals, where the
-# map must carry it through every interval's CDE latent.
-_CPU_CONVERGED_B64_PROPRIO_DART_GRU = dataclasses.replace(
-    _CPU_CONVERGED_B64_PROPRIO_DART_STORED_MEMORY,
-    name="cpu-converged-b64-proprio-dart-gru",
+# `-chain8` with a GRU cell making the memory (memory_cell "gru"): its update gate
+# can keep what the memory holds over many intervals, where the map must carry it
+# through every interval's CDE latent. `-chain8` scored as stored memory alone
+# (InFuser T0 0.650 against 0.647) at 4.6-5.3 steps/s against 3.7-4.1, so the
+# chains stay for their speed and for the gradient a gate can pass back.
+_CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU = dataclasses.replace(
+    _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN,
+    name="cpu-converged-b64-proprio-dart-chain8-gru",
     memory_cell="gru",
 )
 
@@ -390,7 +392,7 @@ PRESETS = {
         _CPU_CONVERGED_B64_PROPRIO_DART_MEMORY,
         _CPU_CONVERGED_B64_PROPRIO_DART_STORED_MEMORY,
         _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN,
-        _CPU_CONVERGED_B64_PROPRIO_DART_GRU,
+        _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU,
         # The image-resolution ablation: `cpu` on the full 64 px images.
         dataclasses.replace(_CPU, name="cpu-fullres", pool=1),
         # The data-size ablation: `cpu-long` on the paper's 1000 episodes, where
