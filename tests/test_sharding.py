@@ -45,16 +45,18 @@ TRAIN = textwrap.dedent(
     env = OscillatorConfig(image_size=8, N=3, max_steps=12)
     eps = collect_episodes("oscillator", env, 4)
     result = {}
-    for memory, stored in ((0, False), (2, False), (2, True)):
-      name = f"{memory}s" if stored else str(memory)
+    runs = {"0": (0, False, 0, "map"), "2": (2, False, 0, "map"),
+            "2s": (2, True, 0, "map"), "2c": (2, True, 2, "gru")}
+    for name, (memory, stored, chain, cell) in runs.items():
       pc = PolicyConfig(
           model="infuser", image_shape=(8, 8, 3), sensor_dim=4, samples_per_step=3,
           action=ActionSpec(2), encoder=EncoderConfig(width=4, embed=8),
           fusion_width=8, fusion_out=8, decoder_width=8, memory=memory,
+          memory_cell=cell,
       )
       tc = TrainConfig(
           T=2, batch_size=8, seeds=2, max_steps=6, eval_every=3, min_lr=3e-3,
-          constant_lr=True, devices=devices, stored_memory=stored,
+          constant_lr=True, devices=devices, stored_memory=stored, chain=chain,
       )
       models = train(f"{out}/m{name}", pc, tc, eps, progress=False)
       result[name] = [np.asarray(a).tolist() for a in
@@ -62,6 +64,9 @@ TRAIN = textwrap.dedent(
     print(json.dumps(result))
     """
 )
+
+
+RUNS = ("0", "2", "2s", "2c")
 
 
 def _parse(stdout: str) -> dict[str, list[np.ndarray]]:
@@ -72,8 +77,8 @@ def _parse(stdout: str) -> dict[str, list[np.ndarray]]:
 
 
 def _weights(devices: int, tmp_path) -> dict[str, list[np.ndarray]]:
-    """Weights after training without memory ("0"), with ("2"), and with stored
-    memory ("2s")."""
+    """Weights after training without memory ("0"), with ("2"), with stored
+    memory ("2s"), and on chains of stored memory made by a GRU cell ("2c")."""
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")
     env["JAX_PLATFORMS"] = "cpu"
     out = subprocess.run(
@@ -138,7 +143,7 @@ def test_training_on_two_and_four_devices_gives_one_devices_weights(
     one, one_dir = one_device
     for devices in (2, 4):
         split = _weights(devices, tmp_path / str(devices))
-        for memory in ("0", "2", "2s"):
+        for memory in RUNS:
             assert len(split[memory]) == len(one[memory])
             for a, b in zip(one[memory], split[memory], strict=True):
                 np.testing.assert_allclose(a, b, rtol=2e-4, atol=2e-5)
@@ -158,7 +163,7 @@ def _losses(run):
 def test_training_over_two_processes_gives_one_processes_weights(tmp_path, one_device):
     one, one_dir = one_device
     both = _two_process_weights(tmp_path / "two")
-    for memory in ("0", "2", "2s"):
+    for memory in RUNS:
         for got in both:  # each process ends with the whole ensemble
             assert len(got[memory]) == len(one[memory])
             for a, b in zip(one[memory], got[memory], strict=True):
