@@ -439,31 +439,6 @@ def test_stored_memory_learns_what_only_the_episodes_first_image_showed(
     assert loss < 0.5, loss
 
 
-def test_a_chain_trained_run_resumes_with_the_same_weights(tmp_path):
-    T, N = 2, 2
-    eps = _recall_episodes(6, 4, T, N, seed=3)
-    pc = _recall_policy(3)
-    full = _stored(
-        T,
-        batch_size=6,
-        seeds=2,
-        max_steps=12,
-        eval_every=4,
-        checkpoint_every=5,
-        chain=3,
-    )
-    straight = train(tmp_path / "a", pc, full, eps, progress=False)
-    cut = dataclasses.replace(full, max_steps=5)
-    train(tmp_path / "b", pc, cut, eps, progress=False)
-    resumed = train(tmp_path / "b", pc, full, eps, resume=True, progress=False)
-    for a, b in zip(
-        jax.tree_util.tree_leaves(straight),
-        jax.tree_util.tree_leaves(resumed),
-        strict=True,
-    ):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-
-
 @given(st.lists(st.integers(1, 6), min_size=1, max_size=5), st.randoms())
 def test_each_windows_depth_is_its_place_in_its_episode(lengths, rnd):
     # Episodes of these lengths, their windows stored in a random order.

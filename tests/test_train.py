@@ -61,8 +61,16 @@ def _leaves(tree):
     return [np.asarray(a) for a in jax.tree_util.tree_leaves(tree)]
 
 
-def test_resume_gives_the_same_weights(episodes, tmp_path):
+@pytest.mark.parametrize(
+    "memory", ["none", "chains"], ids=["no memory", "chains of stored memory"]
+)
+def test_resume_gives_the_same_weights(memory, episodes, tmp_path):
     pc = config("infuser")
+    extra = {}
+    if memory == "chains":
+        # The stored memory is saved beside the checkpoint and read back.
+        pc = dataclasses.replace(pc, memory=3)
+        extra = dict(stored_memory=True, chain=3)
     full = TrainConfig(
         T=2,
         batch_size=16,
@@ -71,6 +79,7 @@ def test_resume_gives_the_same_weights(episodes, tmp_path):
         eval_every=4,
         checkpoint_every=5,
         test_fraction=0.2,
+        **extra,
     )
     straight = train(tmp_path / "a", pc, full, episodes, progress=False)
     # Interrupted after its checkpoint at step 5, then resumed to the end.
