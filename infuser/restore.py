@@ -81,7 +81,9 @@ def _json_files(run: Path) -> list[Path]:
 def keep(root: str | Path, results: str | Path, grid_name: str) -> list[Path]:
     """Copy the checkpoints grid `grid_name` under `root` still needs, with their
     runs' JSON, into `results`; drop kept checkpoints of fine-tunes that have
-    finished since. Returns the kept checkpoints' paths under `results`."""
+    finished since. An unfinished run's stored memory (`runs.RECEIVED`) goes with
+    its checkpoint, so that it resumes exactly on another machine. Returns the
+    kept checkpoints' paths under `results`."""
     grid = Path(root) / grid_name
     if not grid.is_dir():
         raise FileNotFoundError(f"No grid {grid_name!r} under {root}.")
@@ -92,15 +94,22 @@ def keep(root: str | Path, results: str | Path, grid_name: str) -> list[Path]:
         rel = run.relative_to(grid)
         target = dest / rel / runs.CHECKPOINT
         ckpt = run / runs.CHECKPOINT
+        received = run / runs.RECEIVED
+        resuming = not (run / runs.RESULT).exists() and received.exists()
+        if not resuming:
+            (dest / rel / runs.RECEIVED).unlink(missing_ok=True)
         if not needed(run):
-            if target.exists():
-                target.unlink()
+            target.unlink(missing_ok=True)
             continue
         if not ckpt.exists():
             # A run restored without its weights: its committed copy, if any,
             # is the only one left.
             continue
-        # Verified before it replaces a good copy: a torn file is refused.
+        # Verified before it replaces a good copy: a torn file is refused. The
+        # stored memory first, as training writes it: a memory newer than its
+        # checkpoint is refused on resume, which then starts it from zero.
+        if resuming:
+            _copy(received, dest / rel / runs.RECEIVED)
         write_bytes_atomic(target, read_verified_bytes(ckpt))
         for p in _json_files(run):
             _copy(p, Path(results) / RUNS / grid_name / rel / p.name)
@@ -140,6 +149,9 @@ def restore(results: str | Path, root: str | Path) -> Restored:
                         f"Refusing to restore {rel} of {grid.name}: {e}"
                     ) from None
                 write_bytes_atomic(target / runs.CHECKPOINT, data)
+                received = ckpt.parent / runs.RECEIVED
+                if received.exists():
+                    _copy(received, target / runs.RECEIVED)
             for p in _json_files(run):
                 _copy(p, target / p.name)
             (finished if done else resumable).append(target)

@@ -89,6 +89,25 @@ def test_restore_puts_back_what_keep_committed(grid, tmp_path):
     assert (g / "dropped/infuser/stale_p0.1.json").read_text() == '{"r_max": 0.5}'
 
 
+def test_an_unfinished_runs_stored_memory_travels_with_its_checkpoint(grid, tmp_path):
+    memory = b"stored memory of step 6"
+    (grid / "throttled/sb/T4" / runs.RECEIVED).write_bytes(memory)
+    (grid / "throttled/sb/T2" / runs.RECEIVED).write_bytes(b"of a finished T0")
+    results = tmp_path / "results"
+    _commit(grid, results)
+    base = results / "checkpoints" / GRID
+    assert (base / "throttled/sb/T4" / runs.RECEIVED).read_bytes() == memory
+    # A finished run resumes no more: its stored memory stays behind.
+    assert not (base / "throttled/sb/T2" / runs.RECEIVED).exists()
+    g = tmp_path / "fresh" / GRID
+    restore(results, tmp_path / "fresh")
+    assert (g / "throttled/sb/T4" / runs.RECEIVED).read_bytes() == memory
+    # Once the run finishes, the kept copy goes.
+    (grid / "throttled/sb/T4" / runs.RESULT).write_text("{}")
+    keep(grid.parent, results, GRID)
+    assert not (base / "throttled/sb/T4" / runs.RECEIVED).exists()
+
+
 def test_restore_never_overwrites_a_run_already_there(grid, tmp_path):
     results = tmp_path / "results"
     _commit(grid, results)
