@@ -13,7 +13,7 @@ from .streams import Episode
 
 # Environment options that change what a policy observes: a preset that sets one
 # runs a variant of the task, not just a smaller or faster version of it.
-OBSERVATION_OPTIONS = ("action_in_stream", "proprio_in_stream")
+OBSERVATION_OPTIONS = ("action_in_stream", "proprio_in_stream", "ball_in_stream")
 
 
 @dataclasses.dataclass(frozen=True)

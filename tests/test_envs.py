@@ -165,6 +165,35 @@ def test_vbic_can_stream_the_cups_position_and_velocity():
         np.testing.assert_allclose(full["x"][:, 7:], np.tile(a, (10, 1)), atol=1e-6)
 
 
+@pytest.mark.filterwarnings("ignore:.*Box observation space.*:UserWarning")
+@pytest.mark.parametrize("env_name", ["bic", "vbic"])
+def test_the_ball_can_be_streamed_as_a_diagnostic(env_name):
+    plain = envs.make(env_name, render=False, action_in_stream=True)
+    env = envs.make(env_name, render=False, action_in_stream=True, ball_in_stream=True)
+    check_env(env, skip_render_check=True)
+    n = plain.sensor_dim - 2  # the channels before the action
+    assert env.sensor_dim == plain.sensor_dim + 4
+    for e in (plain, env):
+        e.reset(seed=3)
+    rng = np.random.default_rng(2)
+    for _ in range(6):
+        a = rng.uniform(-1, 1, 2)
+        ref, *_ = plain.step(a)
+        obs, _, _, _, info = env.step(a)
+        # The same physics and channels, the ball's between them and the action.
+        np.testing.assert_array_equal(obs["x"][:, :n], ref["x"][:, :n])
+        np.testing.assert_array_equal(obs["x"][:, -2:], ref["x"][:, -2:])
+        p = info["privileged"]
+        ball = obs["x"][:, n : n + 4]
+        np.testing.assert_allclose(ball[-1, :2], p["ball_pos"], atol=1e-6)
+        np.testing.assert_allclose(ball[-1, 2:], p["ball_vel"], atol=1e-6)
+        # Positions 2 ms apart differ by the velocity between them (the string
+        # jerks the ball, so looser than the cup's).
+        dt = np.diff(obs["x_t"])[:, None]
+        mid_v = 0.5 * (ball[1:, 2:] + ball[:-1, 2:])
+        np.testing.assert_allclose(np.diff(ball[:, :2], axis=0), mid_v * dt, atol=1e-3)
+
+
 def test_bic_refuses_the_proprioception_option():
     with pytest.raises(ValueError, match="already the cup's position and velocity"):
         envs.make("bic", render=False, proprio_in_stream=True)

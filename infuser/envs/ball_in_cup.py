@@ -50,6 +50,11 @@ class BallInCupConfig(MultiRateConfig):
     # force-torque reading) to each sample, as a real arm's joint encoders give
     # them at the sensor's rate. BiC's stream is already exactly that.
     proprio_in_stream: bool = False
+    # A diagnostic, not what a robot senses: append the ball's position and
+    # velocity (4 channels, after the options above but the action) to each
+    # sample, so that a policy need not read the ball from the image. How far
+    # that lifts a policy splits what perception costs it from what memory does.
+    ball_in_stream: bool = False
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -135,6 +140,7 @@ class BallInCupEnv(MultiRateEnv):
 
     def __init__(self, config: BallInCupConfig = BallInCupConfig()):
         sensors = (3 + 4 * config.proprio_in_stream) if config.variable else 4
+        sensors += 4 * config.ball_in_stream
         super().__init__(config, sensors + 2 * config.action_in_stream)
         # vBiC changes mass and string length per reset, so it owns a copy; BiC only
         # reads the model and shares one (a copy carries ~10 MB of textures).
@@ -157,6 +163,7 @@ class BallInCupEnv(MultiRateEnv):
         self._cup_v = _pair(v["cup_x"], v["cup_z"])
         self._ball_q = _pair(q["ball_x"], q["ball_z"])
         self._ball_v = _pair(v["ball_x"], v["ball_z"])
+        self._ball_at = sensors - 4  # where the ball's channels start
         self._force = m.sensor("mount_force").adr[0]
         self._torque = m.sensor("mount_torque").adr[0]
         self._in_cup = 0  # consecutive steps with the ball in the cup
@@ -177,6 +184,10 @@ class BallInCupEnv(MultiRateEnv):
         else:
             out[:2] = d.qpos[self._cup_q]
             out[2:4] = d.qvel[self._cup_v]
+        if self.config.ball_in_stream:
+            at = self._ball_at
+            out[at : at + 2] = d.xpos[self._ball, [0, 2]]
+            out[at + 2 : at + 4] = d.qvel[self._ball_v]
         if self.config.action_in_stream:
             out[-2:] = d.ctrl
 
