@@ -132,6 +132,14 @@ def test_the_commanded_action_can_ride_in_the_high_rate_stream(name):
         np.testing.assert_allclose(obs["x"][:, -2:], np.tile(a, (10, 1)), atol=1e-6)
 
 
+def _positions_follow_velocities(obs, pv, atol):
+    """Positions (pv's first two channels) 2 ms apart differ by the velocity
+    between them (its last two)."""
+    dt = np.diff(obs["x_t"])[:, None]
+    mid_v = 0.5 * (pv[1:, 2:] + pv[:-1, 2:])
+    np.testing.assert_allclose(np.diff(pv[:, :2], axis=0), mid_v * dt, atol=atol)
+
+
 @pytest.mark.filterwarnings("ignore:.*Box observation space.*:UserWarning")
 def test_vbic_can_stream_the_cups_position_and_velocity():
     plain = envs.make("vbic", render=False)
@@ -155,12 +163,7 @@ def test_vbic_can_stream_the_cups_position_and_velocity():
         p = info["privileged"]
         np.testing.assert_allclose(obs["x"][-1, 3:5], p["cup_pos"], atol=1e-6)
         np.testing.assert_allclose(obs["x"][-1, 5:7], p["cup_vel"], atol=1e-6)
-        # Positions 2 ms apart differ by the velocity between them.
-        dt = np.diff(obs["x_t"])[:, None]
-        mid_v = 0.5 * (obs["x"][1:, 5:7] + obs["x"][:-1, 5:7])
-        np.testing.assert_allclose(
-            np.diff(obs["x"][:, 3:5], axis=0), mid_v * dt, atol=2e-4
-        )
+        _positions_follow_velocities(obs, obs["x"][:, 3:7], atol=2e-4)
         np.testing.assert_array_equal(full["x"][:, :7], obs["x"])
         np.testing.assert_allclose(full["x"][:, 7:], np.tile(a, (10, 1)), atol=1e-6)
 
@@ -187,11 +190,8 @@ def test_the_ball_can_be_streamed_as_a_diagnostic(env_name):
         ball = obs["x"][:, n : n + 4]
         np.testing.assert_allclose(ball[-1, :2], p["ball_pos"], atol=1e-6)
         np.testing.assert_allclose(ball[-1, 2:], p["ball_vel"], atol=1e-6)
-        # Positions 2 ms apart differ by the velocity between them (the string
-        # jerks the ball, so looser than the cup's).
-        dt = np.diff(obs["x_t"])[:, None]
-        mid_v = 0.5 * (ball[1:, 2:] + ball[:-1, 2:])
-        np.testing.assert_allclose(np.diff(ball[:, :2], axis=0), mid_v * dt, atol=1e-3)
+        # The string jerks the ball: looser than the cup's.
+        _positions_follow_velocities(obs, ball, atol=1e-3)
 
 
 def test_bic_refuses_the_proprioception_option():
