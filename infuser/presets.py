@@ -350,10 +350,10 @@ _CPU_CONVERGED_B64_PROPRIO_DART_STORED_MEMORY = dataclasses.replace(
     stored_memory=True,
 )
 
-# The same, the memory trained through chains of 8 intervals (16 control steps) of
-# stored memory, 8 chains a step: that stored memory alone gave InFuser's T0 0.647
-# is what the ceiling's GRU did when its gradient reached back 2 intervals
-# (0.769), where 8 intervals reached 0.864 (results/ceiling).
+# The same, the memory trained on chains of 8 intervals (16 control steps), 8
+# chains a step. Stored memory alone, its gradient one interval deep, gave
+# InFuser's T0 0.647; the ceiling's GRU went from 0.769 with 2 intervals of
+# gradient to 0.864 with 8 (results/ceiling). InFuser's T0 here scored 0.650.
 _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN = dataclasses.replace(
     _CPU_CONVERGED_B64_PROPRIO_DART_STORED_MEMORY,
     name="cpu-converged-b64-proprio-dart-chain8",

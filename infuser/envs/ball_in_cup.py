@@ -51,7 +51,7 @@ class BallInCupConfig(MultiRateConfig):
     # them at the sensor's rate. BiC's stream is already exactly that.
     proprio_in_stream: bool = False
     # A diagnostic, not what a robot senses: append the ball's position and
-    # velocity (4 channels, after the options above but the action) to each
+    # velocity (4 channels, before the action when that is streamed too) to each
     # sample, so that a policy need not read the ball from the image. How far
     # that lifts a policy splits what perception costs it from what memory does.
     ball_in_stream: bool = False
