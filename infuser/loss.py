@@ -14,13 +14,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float, Scalar
 
 from .actions import ActionSpec
-from .policies import (
-    AbstractPolicy,
-    embed,
-    embed_batch,
-    flow_embedded,
-    flow_passing_memory,
-)
+from .policies import AbstractPolicy, embed, embed_batch, flow_passing_memory
 
 
 def pointwise_loss(
@@ -68,7 +62,7 @@ def window_loss_embedded(
 ) -> Scalar:
     """`window_loss` from the window image's embedding (and, for a policy with
     memory, what the interval before passed on)."""
-    return _window_loss(policy, z_s, tau, x, u, memory, pass_on=False)[0]
+    return window_loss_and_memory(policy, z_s, tau, x, u, memory)[0]
 
 
 def window_loss_and_memory(
@@ -77,15 +71,9 @@ def window_loss_and_memory(
     tau: Float[Array, " K"],
     x: Float[Array, "K n"],
     u: Float[Array, "T m"],
-    memory: Float[Array, " mem"],
+    memory: Float[Array, " mem"] | None = None,
 ) -> tuple[Scalar, Float[Array, " mem"]]:
     """`window_loss_embedded` and the memory the window passes on, from one solve."""
-    loss, passed = _window_loss(policy, z_s, tau, x, u, memory, pass_on=True)
-    assert passed is not None
-    return loss, passed
-
-
-def _window_loss(policy, z_s, tau, x, u, memory, *, pass_on: bool):
     spec = policy.config.action
     target = policy.norm.u(u)
     T = u.shape[0]
@@ -93,15 +81,9 @@ def _window_loss(policy, z_s, tau, x, u, memory, *, pass_on: bool):
     def integrand(raw, t):
         return pointwise_loss(raw, linear_interpolant(target, t), spec)
 
-    passed = None
-    if pass_on:
-        outs, integral, passed = flow_passing_memory(
-            policy, z_s, tau, x, integrand=integrand, memory=memory
-        )
-    else:
-        outs, integral = flow_embedded(
-            policy, z_s, tau, x, integrand=integrand, memory=memory
-        )
+    outs, integral, passed = flow_passing_memory(
+        policy, z_s, tau, x, integrand=integrand, memory=memory
+    )
     if T == 1:
         # The integral over [0, 0] is empty; its limit as an average is l at tau=0.
         return pointwise_loss(outs[0], target[0], spec), passed

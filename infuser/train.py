@@ -117,7 +117,7 @@ class TrainConfig:
     @property
     def per_step(self) -> int:
         """Samples a step trains on: windows, or with `chain` chains of them."""
-        return max(1, self.batch_size // self.chain) if self.chain else self.batch_size
+        return self.batch_size // self.chain if self.chain else self.batch_size
 
     def __post_init__(self) -> None:
         checks = {

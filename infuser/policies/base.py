@@ -187,7 +187,9 @@ def flow_embedded(
     memory: Float[Array, " mem"] | None = None,
 ) -> tuple[Float[Array, "T out"], Scalar]:
     """`flow` from an image embedding (`embed`, `embed_batch`) instead of pixels."""
-    outs, total, _ = _run(policy, context(policy, z_s, memory), tau, x, integrand)
+    outs, total, _ = flow_passing_memory(
+        policy, z_s, tau, x, integrand=integrand, memory=memory
+    )
     return outs, total
 
 
@@ -214,7 +216,8 @@ def flow_passing_memory(
     memory: Float[Array, " mem"] | None = None,
 ) -> tuple[Float[Array, "T out"], Scalar, Float[Array, " mem"]]:
     """`flow_embedded` and `passed_memory` of one window from one solve, for a
-    chain of windows that both scores a window and passes its memory on."""
+    chain of windows that both scores a window and passes its memory on (a
+    policy without memory passes on nothing: an empty memory)."""
     if memory is None:
         memory = jnp.zeros((policy.config.memory,), z_s.dtype)
     outs, total, latent = _run(policy, context(policy, z_s, memory), tau, x, integrand)
