@@ -371,6 +371,20 @@ _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU = dataclasses.replace(
     memory_cell="gru",
 )
 
+# The perception split: `-chain8` with the ball's position and velocity in the
+# high-rate stream as well (`ball_in_stream`, privileged: a real robot would not
+# have it). The feed-forward ceiling, which reads those from privileged state,
+# reached 0.780 where InFuser without memory reached 0.608 from its images; if this
+# run closes that gap, what holds InFuser back is reading the ball from 32 px.
+_CPU_CONVERGED_B64_PROPRIO_BALL_DART_CHAIN = dataclasses.replace(
+    _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN,
+    name="cpu-converged-b64-proprio-ball-dart-chain8",
+    env_overrides={
+        **_CPU_CONVERGED_B64_PROPRIO_DART_CHAIN.env_overrides,
+        "vbic": {"proprio_in_stream": True, "ball_in_stream": True},
+    },
+)
+
 PRESETS = {
     p.name: p
     for p in (
@@ -393,6 +407,7 @@ PRESETS = {
         _CPU_CONVERGED_B64_PROPRIO_DART_STORED_MEMORY,
         _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN,
         _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU,
+        _CPU_CONVERGED_B64_PROPRIO_BALL_DART_CHAIN,
         # The image-resolution ablation: `cpu` on the full 64 px images.
         dataclasses.replace(_CPU, name="cpu-fullres", pool=1),
         # The data-size ablation: `cpu-long` on the paper's 1000 episodes, where

@@ -160,9 +160,7 @@ def test_action_spec_stores_the_gripper_as_0_1_and_gives_it_back_as_logits():
 
 
 def test_collected_cloth_store_records_the_binary_gripper(tmp_path):
-    from types import SimpleNamespace
-
-    from infuser.cli import _policy_config
+    from infuser.cli import _policy_config, build_parser
     from infuser.data import collect_to_store, load_episodes
     from infuser.data.dataset import metadata
 
@@ -176,12 +174,8 @@ def test_collected_cloth_store_records_the_binary_gripper(tmp_path):
     assert u.shape == (cfg.max_steps, 4)
     assert set(np.unique(u[:, 3])) == {0.0, 1.0}  # the hand closes and opens again
     assert ep.images.values.shape[0] == cfg.max_steps // cfg.T  # the last is unseen
-    args = SimpleNamespace(
-        data=str(out),
-        widths="cpu",
-        model="sb",
-        interpolation="cubic",
-        pool=1,
-        memory=0,
+    # Parsed by the CLI's own parser, so the test sees every option `train` has.
+    args = build_parser().parse_args(
+        ["train", "--data", str(out), "--model", "sb", "--out", str(tmp_path / "m")]
     )
     assert _policy_config(args, [ep]).action == envs.action_spec("cc")
