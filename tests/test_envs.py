@@ -140,6 +140,17 @@ def _positions_follow_velocities(obs, pv, atol):
     np.testing.assert_allclose(np.diff(pv[:, :2], axis=0), mid_v * dt, atol=atol)
 
 
+def _in_lockstep(envs_, seed, rng, steps=6):
+    """Reset every env with `seed`, then step them all with the same random
+    actions: each step's action and every env's step result."""
+    for e in envs_:
+        e.reset(seed=seed)
+    actions = np.random.default_rng(rng)
+    for _ in range(steps):
+        a = actions.uniform(-1, 1, 2)
+        yield (a, *(e.step(a) for e in envs_))
+
+
 @pytest.mark.filterwarnings("ignore:.*Box observation space.*:UserWarning")
 def test_vbic_can_stream_the_cups_position_and_velocity():
     plain = envs.make("vbic", render=False)
@@ -149,14 +160,9 @@ def test_vbic_can_stream_the_cups_position_and_velocity():
     )
     check_env(env, skip_render_check=True)
     assert env.sensor_dim == plain.sensor_dim + 4 == both.sensor_dim - 2
-    for e in (plain, env, both):
-        e.reset(seed=7)
-    rng = np.random.default_rng(1)
-    for _ in range(6):
-        a = rng.uniform(-1, 1, 2)
-        ref, *_ = plain.step(a)
-        obs, _, _, _, info = env.step(a)
-        full, *_ = both.step(a)
+    for a, (ref, *_), (obs, _, _, _, info), (full, *_) in _in_lockstep(
+        (plain, env, both), 7, 1
+    ):
         # The same physics: the force-torque reading first, unchanged.
         np.testing.assert_array_equal(obs["x"][:, :3], ref["x"])
         # The last sample is taken at the step's end, where the privileged state is.
@@ -176,13 +182,7 @@ def test_the_ball_can_be_streamed_as_a_diagnostic(env_name):
     check_env(env, skip_render_check=True)
     n = plain.sensor_dim - 2  # the channels before the action
     assert env.sensor_dim == plain.sensor_dim + 4
-    for e in (plain, env):
-        e.reset(seed=3)
-    rng = np.random.default_rng(2)
-    for _ in range(6):
-        a = rng.uniform(-1, 1, 2)
-        ref, *_ = plain.step(a)
-        obs, _, _, _, info = env.step(a)
+    for _, (ref, *_), (obs, _, _, _, info) in _in_lockstep((plain, env), 3, 2):
         # The same physics and channels, the ball's between them and the action.
         np.testing.assert_array_equal(obs["x"][:, :n], ref["x"][:, :n])
         np.testing.assert_array_equal(obs["x"][:, -2:], ref["x"][:, -2:])
