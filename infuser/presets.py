@@ -60,6 +60,10 @@ class ExperimentPreset:
     solver: str | None = None
     encoder_width: int | None = None
     width: int | None = None  # fusion and decoder widths
+    # The learnt part of the CDE latent (PolicyConfig.fusion_out; None: `width`,
+    # else the policy preset's). Every solver stage pays for it, where the
+    # widths are paid for once an interval (fusion) or once a sample (decoder).
+    latent: int | None = None
     memory: int = 0  # PolicyConfig.memory: the hybrid reset with memory
     memory_cell: str = "map"  # PolicyConfig.memory_cell
     stored_memory: bool = False  # TrainConfig.stored_memory
@@ -371,6 +375,22 @@ _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU = dataclasses.replace(
     memory_cell="gru",
 )
 
+# `-chain8-gru` at fusion and decoder width 128 (the `cpu` widths are 32). The
+# feed-forward ceiling on the same data scored 0.482 at width 32, 0.626 at 64 and
+# 0.752 at 256 (results/ceiling, "The ceiling's width"), and InFuser at width 32
+# with perfect perception of the ball scored as without it (0.654 against 0.650):
+# what holds it under 0.85 is its width, not its images. The CDE latent stays at
+# 32: at 128 the step took 1355 ms, at 32 727, against 374 at the `cpu` widths
+# (benchmarks.preset_step), so the budget is 5400 s for about the steps the
+# narrow run fitted in 3000.
+_CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE = dataclasses.replace(
+    _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU,
+    name="cpu-converged-b64-proprio-dart-chain8-gru-w128",
+    width=128,
+    latent=32,
+    max_seconds=5400.0,
+)
+
 # The perception split: `-chain8` with the ball's position and velocity in the
 # high-rate stream as well (`ball_in_stream`, privileged: a real robot would not
 # have it). The feed-forward ceiling, which reads those from privileged state,
@@ -407,6 +427,7 @@ PRESETS = {
         _CPU_CONVERGED_B64_PROPRIO_DART_STORED_MEMORY,
         _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN,
         _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU,
+        _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE,
         _CPU_CONVERGED_B64_PROPRIO_BALL_DART_CHAIN,
         # The image-resolution ablation: `cpu` on the full 64 px images.
         dataclasses.replace(_CPU, name="cpu-fullres", pool=1),
@@ -497,4 +518,6 @@ def policy_config(
         pc = dataclasses.replace(
             pc, fusion_width=exp.width, fusion_out=exp.width, decoder_width=exp.width
         )
+    if exp.latent is not None:
+        pc = dataclasses.replace(pc, fusion_out=exp.latent)
     return pc

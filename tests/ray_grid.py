@@ -1,7 +1,7 @@
 """The Ray side of tests/test_executors.py, run as `python -m tests.ray_grid OUT`
-in a process of its own: on one local Ray instance it runs the test grid twice,
-under OUT/plain, then under OUT/killed with every busy worker SIGKILLed once a T0
-cell has a checkpoint but no result. It prints {"killed": [pids]} as JSON.
+in a process of its own: on one local Ray instance it runs the test grid under
+OUT, with every busy worker SIGKILLed once a T0 cell has a checkpoint but no
+result. It prints {"killed": [pids]} as JSON.
 
 Why a process of its own: `ray.init` replaces the process's fatal-signal
 handlers, and `ray.shutdown` leaves them, with some of Ray's threads, in place.
@@ -94,7 +94,7 @@ def _killed_run(g: Grid, executor: RayExecutor) -> list[int]:
 def main(out: Path) -> None:
     import ray
 
-    # One local instance (2 CPUs) for both runs; the executor joins it.
+    # One local instance (2 CPUs); the executor joins it.
     ray.init(
         num_cpus=2,
         include_dashboard=False,
@@ -102,9 +102,7 @@ def main(out: Path) -> None:
         object_store_memory=100 * 1024**2,
     )
     try:
-        executor = RayExecutor()
-        grid(out / "plain").throttled(MODELS, TS, executor)
-        killed = _killed_run(grid(out / "killed"), executor)
+        killed = _killed_run(grid(out), RayExecutor())
     finally:
         ray.shutdown()
     print(json.dumps({"killed": killed}))

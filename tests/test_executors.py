@@ -1,5 +1,5 @@
-"""The grid on a local Ray cluster: the same result files as the local executor,
-and a worker killed mid-cell costs nothing but time. Ray runs in a child process
+"""The grid on a local Ray cluster, a worker killed mid-cell: the same result files
+as the local executor, so the kill cost nothing but time. Ray runs in a child process
 (tests/ray_grid.py says why); the local executor's reference runs here."""
 
 import json
@@ -40,19 +40,16 @@ def on_ray(tmp_path_factory):
     return out, report["killed"]
 
 
-def test_ray_cells_write_the_local_executors_results(local, on_ray):
-    out, _ = on_ray
-    got = results(grid(out / "plain"))
-    assert sorted(got) == ["throttled/sb/T2", "throttled/sb/T4"]
-    assert got == local
-
-
-def test_a_worker_killed_mid_cell_is_retried_and_the_grid_completes(local, on_ray):
+def test_ray_cells_write_the_local_executors_results_though_a_worker_is_killed(
+    local, on_ray
+):
     out, killed = on_ray
     assert killed, "no worker was caught mid-cell"
-    # Resumed from their checkpoints, the killed cells end where uninterrupted
-    # ones do.
-    assert results(grid(out / "killed")) == local
+    got = results(grid(out))
+    assert sorted(got) == ["throttled/sb/T2", "throttled/sb/T4"]
+    # The killed cell was retried and, resumed from its checkpoint, ended where an
+    # uninterrupted one does.
+    assert got == local
 
 
 def test_unknown_executors_are_refused():

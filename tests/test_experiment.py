@@ -203,7 +203,10 @@ def test_a_preset_changes_the_environment_and_protocol_fields_it_names(tmp_path)
 def test_a_preset_replaces_its_fields_for_the_environments_it_names(tmp_path):
     exp = dataclasses.replace(
         get_preset("smoke"),
-        per_env={"oscillator": {"solver": "midpoint", "width": 6}, "cc": {"pool": 2}},
+        per_env={
+            "oscillator": {"solver": "midpoint", "width": 6, "latent": 5},
+            "cc": {"pool": 2},
+        },
     )
     assert exp.for_env("bic") is exp
     assert exp.for_env("cc").pool == 2 and exp.for_env("cc").solver is None
@@ -213,7 +216,9 @@ def test_a_preset_replaces_its_fields_for_the_environments_it_names(tmp_path):
         (g.dir / "throttled" / "infuser" / "T2" / "config.json").read_text()
     )
     assert run["policy"]["solver"] == "midpoint"
-    assert run["policy"]["decoder_width"] == 6
+    # `width` is the fusion's and the decoder's, `latent` the CDE's.
+    assert run["policy"]["decoder_width"] == run["policy"]["fusion_width"] == 6
+    assert run["policy"]["fusion_out"] == 5
     with pytest.raises(ValueError, match="per_env"):
         dataclasses.replace(exp, per_env={"cc": {"name": "other"}})
     with pytest.raises(ValueError, match="per_env"):

@@ -1,6 +1,7 @@
-"""Training split over 1, 2 and 4 devices (the ensemble on a seed axis, each
-member's batch on a batch axis), and over two processes on this machine
-(jax.distributed, CPU collectives over Gloo), gives the weights one device gives.
+"""Training split over 4 devices (the ensemble on a seed axis, each member's
+batch on a batch axis), and over two processes on this machine (jax.distributed,
+CPU collectives over Gloo; the ensemble split over their 2 devices), gives the
+weights one device gives.
 
 XLA fixes the CPU's device count when JAX starts, so each run is its own process
 with `--xla_force_host_platform_device_count=4`.
@@ -46,7 +47,7 @@ TRAIN = textwrap.dedent(
     eps = collect_episodes("oscillator", env, 4)
     result = {}
     runs = {"0": (0, False, 0, "map"), "2": (2, False, 0, "map"),
-            "2s": (2, True, 0, "map"), "2c": (2, True, 2, "gru")}
+            "2c": (2, True, 2, "gru")}
     for name, (memory, stored, chain, cell) in runs.items():
       pc = PolicyConfig(
           model="infuser", image_shape=(8, 8, 3), sensor_dim=4, samples_per_step=3,
@@ -66,7 +67,7 @@ TRAIN = textwrap.dedent(
 )
 
 
-RUNS = ("0", "2", "2s", "2c")
+RUNS = ("0", "2", "2c")
 
 
 def _parse(stdout: str) -> dict[str, list[np.ndarray]]:
@@ -77,8 +78,9 @@ def _parse(stdout: str) -> dict[str, list[np.ndarray]]:
 
 
 def _weights(devices: int, tmp_path) -> dict[str, list[np.ndarray]]:
-    """Weights after training without memory ("0"), with ("2"), with stored
-    memory ("2s"), and on chains of stored memory made by a GRU cell ("2c")."""
+    """Weights after training without memory ("0"), with ("2"), and on chains
+    of stored memory made by a GRU cell ("2c"), which covers stored memory's
+    gathering and scattering as well."""
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")
     env["JAX_PLATFORMS"] = "cpu"
     out = subprocess.run(
@@ -137,22 +139,18 @@ def one_device(tmp_path_factory):
     return _weights(1, out), out
 
 
-def test_training_on_two_and_four_devices_gives_one_devices_weights(
-    tmp_path, one_device
-):
+def test_training_on_four_devices_gives_one_devices_weights(tmp_path, one_device):
     one, one_dir = one_device
-    for devices in (2, 4):
-        split = _weights(devices, tmp_path / str(devices))
-        for memory in RUNS:
-            assert len(split[memory]) == len(one[memory])
-            for a, b in zip(one[memory], split[memory], strict=True):
-                np.testing.assert_allclose(a, b, rtol=2e-4, atol=2e-5)
-            # The same losses along the way, and the loss moved: the steps trained.
-            rows = [
-                _losses(d / f"m{memory}") for d in (one_dir, tmp_path / str(devices))
-            ]
-            np.testing.assert_allclose(rows[0], rows[1], rtol=2e-4)
-            assert not np.allclose(rows[0][0], rows[0][-1], rtol=1e-3)
+    # Two devices in one process make the mesh of the two processes below.
+    split = _weights(4, tmp_path)
+    for memory in RUNS:
+        assert len(split[memory]) == len(one[memory])
+        for a, b in zip(one[memory], split[memory], strict=True):
+            np.testing.assert_allclose(a, b, rtol=2e-4, atol=2e-5)
+        # The same losses along the way, and the loss moved: the steps trained.
+        rows = [_losses(d / f"m{memory}") for d in (one_dir, tmp_path)]
+        np.testing.assert_allclose(rows[0], rows[1], rtol=2e-4)
+        assert not np.allclose(rows[0][0], rows[0][-1], rtol=1e-3)
 
 
 def _losses(run):

@@ -255,6 +255,7 @@ def scale_line(e: Any, env: str) -> str:
         f"{e.window} averaged; images pooled {e.pool}x; widths of the "
         f"`{e.widths}` policy preset"
         + (f", fusion and decoder {e.width}" if e.width else "")
+        + (f", CDE latent {e.latent}" if e.latent else "")
         + (f", encoder {e.encoder_width}" if e.encoder_width else "")
         + "."
         + (
