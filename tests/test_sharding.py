@@ -141,7 +141,7 @@ def one_device(tmp_path_factory):
 
 def test_training_on_four_devices_gives_one_devices_weights(tmp_path, one_device):
     one, one_dir = one_device
-    # Two devices in one process make the mesh of the two processes below.
+    # No 2-device case: its mesh is the one the two processes below make.
     split = _weights(4, tmp_path)
     for memory in RUNS:
         assert len(split[memory]) == len(one[memory])
