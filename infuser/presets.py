@@ -382,7 +382,8 @@ _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU = dataclasses.replace(
 # what holds it under 0.85 is its width, not its images. The CDE latent stays at
 # 32: at 128 the step took 1355 ms, at 32 727, against 374 at the `cpu` widths
 # (benchmarks.preset_step), so the budget is 5400 s for about the steps the
-# narrow run fitted in 3000.
+# narrow run fitted in 3000. InFuser's T0 fitted 14748 steps and scored 0.734
+# against the narrow run's 0.703, about one standard error.
 _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE = dataclasses.replace(
     _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU,
     name="cpu-converged-b64-proprio-dart-chain8-gru-w128",
