@@ -392,6 +392,17 @@ _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE = dataclasses.replace(
     max_seconds=5400.0,
 )
 
+# `-chain8-gru-w128` with a memory of 64 on chains of 16 intervals. The ceiling's
+# GRU (hidden 128) went from 0.769 truncated at 4 intervals to 0.864 at 16 and
+# 0.955 through whole episodes (results/ceiling), where InFuser's memory is 16
+# wide on chains of 8; the memory is paid for once an interval.
+_CPU_CONVERGED_B64_PROPRIO_DART_CHAIN16_GRU_WIDE_M64 = dataclasses.replace(
+    _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE,
+    name="cpu-converged-b64-proprio-dart-chain16-gru-w128-m64",
+    memory=64,
+    chain=16,
+)
+
 # The perception split: `-chain8` with the ball's position and velocity in the
 # high-rate stream as well (`ball_in_stream`, privileged: a real robot would not
 # have it). The feed-forward ceiling, which reads those from privileged state,
@@ -429,6 +440,7 @@ PRESETS = {
         _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN,
         _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU,
         _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE,
+        _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN16_GRU_WIDE_M64,
         _CPU_CONVERGED_B64_PROPRIO_BALL_DART_CHAIN,
         # The image-resolution ablation: `cpu` on the full 64 px images.
         dataclasses.replace(_CPU, name="cpu-fullres", pool=1),
