@@ -378,12 +378,12 @@ _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU = dataclasses.replace(
 # `-chain8-gru` at fusion and decoder width 128 (the `cpu` widths are 32). The
 # feed-forward ceiling on the same data scored 0.482 at width 32, 0.626 at 64 and
 # 0.752 at 256 (results/ceiling, "The ceiling's width"), and InFuser at width 32
-# with perfect perception of the ball scored as without it (0.654 against 0.650):
-# what holds it under 0.85 is its width, not its images. The CDE latent stays at
-# 32: at 128 the step took 1355 ms, at 32 727, against 374 at the `cpu` widths
-# (benchmarks.preset_step), so the budget is 5400 s for about the steps the
-# narrow run fitted in 3000. InFuser's T0 fitted 14748 steps and scored 0.734
-# against the narrow run's 0.703, about one standard error.
+# with perfect perception of the ball scored as without it (0.654 against 0.650),
+# so its width was the next suspect. The CDE latent stays at 32: at 128 the step
+# took 1355 ms, at 32 727, against 374 at the `cpu` widths
+# (benchmarks.preset_step), hence a budget of 5400 s. InFuser's T0 fitted 14748
+# steps (the narrow run 17370 in 3000 s) and scored 0.734 against 0.703, about
+# one standard error: width is not what holds it under 0.85.
 _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE = dataclasses.replace(
     _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU,
     name="cpu-converged-b64-proprio-dart-chain8-gru-w128",
