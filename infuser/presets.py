@@ -393,9 +393,11 @@ _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE = dataclasses.replace(
 )
 
 # `-chain8-gru-w128` with a memory of 64 on chains of 16 intervals. The ceiling's
-# GRU (hidden 128) went from 0.769 truncated at 4 intervals to 0.864 at 16 and
-# 0.955 through whole episodes (results/ceiling), where InFuser's memory is 16
-# wide on chains of 8; the memory is paid for once an interval.
+# GRU (hidden 128) went from 0.769 trained on segments of 2 intervals to 0.864 on
+# 8 and 0.955 through whole episodes (results/ceiling), where InFuser's memory is
+# 16 wide on chains of 8. Its T0 spent the budget at step 12232, reached the
+# wider run's held-out loss in fewer steps, and scored 0.706 against 0.734: the
+# memory's width and depth are not what holds InFuser under 0.85 either.
 _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN16_GRU_WIDE_M64 = dataclasses.replace(
     _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE,
     name="cpu-converged-b64-proprio-dart-chain16-gru-w128-m64",
