@@ -405,6 +405,20 @@ _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN16_GRU_WIDE_M64 = dataclasses.replace(
     chain=16,
 )
 
+# `-chain8-gru-w128` with a memory of 128, the ceiling GRU's width. The ceiling at
+# InFuser's own memory (results/ceiling) scored 0.692 with 16 numbers on 16
+# control steps, where InFuser scored 0.734, and 0.864 with a GRU of 128 on the
+# same 16 steps: at a memory of 16 the memory is the limit, not the images.
+# Chains stay at 8, which train faster than 16 (2.0-2.9 steps/s against
+# 1.6-2.5), and the budget is 7200 s, as the held-out loss was still falling at
+# the end of the 5400 s runs.
+_CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE_M128 = dataclasses.replace(
+    _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE,
+    name="cpu-converged-b64-proprio-dart-chain8-gru-w128-m128",
+    memory=128,
+    max_seconds=7200.0,
+)
+
 # The perception split: `-chain8` with the ball's position and velocity in the
 # high-rate stream as well (`ball_in_stream`, privileged: a real robot would not
 # have it). The feed-forward ceiling, which reads those from privileged state,
@@ -443,6 +457,7 @@ PRESETS = {
         _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU,
         _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE,
         _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN16_GRU_WIDE_M64,
+        _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE_M128,
         _CPU_CONVERGED_B64_PROPRIO_BALL_DART_CHAIN,
         # The image-resolution ablation: `cpu` on the full 64 px images.
         dataclasses.replace(_CPU, name="cpu-fullres", pool=1),
