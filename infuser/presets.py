@@ -396,8 +396,9 @@ _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE = dataclasses.replace(
 # GRU (hidden 128) went from 0.769 trained on segments of 2 intervals to 0.864 on
 # 8 and 0.955 through whole episodes (results/ceiling), where InFuser's memory is
 # 16 wide on chains of 8. Its T0 spent the budget at step 12232, reached the
-# wider run's held-out loss in fewer steps, and scored 0.706 against 0.734: the
-# memory's width and depth are not what holds InFuser under 0.85 either.
+# other run's held-out loss in fewer steps, and scored 0.706 against 0.734,
+# where the ceiling at the same memory, width and chain reached 0.822: at 64,
+# InFuser stays 0.12 below perfect perception.
 _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN16_GRU_WIDE_M64 = dataclasses.replace(
     _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE,
     name="cpu-converged-b64-proprio-dart-chain16-gru-w128-m64",
@@ -407,8 +408,9 @@ _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN16_GRU_WIDE_M64 = dataclasses.replace(
 
 # `-chain8-gru-w128` with a memory of 128, the ceiling GRU's width. The ceiling at
 # InFuser's own memory (results/ceiling) scored 0.692 with 16 numbers on 16
-# control steps, where InFuser scored 0.734, and 0.864 with a GRU of 128 on the
-# same 16 steps: at a memory of 16 the memory is the limit, not the images.
+# control steps, where InFuser scored 0.734: at a memory of 16 the memory is the
+# limit, not the images. A GRU of 128 on the same 16 steps (under an MLP of 256)
+# reached 0.864.
 # Chains stay at 8, which train faster than 16 (2.0-2.9 steps/s against
 # 1.6-2.5), and the budget is 7200 s, as the held-out loss was still falling at
 # the end of the 5400 s runs.
