@@ -410,10 +410,9 @@ _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN16_GRU_WIDE_M64 = dataclasses.replace(
 # InFuser's own memory (results/ceiling) scored 0.692 with 16 numbers on 16
 # control steps, where InFuser scored 0.734: at a memory of 16 the memory is the
 # limit, not the images. A GRU of 128 on the same 16 steps (under an MLP of 256)
-# reached 0.864.
-# Chains stay at 8, which train faster than 16 (2.0-2.9 steps/s against
-# 1.6-2.5), and the budget is 7200 s, as the held-out loss was still falling at
-# the end of the 5400 s runs.
+# reached 0.864. Chains stay at 8, which train faster than 16 (2.0-2.9 steps/s
+# against 1.6-2.5), and the budget is 7200 s, as the held-out loss was still
+# falling at the end of the 5400 s runs.
 _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE_M128 = dataclasses.replace(
     _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE,
     name="cpu-converged-b64-proprio-dart-chain8-gru-w128-m128",
