@@ -412,7 +412,9 @@ _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN16_GRU_WIDE_M64 = dataclasses.replace(
 # limit, not the images. A GRU of 128 on the same 16 steps (under an MLP of 256)
 # reached 0.864. Chains stay at 8, which train faster than 16 (2.0-2.9 steps/s
 # against 1.6-2.5), and the budget is 7200 s, as the held-out loss was still
-# falling at the end of the 5400 s runs.
+# falling at the end of the 5400 s runs. Its T0 fitted 20746 steps and scored
+# 0.748 against 0.734, half a standard error: InFuser stays 0.12 under the
+# ceiling's GRU of the same width.
 _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE_M128 = dataclasses.replace(
     _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE,
     name="cpu-converged-b64-proprio-dart-chain8-gru-w128-m128",
