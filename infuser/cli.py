@@ -30,11 +30,12 @@ from .diagnose import (
     train_ceiling,
 )
 from .diagnose import rollouts as ceiling_rollouts
-from .ensemble import load_policy
-from .evaluate import evaluate_checkpoint, expert_rollouts, summarise
+from .ensemble import load_policy, member
+from .evaluate import evaluate_checkpoint, expert_rollouts, policy_rollouts, summarise
 from .executors import EXECUTORS, make_executor
 from .experiment import Grid, check_drop_modes, parse_models
 from .experts import check_expert_for, make_expert
+from .memory_probe import HIDDEN, interval_memories, probe_r2
 from .presets import PRESETS, get_preset
 from .restore import keep as keep_grid
 from .restore import restore as restore_grids
@@ -252,7 +253,10 @@ def cmd_eval(args) -> dict[str, Any]:
         raise SystemExit(str(e)) from None
     size = header["policy"]["image_shape"][0]
     env_cfg = dataclasses.replace(
-        envs.default_config(args.env), T=args.T, p_drop=args.p_drop, image_size=size
+        _with_options(envs.default_config(args.env), args.option),
+        T=args.T,
+        p_drop=args.p_drop,
+        image_size=size,
     )
 
     def make_env():
@@ -741,6 +745,92 @@ def cmd_diagnose_hidden(args) -> list[dict[str, Any]]:
     return rows
 
 
+def cmd_diagnose_memory(args) -> dict[str, Any]:
+    try:
+        ensemble, header = load_policy(args.checkpoint)
+    except CheckpointError as e:
+        raise SystemExit(str(e)) from None
+    if not header["policy"]["memory"]:
+        raise ValueError(
+            f"{args.checkpoint}: its policy has no memory across intervals "
+            "(PolicyConfig.memory is 0); there is nothing to ablate or probe."
+        )
+    if args.rollouts < 5:
+        raise ValueError(
+            f"--rollouts must be at least 5 (5 folds); got {args.rollouts}."
+        )
+    env, T = args.env, args.T
+    env_cfg = dataclasses.asdict(
+        dataclasses.replace(
+            _with_options(envs.default_config(env), args.option),
+            T=T,
+            p_drop=0.0,
+            image_size=header["policy"]["image_shape"][0],
+        )
+    )
+
+    def make_env():
+        return envs.make(env, **env_cfg)
+
+    # The grid's evaluation seeds: the figure with memory is the T0's final one.
+    seeds = seed_ranges.seeds(seed_ranges.GRID_EVAL, args.rollouts)
+    hidden = HIDDEN.get(env, ())
+    probe_env = make_env()
+    targets = np.array(
+        [[probe_env.reset(seed=s)[1]["privileged"][k] for k in hidden] for s in seeds]
+    ).reshape(len(seeds), len(hidden))
+    cut = envs.success_threshold(env)
+    members = range(header["ensemble"]) if args.members is None else args.members
+    if any(not 0 <= i < header["ensemble"] for i in members):
+        raise ValueError(
+            f"--members are indices into the checkpoint's {header['ensemble']} "
+            f"members; got {list(members)}."
+        )
+    rows = []
+    for i in members:
+        policy = member(ensemble, i)
+        rolls, frames = policy_rollouts(make_env, policy, seeds, record=len(seeds))
+        kept = summarise(rolls, cut)
+        forgot = summarise(
+            policy_rollouts(make_env, policy, seeds, forget_memory=True)[0], cut
+        )
+        row: dict[str, Any] = {"member": i, "with_memory": kept, "forgotten": forgot}
+        probes: list[dict[str, Any]] = []
+        for j, (which, mem) in interval_memories(frames, T, args.intervals).items():
+            if hidden and len(which) >= 5:
+                r2 = probe_r2(mem, targets[which]).tolist()
+                named = dict(zip(hidden, r2, strict=True))
+                probes.append({"interval": j, "episodes": len(which), "r2": named})
+        row["probe"] = probes
+        rows.append(row)
+        console.print(
+            f"member {i}: r_max {kept['r_max_mean']:.3f} with its memory, "
+            f"{forgot['r_max_mean']:.3f} with every interval's memory empty "
+            f"(success {kept['success']:.2f} / {forgot['success']:.2f}, "
+            f"{len(seeds)} rollouts)"
+        )
+        for p in probes:
+            r2s = "  ".join(f"{k} {v:.2f}" for k, v in p["r2"].items())
+            console.print(
+                f"  interval {p['interval']:>3} ({p['episodes']} episodes): "
+                f"held-out R² {r2s}"
+            )
+    result = {
+        "env": env,
+        "env_config": env_cfg,
+        "checkpoint": str(args.checkpoint),
+        "memory": header["policy"]["memory"],
+        "memory_cell": header["policy"].get("memory_cell"),
+        "rollouts_per_member": len(seeds),
+        "hidden": list(hidden),
+        "probe": "ridge 0.01, 5 contiguous folds over episodes, standardised memory",
+        "members": rows,
+    }
+    if args.out:
+        write_json_atomic(Path(args.out), result)
+    return result
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="infuser", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -941,6 +1031,14 @@ def _add_eval(sub: Any) -> None:
         metavar="K",
         help="write a GIF of the first K rollouts",
     )
+    e.add_argument(
+        "--option",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="an environment config field (repeatable), as the checkpoint's data "
+        "was collected with, e.g. proprio_in_stream=true for vbic",
+    )
     e.set_defaults(func=cmd_eval)
 
 
@@ -1116,6 +1214,36 @@ def _add_diagnose(sub: Any) -> None:
     dh.add_argument("--episodes", type=int, default=200)
     dh.add_argument("--out", default=None, help="write the figures as JSON")
     dh.set_defaults(func=cmd_diagnose_hidden)
+    dm = ds.add_parser(
+        "memory",
+        help="a checkpoint's memory across intervals: r_max with it and with it "
+        "emptied at every image, and how much of the episode's hidden parameters "
+        "a linear probe reads from it",
+    )
+    dm.add_argument("--checkpoint", required=True)
+    dm.add_argument("--env", required=True, choices=envs.names())
+    dm.add_argument("--T", type=int, default=2)
+    dm.add_argument(
+        "--option",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="an environment config field (repeatable), as the checkpoint's data "
+        "was collected with, e.g. proprio_in_stream=true for vbic",
+    )
+    dm.add_argument("--rollouts", type=int, default=100, help="per member")
+    dm.add_argument(
+        "--members", type=int, nargs="+", default=None, help="default: every member"
+    )
+    dm.add_argument(
+        "--intervals",
+        type=int,
+        nargs="+",
+        default=[1, 2, 5, 10, 20, 40],
+        help="interval indices at which the memory is probed",
+    )
+    dm.add_argument("--out", default=None, help="write the figures as JSON")
+    dm.set_defaults(func=cmd_diagnose_memory)
 
 
 def _add_demo(sub: Any) -> None:

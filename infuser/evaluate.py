@@ -95,11 +95,15 @@ def policy_rollouts(
     *,
     drop_mode: str = "stale",
     record: int = 0,
+    forget_memory: bool = False,
 ) -> tuple[list[Rollout], list[list[dict[str, Any]]]]:
     """Roll out `policy` in len(seeds) environments in lockstep. An interval restarts
     on a delivered image, or (drop_mode "stale") when an image was due (every
-    `T` control steps of the environment's config) and dropped. Returns the
-    rollouts and, for the first `record` of them, per-step frames."""
+    `T` control steps of the environment's config) and dropped. With
+    `forget_memory`, every interval starts from an empty memory, as an episode's
+    first does: the policy's own memory ablated. Returns the rollouts and, for the
+    first `record` of them, per-step frames (with the memory the step's interval
+    started from)."""
     if drop_mode not in DROP_MODES:
         raise ValueError(f"drop_mode must be 'stale' or 'continue', got {drop_mode!r}.")
     spec = policy.config.action
@@ -137,7 +141,7 @@ def policy_rollouts(
         tau = (np.stack([o["x_t"] for o in obs]) - t0[:, None]) / dt
         args = (
             jnp.asarray(restart),
-            jnp.full(B, k == 0),
+            jnp.full(B, k == 0 or forget_memory),
             jnp.asarray(tau, jnp.float32),
             jnp.asarray(x),
         )
@@ -156,6 +160,7 @@ def policy_rollouts(
                         "x": obs[b]["x"],
                         "x_t": obs[b]["x_t"],
                         "action": act[b],
+                        "memory": np.asarray(carry.memory[b]),
                     }
                 )
             try:
@@ -196,11 +201,13 @@ def evaluate_checkpoint(
     drop_mode: str = "stale",
     members: Sequence[int] | None = None,
     record: int = 0,
+    forget_memory: bool = False,
 ) -> list[tuple[list[Rollout], list[list[dict[str, Any]]]]]:
     """The one way a checkpoint is evaluated: each member (all by default) of the
     ensemble at `path` rolled out on `seeds` in `env` built from `env_config` (its
     `T` is the image period, its `p_drop` the drops). Every member meets the same
-    episodes. The first member evaluated records `record` rollouts' frames."""
+    episodes. The first member evaluated records `record` rollouts' frames;
+    `forget_memory` as for `policy_rollouts`."""
     ensemble, header = load_policy(path)
 
     def make_env() -> Any:
@@ -215,6 +222,7 @@ def evaluate_checkpoint(
                 seeds,
                 drop_mode=drop_mode,
                 record=record if k == 0 else 0,
+                forget_memory=forget_memory,
             )
         )
     return out

@@ -36,6 +36,8 @@ def test_cli_train_and_eval(tmp_path, capsys):
             "16",
             "--eval-every",
             "2",
+            "--memory",
+            "2",
             "--out",
             str(run),
         ]
@@ -57,19 +59,35 @@ def test_cli_train_and_eval(tmp_path, capsys):
             "2",
             "--video",
             "1",
+            "--option",
+            "max_steps=20",
         ]
     )
     assert code == 0
     result = json.loads((run / "eval.json").read_text())
     assert len(result["members"]) == 2 and result["T"] == 4
-    assert len(result["members"][0]["per_rollout"]) == 2
+    assert [r["steps"] for r in result["members"][0]["per_rollout"]] == [20, 20]
     assert (run / "rollouts.gif").stat().st_size > 1000
+    capsys.readouterr()
+    out = tmp_path / "memory.json"
+    args = ["diagnose", "memory", "--env", "oscillator", "--option", "max_steps=20"]
+    args += ["--checkpoint", str(run / "checkpoint.ckpt"), "--rollouts", "5"]
+    assert main([*args, "--members", "1", "--out", str(out)]) == 0
+    result = json.loads(out.read_text())
+    assert [m["member"] for m in result["members"]] == [1]
+    row = result["members"][0]
+    assert row["with_memory"]["rollouts"] == row["forgotten"]["rollouts"] == 5
+    assert row["probe"] == []  # the oscillator hides no parameter
+    printed = " ".join(capsys.readouterr().out.split())
+    assert "with every interval's memory empty" in printed
+    assert main([*args, "--members", "2"]) == 2
+    assert "indices into the checkpoint's 2 members" in capsys.readouterr().out
     (tmp_path / "junk.ckpt").write_bytes(b"junk")
     with pytest.raises(SystemExit, match="not an infuser checkpoint"):
         main(["eval", "--checkpoint", str(tmp_path / "junk.ckpt")])
 
 
-def test_demo_runs_end_to_end(tmp_path):
+def test_demo_runs_end_to_end(tmp_path, capsys):
     out = tmp_path / "demo"
     code = main(
         [
@@ -98,6 +116,9 @@ def test_demo_runs_end_to_end(tmp_path):
     t4 = json.loads((out / "eval_T4" / "eval.json").read_text())
     assert t4["checkpoint"].endswith("finetune_T4/checkpoint.ckpt")
     assert (out / "eval_T2" / "rollouts.gif").is_file()
+    args = ["diagnose", "memory", "--env", "oscillator", "--checkpoint"]
+    assert main([*args, t4["checkpoint"]]) == 2
+    assert "has no memory across intervals" in capsys.readouterr().out
 
 
 def test_expert_eval_writes_its_figures(tmp_path, capsys):

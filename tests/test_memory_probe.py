@@ -1,0 +1,99 @@
+"""`infuser diagnose memory`: the memory ablation and the linear probe.
+
+The probe is checked against analytic R²: a target read exactly from the memory
+(1), a target buried in noise of equal variance (1/2), a target independent of it
+(about 0). The ablation is checked against what it claims: every interval starts
+from the empty memory an episode's first interval starts from, so the first
+interval acts as with memory and the memory is zero throughout.
+"""
+
+import inspect
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from infuser import envs
+from infuser.actions import ActionSpec
+from infuser.evaluate import policy_rollouts
+from infuser.memory_probe import interval_memories, probe_r2
+
+from .helpers import tiny_policy
+from .test_memory import _loud
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), m=st.integers(2, 12), p=st.integers(1, 3))
+def test_a_target_the_memory_holds_linearly_is_read_exactly(seed, m, p):
+    rng = np.random.default_rng(seed)
+    targets = rng.normal(size=(200, p)) * rng.uniform(0.1, 10.0, p)
+    # A random invertible mix of the targets and unrelated channels, shifted.
+    memory = np.concatenate([targets, rng.normal(size=(200, m))], 1)
+    memory = memory @ rng.normal(size=(m + p, m + p)) + rng.normal(size=m + p)
+    assert probe_r2(memory, targets, ridge=1e-9) == pytest.approx(np.ones(p), abs=1e-6)
+
+
+def test_a_target_in_noise_of_its_own_variance_has_r2_one_half():
+    # The best linear predictor of y from y + e (var e = var y) explains half of
+    # var y; an independent target, none of it.
+    rng = np.random.default_rng(0)
+    y = rng.normal(size=(4000, 1))
+    memory = np.concatenate([y + rng.normal(size=y.shape), rng.normal(size=y.shape)], 1)
+    independent = rng.normal(size=y.shape)
+    r2 = probe_r2(memory, np.concatenate([y, independent], 1))
+    assert r2[0] == pytest.approx(0.5, abs=0.04)
+    assert -0.01 < r2[1] < 0.01
+
+
+def test_the_probe_refuses_what_it_cannot_fit():
+    # The suite's typechecker refuses mismatched shapes before the function runs;
+    # unwrapped, the function gives the error a user meets.
+    with pytest.raises(ValueError, match=r"memory \[E, m\] and targets \[E, p\]"):
+        inspect.unwrap(probe_r2)(np.zeros((10, 3)), np.zeros((9, 1)))
+    with pytest.raises(ValueError, match="folds must be in"):
+        probe_r2(np.zeros((3, 3)), np.zeros((3, 1)))
+    with pytest.raises(ValueError, match="finite"):
+        probe_r2(np.full((10, 3), np.nan), np.zeros((10, 1)))
+
+
+def test_interval_memories_take_each_interval_start_of_the_rollouts_that_reach_it():
+    frames = [
+        [{"memory": np.array([b, k], float)} for k in range(n)]
+        for b, n in enumerate((10, 4, 7))
+    ]
+    got = interval_memories(frames, 3, [1, 2, 3, 9])
+    assert sorted(got) == [1, 2, 3]
+    which, mem = got[2]
+    np.testing.assert_array_equal(which, [0, 2])
+    np.testing.assert_array_equal(mem, [[0, 6], [2, 6]])
+    np.testing.assert_array_equal(got[3][0], [0])
+
+
+def test_forgetting_the_memory_starts_every_interval_as_an_episode_starts(getkey):
+    policy = _loud(
+        tiny_policy(
+            "infuser",
+            getkey(),
+            image_shape=(16, 16, 3),
+            sensor_dim=4,
+            samples_per_step=10,
+            action=ActionSpec(2),
+            memory=3,
+            memory_cell="gru",
+        )
+    )
+
+    def make_env():
+        return envs.make("oscillator", T=3, max_steps=15)
+
+    seeds = [5, 6]
+    _, kept = policy_rollouts(make_env, policy, seeds, record=2)
+    _, forgot = policy_rollouts(make_env, policy, seeds, record=2, forget_memory=True)
+    for a, b in zip(kept, forgot, strict=True):
+        assert all(np.all(f["memory"] == 0) for f in b)
+        assert np.abs(a[3]["memory"]).max() > 1e-3
+        # The first interval has no memory either way; the next ones differ.
+        for k in range(3):
+            np.testing.assert_array_equal(a[k]["action"], b[k]["action"])
+        assert not np.allclose(a[3]["action"], b[3]["action"], atol=1e-4)
