@@ -35,7 +35,7 @@ from .evaluate import evaluate_checkpoint, expert_rollouts, policy_rollouts, sum
 from .executors import EXECUTORS, make_executor
 from .experiment import Grid, check_drop_modes, parse_models
 from .experts import check_expert_for, make_expert
-from .memory_probe import HIDDEN, interval_memories, probe_r2
+from .memory_probe import HIDDEN, RIDGE, interval_memories, probe_r2
 from .presets import PRESETS, get_preset
 from .restore import keep as keep_grid
 from .restore import restore as restore_grids
@@ -246,18 +246,23 @@ def cmd_import_lerobot(args) -> dict[str, Any]:
     return stats
 
 
+def _checkpoint_env(args, header: dict[str, Any], p_drop: float) -> Any:
+    """The config of --env with each --option, at --T and `p_drop`, rendering at
+    the checkpoint's image size."""
+    return dataclasses.replace(
+        _with_options(envs.default_config(args.env), args.option),
+        T=args.T,
+        p_drop=p_drop,
+        image_size=header["policy"]["image_shape"][0],
+    )
+
+
 def cmd_eval(args) -> dict[str, Any]:
     try:
         _, header = load_policy(args.checkpoint)
     except CheckpointError as e:
         raise SystemExit(str(e)) from None
-    size = header["policy"]["image_shape"][0]
-    env_cfg = dataclasses.replace(
-        _with_options(envs.default_config(args.env), args.option),
-        T=args.T,
-        p_drop=args.p_drop,
-        image_size=size,
-    )
+    env_cfg = _checkpoint_env(args, header, p_drop=args.p_drop)
 
     def make_env():
         return envs.make(args.env, **dataclasses.asdict(env_cfg))
@@ -760,14 +765,7 @@ def cmd_diagnose_memory(args) -> dict[str, Any]:
             f"--rollouts must be at least 5 (5 folds); got {args.rollouts}."
         )
     env, T = args.env, args.T
-    env_cfg = dataclasses.asdict(
-        dataclasses.replace(
-            _with_options(envs.default_config(env), args.option),
-            T=T,
-            p_drop=0.0,
-            image_size=header["policy"]["image_shape"][0],
-        )
-    )
+    env_cfg = dataclasses.asdict(_checkpoint_env(args, header, p_drop=0.0))
 
     def make_env():
         return envs.make(env, **env_cfg)
@@ -823,7 +821,8 @@ def cmd_diagnose_memory(args) -> dict[str, Any]:
         "memory_cell": header["policy"].get("memory_cell"),
         "rollouts_per_member": len(seeds),
         "hidden": list(hidden),
-        "probe": "ridge 0.01, 5 contiguous folds over episodes, standardised memory",
+        "probe": f"ridge {RIDGE} per row, 5 contiguous folds over episodes, "
+        "standardised memory",
         "members": rows,
     }
     if args.out:
@@ -964,15 +963,19 @@ def _add_collect(sub: Any) -> None:
         default=None,
         help="a named expert for the env (vbic-blind); default: the env's own",
     )
-    c.add_argument(
+    _add_option(c)
+    c.set_defaults(func=cmd_collect)
+
+
+def _add_option(p: Any, which: str = "") -> None:
+    p.add_argument(
         "--option",
         action="append",
         default=[],
         metavar="NAME=VALUE",
-        help="an environment config field (repeatable), e.g. "
+        help=f"an environment config field (repeatable), {which}e.g. "
         "proprio_in_stream=true for vbic",
     )
-    c.set_defaults(func=cmd_collect)
 
 
 def _add_lerobot(sub: Any) -> None:
@@ -1031,14 +1034,7 @@ def _add_eval(sub: Any) -> None:
         metavar="K",
         help="write a GIF of the first K rollouts",
     )
-    e.add_argument(
-        "--option",
-        action="append",
-        default=[],
-        metavar="NAME=VALUE",
-        help="an environment config field (repeatable), as the checkpoint's data "
-        "was collected with, e.g. proprio_in_stream=true for vbic",
-    )
+    _add_option(e, "as the checkpoint's data was collected with, ")
     e.set_defaults(func=cmd_eval)
 
 
@@ -1223,14 +1219,7 @@ def _add_diagnose(sub: Any) -> None:
     dm.add_argument("--checkpoint", required=True)
     dm.add_argument("--env", required=True, choices=envs.names())
     dm.add_argument("--T", type=int, default=2)
-    dm.add_argument(
-        "--option",
-        action="append",
-        default=[],
-        metavar="NAME=VALUE",
-        help="an environment config field (repeatable), as the checkpoint's data "
-        "was collected with, e.g. proprio_in_stream=true for vbic",
-    )
+    _add_option(dm, "as the checkpoint's data was collected with, ")
     dm.add_argument("--rollouts", type=int, default=100, help="per member")
     dm.add_argument(
         "--members", type=int, nargs="+", default=None, help="default: every member"

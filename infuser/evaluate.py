@@ -201,13 +201,11 @@ def evaluate_checkpoint(
     drop_mode: str = "stale",
     members: Sequence[int] | None = None,
     record: int = 0,
-    forget_memory: bool = False,
 ) -> list[tuple[list[Rollout], list[list[dict[str, Any]]]]]:
     """The one way a checkpoint is evaluated: each member (all by default) of the
     ensemble at `path` rolled out on `seeds` in `env` built from `env_config` (its
     `T` is the image period, its `p_drop` the drops). Every member meets the same
-    episodes. The first member evaluated records `record` rollouts' frames;
-    `forget_memory` as for `policy_rollouts`."""
+    episodes. The first member evaluated records `record` rollouts' frames."""
     ensemble, header = load_policy(path)
 
     def make_env() -> Any:
@@ -222,7 +220,6 @@ def evaluate_checkpoint(
                 seeds,
                 drop_mode=drop_mode,
                 record=record if k == 0 else 0,
-                forget_memory=forget_memory,
             )
         )
     return out

@@ -21,13 +21,16 @@ from jaxtyping import Float
 # single interval.
 HIDDEN = {"vbic": ("ball_mass", "string_length")}
 
+# The probe's penalty, per training row, on standardised memory.
+RIDGE = 1e-2
+
 
 def probe_r2(
     memory: Float[np.ndarray, "E m"],
     targets: Float[np.ndarray, "E p"],
     *,
     folds: int = 5,
-    ridge: float = 1e-2,
+    ridge: float = RIDGE,
 ) -> Float[np.ndarray, " p"]:
     """Held-out R² of each target column under a ridge regression from `memory`
     (one row per episode), over `folds` contiguous folds of the episodes. The
