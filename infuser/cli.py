@@ -773,10 +773,12 @@ def cmd_diagnose_memory(args) -> dict[str, Any]:
     # The grid's evaluation seeds: the figure with memory is the T0's final one.
     seeds = seed_ranges.seeds(seed_ranges.GRID_EVAL, args.rollouts)
     hidden = HIDDEN.get(env, ())
-    probe_env = make_env()
+    # The parameters are drawn at reset, before anything is rendered.
+    probe_env = envs.make(env, **{**env_cfg, "render": False})
     targets = np.array(
         [[probe_env.reset(seed=s)[1]["privileged"][k] for k in hidden] for s in seeds]
     ).reshape(len(seeds), len(hidden))
+    probe_env.close()
     cut = envs.success_threshold(env)
     members = range(header["ensemble"]) if args.members is None else args.members
     if any(not 0 <= i < header["ensemble"] for i in members):

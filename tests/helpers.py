@@ -32,6 +32,17 @@ def tiny_policy(model: str, key, **fields):
     return make_policy(tiny_config(model, **fields), key=key)
 
 
+def oscillator_policy(model: str, key, **fields):
+    """A tiny policy shaped for the oscillator environment's observations."""
+    base = dict(
+        image_shape=(16, 16, 3),
+        sensor_dim=4,
+        samples_per_step=10,
+        action=ActionSpec(2),
+    )
+    return tiny_policy(model, key, **{**base, **fields})
+
+
 def window_inputs(cfg: PolicyConfig, T: int, key, jitter: float = 0.0):
     """A random image and (T-1) * N + 1 samples on a regular (or jittered) grid."""
     N = cfg.samples_per_step

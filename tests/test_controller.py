@@ -6,7 +6,7 @@ import pytest
 from infuser.controller import Controller
 from infuser.policies import flow
 
-from .helpers import tiny_policy, window_inputs
+from .helpers import oscillator_policy, tiny_policy, window_inputs
 
 DT = 0.02
 
@@ -213,18 +213,9 @@ def test_batched_evaluation_matches_the_controller(drop_mode, memory, getkey):
     paths over the same policy; on the same episodes they must act the same (with
     memory too: both chain it over restarts, stale ones included)."""
     from infuser import envs
-    from infuser.actions import ActionSpec
     from infuser.evaluate import policy_rollouts
 
-    policy = tiny_policy(
-        "infuser",
-        getkey(),
-        image_shape=(16, 16, 3),
-        sensor_dim=4,
-        samples_per_step=10,
-        action=ActionSpec(2),
-        memory=memory,
-    )
+    policy = oscillator_policy("infuser", getkey(), memory=memory)
 
     def make_env():
         return envs.make("oscillator", T=3, p_drop=0.3, max_steps=15)
@@ -259,16 +250,8 @@ def test_batched_evaluation_matches_the_controller(drop_mode, memory, getkey):
 
 def test_evaluation_refuses_an_environment_at_another_sample_rate(getkey):
     from infuser import envs
-    from infuser.actions import ActionSpec
     from infuser.evaluate import policy_rollouts
 
-    policy = tiny_policy(
-        "sb",
-        getkey(),
-        image_shape=(16, 16, 3),
-        sensor_dim=4,
-        samples_per_step=5,
-        action=ActionSpec(2),
-    )
+    policy = oscillator_policy("sb", getkey(), samples_per_step=5)
     with pytest.raises(ValueError, match="trained on 5 .* this environment sends 10"):
         policy_rollouts(lambda: envs.make("oscillator"), policy, [0])

@@ -15,11 +15,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from infuser import envs
-from infuser.actions import ActionSpec
 from infuser.evaluate import policy_rollouts
 from infuser.memory_probe import interval_memories, probe_r2
 
-from .helpers import tiny_policy
+from .helpers import oscillator_policy
 from .test_memory import _loud
 
 
@@ -71,18 +70,7 @@ def test_interval_memories_take_each_interval_start_of_the_rollouts_that_reach_i
 
 
 def test_forgetting_the_memory_starts_every_interval_as_an_episode_starts(getkey):
-    policy = _loud(
-        tiny_policy(
-            "infuser",
-            getkey(),
-            image_shape=(16, 16, 3),
-            sensor_dim=4,
-            samples_per_step=10,
-            action=ActionSpec(2),
-            memory=3,
-            memory_cell="gru",
-        )
-    )
+    policy = _loud(oscillator_policy("infuser", getkey(), memory=3, memory_cell="gru"))
 
     def make_env():
         return envs.make("oscillator", T=3, max_steps=15)
