@@ -422,6 +422,19 @@ _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE_M128 = dataclasses.replace(
     max_seconds=7200.0,
 )
 
+# `-chain8-gru-w128-m128` on 3000 episodes. That run ended at train loss
+# 0.002-0.004 and held-out loss 0.016 after 41 epochs of 1000 episodes: it had
+# learnt the training episodes far better than new ones. The ceiling's MLP had
+# gone from success 0.38 on 200 episodes to 0.58 on 1000 (issue 15). The first
+# 1000 episodes are `-m128`'s (collection seeds run in order), and the budget
+# is 5400 s, against `-m128`'s 7200, so that a gain is the data's.
+_CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE_M128_3000 = dataclasses.replace(
+    _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE_M128,
+    name="cpu-converged-b64-proprio-dart-chain8-gru-w128-m128-3000ep",
+    episodes=3000,
+    max_seconds=5400.0,
+)
+
 # The perception split: `-chain8` with the ball's position and velocity in the
 # high-rate stream as well (`ball_in_stream`, privileged: a real robot would not
 # have it). The feed-forward ceiling, which reads those from privileged state,
@@ -461,6 +474,7 @@ PRESETS = {
         _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE,
         _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN16_GRU_WIDE_M64,
         _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE_M128,
+        _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE_M128_3000,
         _CPU_CONVERGED_B64_PROPRIO_BALL_DART_CHAIN,
         # The image-resolution ablation: `cpu` on the full 64 px images.
         dataclasses.replace(_CPU, name="cpu-fullres", pool=1),
