@@ -35,7 +35,7 @@ from .evaluate import evaluate_checkpoint, expert_rollouts, policy_rollouts, sum
 from .executors import EXECUTORS, make_executor
 from .experiment import Grid, check_drop_modes, parse_models
 from .experts import check_expert_for, make_expert
-from .memory_probe import HIDDEN, RIDGE, interval_memories, probe_r2
+from .memory_probe import FOLDS, HIDDEN, RIDGES, interval_memories, probe_r2
 from .presets import PRESETS, get_preset
 from .restore import keep as keep_grid
 from .restore import restore as restore_grids
@@ -797,8 +797,10 @@ def cmd_diagnose_memory(args) -> dict[str, Any]:
         row: dict[str, Any] = {"member": i, "with_memory": kept, "forgotten": forgot}
         probes: list[dict[str, Any]] = []
         for j, (which, mem) in interval_memories(frames, T, args.intervals).items():
-            if hidden and len(which) >= 5:
-                r2 = probe_r2(mem, targets[which]).tolist()
+            if hidden and len(which) >= FOLDS**2:
+                r2 = probe_r2(
+                    mem, targets[which], folds=FOLDS, ridge=args.ridge
+                ).tolist()
                 named = dict(zip(hidden, r2, strict=True))
                 probes.append({"interval": j, "episodes": len(which), "r2": named})
         row["probe"] = probes
@@ -823,8 +825,13 @@ def cmd_diagnose_memory(args) -> dict[str, Any]:
         "memory_cell": header["policy"].get("memory_cell"),
         "rollouts_per_member": len(seeds),
         "hidden": list(hidden),
-        "probe": f"ridge {RIDGE} per row, 5 contiguous folds over episodes, "
-        "standardised memory",
+        "probe": (
+            f"ridge {args.ridge} per row"
+            if args.ridge is not None
+            else f"ridge per row chosen per target from {list(RIDGES)} by "
+            f"{FOLDS}-fold cross-validation within each training fold"
+        )
+        + f", {FOLDS} contiguous folds over episodes, standardised memory",
         "members": rows,
     }
     if args.out:
@@ -1232,6 +1239,13 @@ def _add_diagnose(sub: Any) -> None:
         nargs="+",
         default=[1, 2, 5, 10, 20, 40],
         help="interval indices at which the memory is probed",
+    )
+    dm.add_argument(
+        "--ridge",
+        type=float,
+        default=None,
+        help="the probe's penalty per training row (default: chosen by inner "
+        "cross-validation)",
     )
     dm.add_argument("--out", default=None, help="write the figures as JSON")
     dm.set_defaults(func=cmd_diagnose_memory)

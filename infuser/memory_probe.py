@@ -21,21 +21,27 @@ from jaxtyping import Float
 # single interval.
 HIDDEN = {"vbic": ("ball_mass", "string_length")}
 
-# The probe's penalty, per training row, on standardised memory.
-RIDGE = 1e-2
+# The penalties the probe chooses from, per training row, on standardised memory:
+# 16 or 128 numbers on about 100 episodes overfit under a fixed small one, and
+# the inner cross-validation picks the one that predicts best on rows it has not
+# fitted, per target.
+RIDGES = (1e-4, 1e-3, 1e-2, 1e-1, 1.0, 10.0, 100.0)
+FOLDS = 5
 
 
 def probe_r2(
     memory: Float[np.ndarray, "E m"],
     targets: Float[np.ndarray, "E p"],
     *,
-    folds: int = 5,
-    ridge: float = RIDGE,
+    folds: int = FOLDS,
+    ridge: float | None = None,
 ) -> Float[np.ndarray, " p"]:
     """Held-out R² of each target column under a ridge regression from `memory`
     (one row per episode), over `folds` contiguous folds of the episodes. The
     features are standardised on each training fold (a constant one is left at
-    zero) and the penalty is `ridge` times the number of training rows."""
+    zero) and the penalty is `ridge` times the number of training rows; None:
+    chosen from `RIDGES` for each target by a `folds`-fold cross-validation within
+    each training fold, so the held-out fold never informs its own penalty."""
     memory = np.asarray(memory, np.float64)
     targets = np.asarray(targets, np.float64)
     if memory.ndim != 2 or targets.ndim != 2 or len(memory) != len(targets):
@@ -43,26 +49,70 @@ def probe_r2(
             f"probe_r2 takes memory [E, m] and targets [E, p] with the same E; got "
             f"{memory.shape} and {targets.shape}."
         )
-    if not 2 <= folds <= len(memory):
+    # The inner cross-validation splits each training fold `folds` ways again.
+    least = folds if ridge is not None else folds * folds
+    if folds < 2 or least > len(memory):
         raise ValueError(
-            f"folds must be in [2, {len(memory)}] for {len(memory)} episodes; got "
-            f"{folds}."
+            f"folds must be at least 2, and {len(memory)} episodes must number at "
+            f"least folds (folds squared with the penalty chosen by inner "
+            f"cross-validation); got {folds}."
         )
     if not (np.isfinite(memory).all() and np.isfinite(targets).all()):
         raise ValueError("probe_r2 takes finite memory and targets.")
-    predicted = np.empty_like(targets)
-    for test in np.array_split(np.arange(len(memory)), folds):
-        train = np.setdiff1d(np.arange(len(memory)), test)
-        mu, sd = memory[train].mean(0), memory[train].std(0)
-        sd = np.where(sd > 1e-12, sd, np.inf)
-        X = (memory[train] - mu) / sd
-        y_mu = targets[train].mean(0)
-        A = X.T @ X + ridge * len(train) * np.eye(X.shape[1])
-        w = np.linalg.solve(A, X.T @ (targets[train] - y_mu))
-        predicted[test] = ((memory[test] - mu) / sd) @ w + y_mu
+    if ridge is None:
+        predicted = np.empty_like(targets)
+        for train, test in _folds(len(memory), folds):
+            sse = np.stack(
+                [
+                    _squared_errors(memory[train], targets[train], folds, r)
+                    for r in RIDGES
+                ]
+            )
+            best = np.asarray(RIDGES)[np.argmin(sse, 0)]
+            for c, r in enumerate(best):
+                predicted[test, c] = _ridge_predict(
+                    memory[train], targets[train][:, c : c + 1], memory[test], r
+                )[:, 0]
+    else:
+        predicted = _cross_predict(memory, targets, folds, ridge)
     residual = ((targets - predicted) ** 2).sum(0)
     total = ((targets - targets.mean(0)) ** 2).sum(0)
     return 1.0 - residual / np.where(total > 0, total, np.nan)
+
+
+def _folds(n: int, folds: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    rows = np.arange(n)
+    return [(np.setdiff1d(rows, test), test) for test in np.array_split(rows, folds)]
+
+
+def _cross_predict(
+    memory: np.ndarray, targets: np.ndarray, folds: int, ridge: float
+) -> np.ndarray:
+    predicted = np.empty_like(targets)
+    for train, test in _folds(len(memory), folds):
+        predicted[test] = _ridge_predict(
+            memory[train], targets[train], memory[test], ridge
+        )
+    return predicted
+
+
+def _squared_errors(
+    memory: np.ndarray, targets: np.ndarray, folds: int, ridge: float
+) -> np.ndarray:
+    """Each target's summed squared error, predicted out of fold."""
+    return ((targets - _cross_predict(memory, targets, folds, ridge)) ** 2).sum(0)
+
+
+def _ridge_predict(
+    memory: np.ndarray, targets: np.ndarray, query: np.ndarray, ridge: float
+) -> np.ndarray:
+    mu, sd = memory.mean(0), memory.std(0)
+    sd = np.where(sd > 1e-12, sd, np.inf)
+    X = (memory - mu) / sd
+    y_mu = targets.mean(0)
+    A = X.T @ X + ridge * len(memory) * np.eye(X.shape[1])
+    w = np.linalg.solve(A, X.T @ (targets - y_mu))
+    return ((query - mu) / sd) @ w + y_mu
 
 
 def interval_memories(

@@ -2,7 +2,8 @@
 
 The probe is checked against analytic R²: a target read exactly from the memory
 (1), a target buried in noise of equal variance (1/2), a target independent of it
-(about 0). The ablation is checked against what it claims: every interval starts
+(about 0, also among many channels of noise, where a fixed small penalty
+overfits). The ablation is checked against what it claims: every interval starts
 from the empty memory an episode's first interval starts from, so the first
 interval acts as with memory and the memory is zero throughout.
 """
@@ -45,15 +46,40 @@ def test_a_target_in_noise_of_its_own_variance_has_r2_one_half():
     assert -0.01 < r2[1] < 0.01
 
 
+def test_the_chosen_penalty_does_not_overfit_where_a_fixed_small_one_does():
+    # 80 channels of noise on 100 episodes: a nearly unpenalised fit reads
+    # structure that is not there (R² far below 0), where the penalty chosen on
+    # rows it has not fitted shrinks toward the mean (R² about 0). A target
+    # held by one channel among the same noise is still read, where the
+    # unpenalised fit does worse than the mean.
+    rng = np.random.default_rng(1)
+    y = rng.normal(size=(100, 1))
+    noise = rng.normal(size=(100, 80))
+    independent = rng.normal(size=(100, 1))
+    assert probe_r2(noise, independent, ridge=1e-4)[0] < -1.0
+    assert -0.15 < probe_r2(noise, independent)[0] <= 0.02
+    held = np.concatenate([y + rng.normal(size=y.shape), noise], 1)
+    assert probe_r2(held, y)[0] > 0.0 > probe_r2(held, y, ridge=1e-4)[0]
+    # With 400 episodes and 40 channels of noise, the chosen fit nears the 1/2
+    # that the noisy channel alone explains.
+    y = rng.normal(size=(400, 1))
+    held = np.concatenate([y + rng.normal(size=y.shape), rng.normal(size=(400, 40))], 1)
+    assert 0.35 < probe_r2(held, y)[0] < 0.55
+
+
 def test_the_probe_refuses_what_it_cannot_fit():
     # The suite's typechecker refuses mismatched shapes before the function runs;
     # unwrapped, the function gives the error a user meets.
     with pytest.raises(ValueError, match=r"memory \[E, m\] and targets \[E, p\]"):
         inspect.unwrap(probe_r2)(np.zeros((10, 3)), np.zeros((9, 1)))
-    with pytest.raises(ValueError, match="folds must be in"):
-        probe_r2(np.zeros((3, 3)), np.zeros((3, 1)))
+    with pytest.raises(ValueError, match="folds must be at least 2"):
+        probe_r2(np.zeros((3, 3)), np.zeros((3, 1)), ridge=0.1)
+    # The inner cross-validation needs folds squared episodes.
+    with pytest.raises(ValueError, match="folds squared"):
+        probe_r2(np.zeros((24, 3)), np.zeros((24, 1)))
+    probe_r2(np.zeros((24, 3)), np.zeros((24, 1)), ridge=0.1)
     with pytest.raises(ValueError, match="finite"):
-        probe_r2(np.full((10, 3), np.nan), np.zeros((10, 1)))
+        probe_r2(np.full((30, 3), np.nan), np.zeros((30, 1)))
 
 
 def test_interval_memories_take_each_interval_start_of_the_rollouts_that_reach_it():
