@@ -35,11 +35,12 @@ from .evaluate import evaluate_checkpoint, expert_rollouts, policy_rollouts, sum
 from .executors import EXECUTORS, make_executor
 from .experiment import Grid, check_drop_modes, parse_models
 from .experts import check_expert_for, make_expert
-from .memory_probe import FOLDS, HIDDEN, RIDGES, interval_memories, probe_r2
+from .memory_probe import FOLDS, RIDGES, interval_memories, probe_r2
 from .presets import PRESETS, get_preset
 from .restore import keep as keep_grid
 from .restore import restore as restore_grids
 from .sharding import initialize, is_writer
+from .streams import hidden_width
 from .train import TrainConfig, train
 from .video import write_video
 
@@ -98,6 +99,7 @@ def _policy_config(args, eps):
         interpolation=args.interpolation,
         memory=args.memory,
         memory_cell=args.memory_cell,
+        hidden=hidden_width(ep, args.hidden),
     )
     return dataclasses.replace(
         pc,
@@ -132,6 +134,8 @@ def cmd_train(args) -> dict[str, Any]:
         stop_epochs=args.stop_epochs,
         stored_memory=args.stored_memory,
         chain=args.chain,
+        hidden=tuple(args.hidden),
+        hidden_weight=args.hidden_weight if args.hidden else 0.0,
     )
     out = Path(args.out)
     t = time.perf_counter()
@@ -772,7 +776,7 @@ def cmd_diagnose_memory(args) -> dict[str, Any]:
 
     # The grid's evaluation seeds: the figure with memory is the T0's final one.
     seeds = seed_ranges.seeds(seed_ranges.GRID_EVAL, args.rollouts)
-    hidden = HIDDEN.get(env, ())
+    hidden = envs.hidden_parameters(env)
     # The parameters are drawn at reset, before anything is rendered.
     probe_env = envs.make(env, **{**env_cfg, "render": False})
     targets = np.array(
@@ -911,6 +915,21 @@ def _add_train(sub: Any) -> None:
         metavar="L",
         help="with --stored-memory: train on chains of L consecutive windows, "
         "the gradient through all of them (batch-size // L chains a step)",
+    )
+    t.add_argument(
+        "--hidden",
+        nargs="+",
+        default=[],
+        metavar="NAME",
+        help="with --chain: privileged arrays of the data (e.g. ball_mass "
+        "string_length) that a head on the memory learns to predict, beside the "
+        "BC loss (training only)",
+    )
+    t.add_argument(
+        "--hidden-weight",
+        type=float,
+        default=1e-2,
+        help="with --hidden: the weight of the head's squared error",
     )
     t.add_argument("--T", type=int, default=2, help="control steps per image")
     t.add_argument("--batch-size", type=int, default=128)

@@ -76,6 +76,10 @@ class PolicyConfig:
     # with from that latent, whose gates can keep what it held over many
     # intervals instead of carrying it through every interval's latent.
     memory_cell: str = "map"
+    # The width of the episode's hidden parameters (TrainConfig.hidden) that a
+    # linear head learns to read from the memory each interval passes on: a
+    # training signal only, as the policy acts on the memory, never on the head.
+    hidden: int = 0
 
     @property
     def context_dim(self) -> int:
@@ -85,6 +89,12 @@ class PolicyConfig:
     def __post_init__(self) -> None:
         if self.memory < 0:
             raise ValueError(f"memory must be >= 0, got {self.memory}.")
+        if self.hidden < 0 or (self.hidden and not self.memory):
+            raise ValueError(
+                "hidden (the head that reads hidden parameters from the memory) "
+                f"must be >= 0 and needs memory > 0; got hidden={self.hidden}, "
+                f"memory={self.memory}."
+            )
         if self.memory_cell not in MEMORY_CELLS:
             raise ValueError(
                 f"Unknown memory_cell {self.memory_cell!r}; "

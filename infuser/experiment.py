@@ -154,8 +154,18 @@ class Grid:
 
     def policy_config(self, model: str) -> PolicyConfig:
         return policy_config(
-            self.exp, model, self.episodes[0], ActionSpec(**self.meta["action"])
+            self.exp,
+            model,
+            self.episodes[0],
+            ActionSpec(**self.meta["action"]),
+            self.hidden,
         )
+
+    @property
+    def hidden(self) -> tuple[str, ...]:
+        """The hidden parameters the memory's head learns (none without a
+        weight on them)."""
+        return envs.hidden_parameters(self.env) if self.exp.hidden_weight else ()
 
     def evaluate(
         self, ckpt: Path, T: int, rollouts: int, p_drop=0.0, drop_mode="stale"
@@ -201,6 +211,8 @@ class Grid:
             total_steps=steps,
             stored_memory=e.stored_memory,
             chain=e.chain,
+            hidden=self.hidden,
+            hidden_weight=e.hidden_weight if self.hidden else 0.0,
         )
         pc = self.policy_config(model)
         evals = runs.read_jsonl(run_dir / runs.EVALS, repair=True)

@@ -17,10 +17,6 @@ from typing import Any
 import numpy as np
 from jaxtyping import Float
 
-# The privileged parameters an environment draws per episode and shows in no
-# single interval.
-HIDDEN = {"vbic": ("ball_mass", "string_length")}
-
 # The penalties the probe chooses from, per training row, on standardised memory:
 # 16 or 128 numbers on about 100 episodes overfit under a fixed small one, and
 # the inner cross-validation picks the one that predicts best on rows it has not

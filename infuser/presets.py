@@ -7,9 +7,10 @@ import dataclasses
 from collections.abc import Mapping
 from typing import Any
 
+from . import envs
 from .actions import ActionSpec
 from .config import PolicyConfig, ndp_stable_substeps, policy_preset
-from .streams import Episode
+from .streams import Episode, hidden_width
 
 # Environment options that change what a policy observes: a preset that sets one
 # runs a variant of the task, not just a smaller or faster version of it.
@@ -68,6 +69,9 @@ class ExperimentPreset:
     memory_cell: str = "map"  # PolicyConfig.memory_cell
     stored_memory: bool = False  # TrainConfig.stored_memory
     chain: int = 0  # TrainConfig.chain
+    # TrainConfig.hidden_weight, on the environment's hidden parameters
+    # (`envs.hidden_parameters`); 0: pure behaviour cloning.
+    hidden_weight: float = 0.0
     # Per environment, the environment config and EnvProtocol fields this preset
     # changes from their defaults.
     env_overrides: Mapping[str, Mapping[str, Any]] = dataclasses.field(
@@ -124,6 +128,8 @@ class ExperimentPreset:
             parts.append("stored")
         if e.chain:
             parts.append(f"chain={e.chain}")
+        if e.hidden_weight and envs.hidden_parameters(env):
+            parts.append(f"hidden={e.hidden_weight:g}")
         return "+".join(parts) or "default"
 
     def for_env(self, env: str) -> ExperimentPreset:
@@ -435,6 +441,20 @@ _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE_M128_3000 = dataclasses.replace(
     max_seconds=5400.0,
 )
 
+# `-m128-3000ep` with a linear head on the memory that each window passes on,
+# trained to predict the episode's ball mass and string length (standardised,
+# weight 0.01 against BC losses of 0.02-0.03; TrainConfig.hidden). The probe of
+# results/memory found the memory of 128 holding at most 0.3-0.6 of the mass,
+# and only from interval 10 on, where the privileged expert told the nominal
+# mass scores about what InFuser scores (0.774). A departure from pure
+# behaviour cloning: the targets are privileged, so it needs simulated
+# demonstrations; the policy still acts on images and the stream alone.
+_CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE_M128_3000_HIDDEN = dataclasses.replace(
+    _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE_M128_3000,
+    name="cpu-converged-b64-proprio-dart-chain8-gru-w128-m128-3000ep-hidden",
+    hidden_weight=0.01,
+)
+
 # The perception split: `-chain8` with the ball's position and velocity in the
 # high-rate stream as well (`ball_in_stream`, privileged: a real robot would not
 # have it). The feed-forward ceiling, which reads those from privileged state,
@@ -475,6 +495,7 @@ PRESETS = {
         _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN16_GRU_WIDE_M64,
         _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE_M128,
         _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE_M128_3000,
+        _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE_M128_3000_HIDDEN,
         _CPU_CONVERGED_B64_PROPRIO_BALL_DART_CHAIN,
         # The image-resolution ablation: `cpu` on the full 64 px images.
         dataclasses.replace(_CPU, name="cpu-fullres", pool=1),
@@ -539,9 +560,14 @@ def get_preset(name: str) -> ExperimentPreset:
 
 
 def policy_config(
-    exp: ExperimentPreset, model: str, episode: Episode, action: ActionSpec
+    exp: ExperimentPreset,
+    model: str,
+    episode: Episode,
+    action: ActionSpec,
+    hidden: tuple[str, ...] = (),
 ) -> PolicyConfig:
-    """The policy a grid at preset `exp` trains on data shaped like `episode`."""
+    """The policy a grid at preset `exp` trains on data shaped like `episode`;
+    `hidden`: the privileged arrays its memory's head reads (TrainConfig.hidden)."""
     pc = policy_preset(
         exp.widths,
         model=model,
@@ -559,6 +585,7 @@ def policy_config(
         solver=exp.solver or pc.solver,
         memory=exp.memory,
         memory_cell=exp.memory_cell,
+        hidden=hidden_width(episode, hidden),
     )
     pc = dataclasses.replace(pc, substeps=ndp_stable_substeps(pc))
     if exp.width is not None:

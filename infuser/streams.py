@@ -95,6 +95,12 @@ class Episode:
     sensors: Mapping[str, Stream]
     actions: Stream
     control_dt: float
+    # Privileged state per control step (K + 1 rows: at reset and after each
+    # step), as collection recorded it; none for data from elsewhere. Only
+    # training with hidden parameters (`make_windows(hidden=...)`) reads it.
+    privileged: Mapping[str, np.ndarray] = dataclasses.field(
+        default_factory=dict, compare=False
+    )
 
     def __post_init__(self) -> None:
         if not self.sensors:
@@ -160,6 +166,9 @@ class Windows:
     # The index of the window one interval earlier in the same episode (-1 for an
     # episode's first): what a policy with memory starts from. None: not known.
     prev: Int[np.ndarray, " B"] | None = None
+    # The episode's hidden parameters at each window's start (make_windows'
+    # `hidden`), flattened in order. None: not asked for.
+    hidden: Float[np.ndarray, "B p"] | None = None
 
     @property
     def T(self) -> int:
@@ -185,6 +194,7 @@ class Windows:
             x=self.x[idx],
             u=self.u[idx],
             prev=prev,
+            hidden=None if self.hidden is None else self.hidden[idx],
         )
 
 
@@ -216,6 +226,7 @@ def make_windows(
     *,
     p_drop: float = 0.0,
     rng: np.random.Generator | None = None,
+    hidden: Sequence[str] = (),
 ) -> Windows:
     """Cut episodes into non-overlapping windows of T control steps.
 
@@ -224,6 +235,8 @@ def make_windows(
     that image was taken (0 when it is fresh). With `p_drop > 0` each window's own
     image is dropped with that probability (never an episode's first), and the
     window reuses the last delivered one as if it were new, as the paper does.
+    `hidden` names privileged arrays of the episodes (`Episode.privileged`) whose
+    values at each window's start become `Windows.hidden`.
     """
     if not isinstance(T, int | np.integer) or T < 1:
         raise ValueError(_T_BAD.format(T=T))
@@ -232,13 +245,15 @@ def make_windows(
     ns = sorted({ep.samples_per_step for ep in episodes})
     if len(ns) > 1:
         raise ValueError(_N_MIX.format(ns=ns))
-    images, ages, taus, xs, prev = [], [], [], [], []
+    images, ages, taus, xs, prev, hid = [], [], [], [], [], []
     us: list[np.ndarray] = []
     for e, ep in enumerate(episodes):
         N = ep.samples_per_step
         starts = np.arange(0, ep.num_steps - T + 1, T)
         if starts.size == 0:
             continue
+        if hidden:
+            hid.append(_hidden_at(ep, e, hidden, starts))
         dropped = (
             drop_mask(starts.size, p_drop, rng)
             if rng is not None and p_drop
@@ -273,4 +288,34 @@ def make_windows(
         x=np.stack(xs).astype(np.float32),
         u=np.stack(us).astype(np.float32),
         prev=np.asarray(prev, np.int64),
+        hidden=np.concatenate(hid).astype(np.float32) if hidden else None,
     )
+
+
+def hidden_width(ep: Episode, names: Sequence[str]) -> int:
+    """How many numbers the privileged arrays `names` give a window."""
+    return _hidden_at(ep, 0, names, np.zeros(1, np.int64)).shape[1] if names else 0
+
+
+def _hidden_at(
+    ep: Episode, e: int, names: Sequence[str], starts: np.ndarray
+) -> np.ndarray:
+    """The privileged arrays `names` of episode `e` at control steps `starts`,
+    each flattened, side by side."""
+    missing = [k for k in names if k not in ep.privileged]
+    if missing:
+        raise ValueError(
+            f"Episode {e} has no privileged {missing} (it has "
+            f"{sorted(ep.privileged)}); training on hidden parameters needs data "
+            "collected with its privileged state (`infuser collect`)."
+        )
+    cols = []
+    for k in names:
+        a = np.asarray(ep.privileged[k], np.float64)
+        if len(a) != ep.num_steps + 1:
+            raise ValueError(
+                f"Episode {e}: privileged {k!r} has {len(a)} rows; expected one at "
+                f"reset and one after each of its {ep.num_steps} steps."
+            )
+        cols.append(a[starts].reshape(len(starts), -1))
+    return np.concatenate(cols, axis=1)

@@ -113,6 +113,15 @@ class TrainConfig:
     # ceiling of results/ceiling reached r_max 0.769 trained through 2 intervals,
     # 0.864 through 8 and 0.955 through whole episodes.
     chain: int = 0
+    # With chains: privileged arrays of the episodes (`Episode.privileged`, e.g.
+    # vBiC's ball_mass and string_length) that a linear head on the memory each
+    # window passes on learns to predict (standardised over the training
+    # windows), with this weight on its squared error beside the BC loss. The
+    # policy acts on the memory alone; the head only shapes what the memory
+    # gathers, which a gradient through `chain` intervals reaches only partly
+    # (the privileged targets of Rapid Motor Adaptation, Kumar et al. 2021).
+    hidden: tuple[str, ...] = ()
+    hidden_weight: float = 0.0
 
     @property
     def per_step(self) -> int:
@@ -137,6 +146,10 @@ class TrainConfig:
             "chain == 0 or 2 <= chain <= batch_size": self.chain == 0
             or 2 <= self.chain <= self.batch_size,
             "stored_memory with chain > 0": self.chain == 0 or self.stored_memory,
+            "hidden only with chain > 0 and hidden_weight > 0": not self.hidden
+            or (self.chain > 0 and self.hidden_weight > 0),
+            "hidden_weight > 0 only with hidden": self.hidden_weight == 0
+            or bool(self.hidden),
         }
         bad = [k for k, ok in checks.items() if not ok]
         if bad:
@@ -154,9 +167,19 @@ class _Arrays:
     u: np.ndarray
     # Each window's predecessor (Windows.prev), kept for a policy with memory.
     prev: np.ndarray | None = None
+    # Each window's hidden parameters, standardised (TrainConfig.hidden).
+    hidden: np.ndarray | None = None
 
     @staticmethod
-    def of(windows: Windows, pool: int, *, memory: bool = False) -> _Arrays:
+    def of(
+        windows: Windows,
+        pool: int,
+        *,
+        memory: bool = False,
+        hidden: tuple[np.ndarray, np.ndarray] | None = None,
+    ) -> _Arrays:
+        """`hidden`: the mean and scale that standardise `windows.hidden`, which
+        is then kept."""
         image = windows.image
         if pool > 1:
             image = np.concatenate(
@@ -168,7 +191,11 @@ class _Arrays:
         if memory and windows.prev is None:
             raise ValueError("A policy with memory needs windows that know `prev`.")
         prev = windows.prev if memory else None
-        return _Arrays(image, windows.tau, windows.x, windows.u, prev)
+        targets = None
+        if hidden is not None:
+            assert windows.hidden is not None
+            targets = ((windows.hidden - hidden[0]) / hidden[1]).astype(np.float32)
+        return _Arrays(image, windows.tau, windows.x, windows.u, prev, targets)
 
     def gather(
         self, idx: np.ndarray, received: np.ndarray | None = None
@@ -237,8 +264,9 @@ class _Arrays:
         """The chains of `length` windows from `starts` ([members, S]) for
         `chain_loss`: (image, tau, x, u) [members, S, length, ...], whether each
         place holds a window (a chain is cut short where its episode ends; the
-        rest are copies of its first window), and the memory each first window
-        received. Also the windows whose received memory the chain computes,
+        rest are copies of its first window), the memory each first window
+        received, and with hidden parameters each window's (standardised). Also
+        the windows whose received memory the chain computes,
         [members, S, length + 1] (-1: none): the chain's own after the first,
         then the window after its last."""
         at = np.empty((*starts.shape, length + 1), np.int64)
@@ -253,6 +281,8 @@ class _Arrays:
         first = np.where((self.prev[starts] >= 0)[..., None], first, 0.0)
         out = tuple(a[q] for a in (self.image, self.tau, self.x, self.u))
         out += (real, first.astype(np.float32))
+        if self.hidden is not None:
+            out += (self.hidden[q],)
         at[..., 0] = -1  # what the first received stays as stored
         return out, at
 
@@ -347,20 +377,27 @@ def chain_loss(
     u: Float[Array, "E S L T m"],
     real: Array,
     received: Float[Array, "E S mem"],
+    hidden: Float[Array, "E S L p"] | None = None,
     *,
     penalty_weight: float | Array,
     pooled: bool = False,
+    hidden_weight: float = 0.0,
 ) -> tuple[Array, Float[Array, " E"], Float[Array, "E S L+1 mem"]]:
     """`ensemble_loss` on chains of windows (`_Arrays.chains`): each chain's first
     window starts from the memory it `received` (a constant of the step: stored
     state), and each window passes its memory to the next. A member's loss is the
     mean over its chains' real windows (`real` [E, S, L]) plus the penalty. Also
-    returns what each window received and what each chain's last passes on."""
+    returns what each window received and what each chain's last passes on.
+
+    With `hidden` (each window's standardised hidden parameters), the total adds
+    `hidden_weight` times the mean over real windows of the squared error of the
+    policy's head (`Fusion.read_hidden`) on the memory each window passes on;
+    the losses returned stay the BC losses, comparable with the held-out ones."""
     E, S, L = real.shape
     flat = image.reshape(E, S * L, *image.shape[3:])
     z = _embedded(models, flat, pooled).reshape(E, S, L, -1)
 
-    def one(model, z, t, xx, uu, ok, m0):
+    def one(model, z, t, xx, uu, ok, m0, target):
         def link(m, w):
             zj, tj, xj, uj = w
             loss, passed = jax.vmap(
@@ -370,15 +407,20 @@ def chain_loss(
 
         by_place = tuple(jnp.swapaxes(a, 0, 1) for a in (z, t, xx, uu))
         last, (losses, got) = jax.lax.scan(link, m0, by_place)
-        ok = ok.T
-        mean = jnp.sum(jnp.where(ok, losses, 0.0)) / jnp.maximum(jnp.sum(ok), 1)
+        count = jnp.maximum(jnp.sum(ok), 1)
+        mean = jnp.sum(jnp.where(ok.T, losses, 0.0)) / count
         got = jnp.concatenate([jnp.swapaxes(got, 0, 1), last[:, None]], axis=1)
-        return mean + penalty_weight * model.penalty(), got
+        bc = mean + penalty_weight * model.penalty()
+        if target is None:
+            return bc, bc, got
+        read = jax.vmap(jax.vmap(model.fusion.read_hidden))(got[:, 1:])
+        error = jnp.sum(jnp.where(ok[..., None], (read - target) ** 2, 0.0))
+        return bc + hidden_weight * error / count, bc, got
 
-    losses, m = eqx.filter_vmap(one)(
-        models, z, tau, x, u, real, jax.lax.stop_gradient(received)
+    totals, losses, m = eqx.filter_vmap(one)(
+        models, z, tau, x, u, real, jax.lax.stop_gradient(received), hidden
     )
-    return jnp.sum(losses), losses, m
+    return jnp.sum(totals), losses, m
 
 
 def _passed_on(model, zp, tp, xp, has, got) -> Float[Array, "B mem"]:
@@ -670,8 +712,15 @@ def train(
             "stop_on='test' needs held-out episodes: set test_fraction > 0 and "
             f"give more than one episode (got {len(episodes)})."
         )
-    base_windows = make_windows(train_eps, cfg.T)
+    base_windows = make_windows(train_eps, cfg.T, hidden=cfg.hidden)
     test_windows = make_windows(test_eps, cfg.T) if test_eps else None
+    width = 0 if base_windows.hidden is None else base_windows.hidden.shape[1]
+    if policy_cfg.hidden != width:
+        raise ValueError(
+            f"The policy's head reads {policy_cfg.hidden} hidden parameters "
+            f"(PolicyConfig.hidden), but TrainConfig.hidden {cfg.hidden} holds "
+            f"{width} numbers a window."
+        )
 
     if cfg.stored_memory and policy_cfg.memory == 0:
         raise ValueError(
@@ -690,7 +739,9 @@ def train(
         models, opt_state = put_members((models, opt_state), mesh)
     test_arrays = None if test_windows is None else _held_out(models, test_windows)
     feed = _Feed(cfg, policy_cfg, train_eps, base_windows, mesh)
-    loss_of = chain_loss if cfg.chain else ensemble_loss
+    loss_of: Any = chain_loss if cfg.chain else ensemble_loss
+    if cfg.hidden:
+        loss_of = functools.partial(chain_loss, hidden_weight=cfg.hidden_weight)
     if step:
         feed.resume_received(run_dir / runs.RECEIVED, step)
     steps_per_epoch = feed.steps_per_epoch
@@ -869,6 +920,12 @@ class _Feed:
         self.cfg, self.episodes, self.windows, self.mesh = cfg, episodes, windows, mesh
         self.pool = policy_cfg.encoder.pool
         self.memory_width = policy_cfg.memory
+        # The hidden parameters' mean and scale over the training windows: the
+        # head's targets are standardised, so each weighs alike whatever its unit.
+        self.hidden = None
+        if windows.hidden is not None:
+            sd = windows.hidden.std(0)
+            self.hidden = (windows.hidden.mean(0), np.where(sd > 0, sd, 1.0))
         self.steps_per_epoch = max(1, len(windows) // cfg.batch_size)
         self._arrays: dict[int, _Arrays] = {}
         self._order: dict[int, np.ndarray] = {}
@@ -892,8 +949,12 @@ class _Feed:
             w = self.windows
             if cfg.p_drop:
                 rng = np.random.default_rng([cfg.seed, 11, epoch])
-                w = make_windows(self.episodes, cfg.T, p_drop=cfg.p_drop, rng=rng)
-            self._arrays[key] = _Arrays.of(w, self.pool, memory=self.memory_width > 0)
+                w = make_windows(
+                    self.episodes, cfg.T, p_drop=cfg.p_drop, rng=rng, hidden=cfg.hidden
+                )
+            self._arrays[key] = _Arrays.of(
+                w, self.pool, memory=self.memory_width > 0, hidden=self.hidden
+            )
             if cfg.stored_memory:
                 # Windows re-drawn with image drops are new chains: start afresh,
                 # unless a resumed run saved these very windows' memory.

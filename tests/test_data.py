@@ -26,6 +26,17 @@ def test_round_trip_resume_and_determinism(tmp_path):
         np.testing.assert_array_equal(a.actions.values, b.actions.values)
         np.testing.assert_array_equal(a.images.values, b.images.values)
         np.testing.assert_allclose(a.images.t, b.images.t)
+        assert (
+            sorted(a.privileged)
+            == sorted(b.privileged)
+            == [
+                "goal",
+                "position",
+                "velocity",
+            ]
+        )
+        for k in a.privileged:
+            np.testing.assert_array_equal(a.privileged[k], b.privileged[k])
     ep, extras = read_episode(out, 0)
     assert ep.num_steps == 12 and len(extras["reward"]) == 12
     assert extras["privileged"]["goal"].shape == (13, 2)

@@ -8,8 +8,11 @@ import shutil
 import numpy as np
 import pytest
 
+from infuser.actions import ActionSpec
+from infuser.data import collect_episodes
+from infuser.envs import OscillatorConfig
 from infuser.experiment import Grid, parse_models
-from infuser.presets import get_preset
+from infuser.presets import get_preset, policy_config
 from infuser.report import build_report
 
 
@@ -258,6 +261,28 @@ def test_a_presets_variant_names_what_it_changes_in_the_observation():
     assert proprio.variant("cc") == "memory=16"
     stored = get_preset("cpu-converged-b64-proprio-dart-stored-memory")
     assert stored.variant("vbic") == "proprio_in_stream+memory=16+stored"
+    # A head on hidden parameters is named where the environment has them.
+    hidden = get_preset(
+        "cpu-converged-b64-proprio-dart-chain8-gru-w128-m128-3000ep-hidden"
+    )
+    assert hidden.variant("vbic") == (
+        "proprio_in_stream+memory=128+gru+stored+chain=8+hidden=0.01"
+    )
+    assert "hidden" not in hidden.variant("bic")
+
+
+def test_a_grid_with_a_weight_on_hidden_parameters_trains_a_head_on_them(tmp_path):
+    exp = get_preset(
+        "cpu-converged-b64-proprio-dart-chain8-gru-w128-m128-3000ep-hidden"
+    )
+    vbic = Grid(tmp_path, "vbic", exp, log=lambda s: None)
+    assert vbic.hidden == ("ball_mass", "string_length")
+    assert Grid(tmp_path, "bic", exp, log=lambda s: None).hidden == ()
+    # The head's width is what the episodes' privileged arrays give a window.
+    ep = collect_episodes("oscillator", OscillatorConfig(max_steps=6), 1)[0]
+    pc = policy_config(exp.for_env("vbic"), "infuser", ep, ActionSpec(2), ("goal",))
+    assert pc.hidden == 2 and pc.memory == 128
+    assert policy_config(exp, "infuser", ep, ActionSpec(2)).hidden == 0
 
 
 @pytest.mark.parametrize(

@@ -392,6 +392,115 @@ def test_a_chains_loss_and_gradient_are_the_chain_written_out():
         assert reached == set(memory)
 
 
+def _with_hidden(eps, seed):
+    """The episodes with a privileged "h" of two numbers drawn per episode (K + 1
+    rows of it), which nothing they show reveals."""
+    rng = np.random.default_rng(seed)
+    return [
+        dataclasses.replace(
+            ep,
+            privileged={"h": np.tile(rng.normal(size=2), (ep.num_steps + 1, 1))},
+        )
+        for ep in eps
+    ]
+
+
+def test_the_hidden_heads_error_on_each_memory_a_chain_passes_on_joins_the_loss():
+    cfg = dataclasses.replace(_recall_policy(3), hidden=2)
+    T, L, weight = 2, 3, 0.3
+    eps = _with_hidden(_recall_episodes(3, 5, T, 2, seed=5), seed=6)
+    windows = make_windows(eps, T, hidden=("h",))
+    ens = _loud_ensemble(cfg, windows)
+    scale = (np.array([0.5, -1.0]), np.array([2.0, 0.5]))
+    arrays = _Arrays.of(windows, ens.encoder.pool, memory=True, hidden=scale)
+    starts = np.array([[0, 6, 13, 2]] * 2)
+    rng = np.random.default_rng(0)
+    received = rng.normal(size=(2, len(windows), cfg.memory)).astype(np.float32)
+    batch, _ = arrays.chains(starts, L, received)
+    batch = tuple(jnp.asarray(a) for a in batch)
+    total, losses, _ = chain_loss(
+        ens, *batch, penalty_weight=0.0, pooled=True, hidden_weight=weight
+    )
+    plain, plain_losses, _ = chain_loss(
+        ens, *batch[:-1], penalty_weight=0.0, pooled=True
+    )
+    # The losses reported stay the BC losses.
+    np.testing.assert_allclose(losses, plain_losses, rtol=1e-6)
+    passed = eqx.filter_jit(passed_memory)
+    extra = 0.0
+    for i in range(2):
+        policy, errors = member(ens, i), []
+        for s in starts[0]:
+            w = int(s)
+            m = jnp.zeros(cfg.memory)
+            if windows.prev[w] >= 0:
+                m = jnp.asarray(received[i, w])
+            for _ in range(L):
+                z = embed(policy, jnp.asarray(windows.image[w]))
+                tau, x = jnp.asarray(windows.tau[w]), jnp.asarray(windows.x[w])
+                m = passed(policy, z, tau, x, memory=m)
+                target = (windows.hidden[w] - scale[0]) / scale[1]
+                read = policy.fusion.reader(m)
+                errors.append(float(jnp.sum((read - target) ** 2)))
+                w += 1
+                if w == len(windows) or int(windows.prev[w]) != w - 1:
+                    break
+        extra += weight * np.mean(errors)
+    assert extra > 1e-2
+    np.testing.assert_allclose(float(total) - float(plain), extra, rtol=1e-4)
+
+
+def _shown_once(count, intervals, T, N, seed):
+    """Episodes whose first image alone shows a hidden "h" (its first number, as
+    a grey level) and whose actions are all zero: nothing but a head on "h" asks
+    a memory to keep it."""
+    out = []
+    for ep in _with_hidden(_first_image_episodes(count, intervals, T, N, seed), seed):
+        pixels = ep.images.values.copy()
+        pixels[0] = np.uint8(np.clip(ep.privileged["h"][0, 0] / 3 + 1, 0, 2) * 127)
+        zero = np.zeros_like(ep.actions.values)
+        images = Stream(ep.images.t, pixels, "image")
+        out.append(
+            dataclasses.replace(ep, images=images, actions=Stream(ep.actions.t, zero))
+        )
+    return out
+
+
+def test_a_head_on_hidden_parameters_makes_the_memory_keep_them(tmp_path):
+    # Trained through chains of whole episodes, the head reads "h" from the
+    # memory that held-out episodes' last windows pass on, three intervals after
+    # the only image that showed it.
+    T, N, intervals = 2, 2, 4
+    eps = _shown_once(48, intervals, T, N, seed=0)
+    pc = dataclasses.replace(_recall_policy(4), memory_cell="gru", hidden=2)
+    tc = _stored(
+        T,
+        batch_size=32,
+        seeds=1,
+        max_steps=300,
+        min_lr=3e-3,
+        chain=intervals,
+        hidden=("h",),
+        hidden_weight=1.0,
+    )
+    policy = member(train(tmp_path, pc, tc, eps, progress=False), 0)
+    passed = eqx.filter_jit(passed_memory)
+    read, truth = [], []
+    for ep in _shown_once(16, intervals, T, N, seed=1):
+        w = make_windows([ep], T)
+        m = jnp.zeros(pc.memory)
+        for k in range(len(w)):
+            z = embed(policy, jnp.asarray(w.image[k]))
+            m = passed(policy, z, jnp.asarray(w.tau[k]), jnp.asarray(w.x[k]), memory=m)
+        read.append(float(policy.fusion.reader(m)[0]))
+        truth.append(ep.privileged["h"][0, 0])
+    # The head reads standardised targets: compare by correlation. The noise
+    # stream the CDE integrates caps it near 0.7-0.8 at this size; with the
+    # head's weight at 1e-9 instead of 1 the same run reads -0.16.
+    r = np.corrcoef(read, truth)[0, 1]
+    assert r > 0.6, r
+
+
 def test_chains_need_stored_memory_and_two_windows():
     with pytest.raises(ValueError, match="stored_memory with chain"):
         TrainConfig(T=2, chain=4)
@@ -399,6 +508,23 @@ def test_chains_need_stored_memory_and_two_windows():
         TrainConfig(T=2, chain=1, stored_memory=True)
     with pytest.raises(ValueError, match="2 <= chain <= batch_size"):
         TrainConfig(T=2, chain=8, batch_size=4, stored_memory=True)
+    with pytest.raises(ValueError, match="hidden only with chain > 0"):
+        TrainConfig(T=2, hidden=("h",), hidden_weight=1.0)
+    with pytest.raises(ValueError, match="hidden only with chain > 0"):
+        TrainConfig(T=2, chain=4, stored_memory=True, hidden=("h",))
+    with pytest.raises(ValueError, match="hidden_weight > 0 only with hidden"):
+        TrainConfig(T=2, chain=4, stored_memory=True, hidden_weight=1.0)
+    with pytest.raises(ValueError, match="needs memory > 0"):
+        dataclasses.replace(_recall_policy(0), hidden=2)
+
+
+def test_a_policy_whose_head_reads_another_width_is_refused(tmp_path):
+    T = 2
+    eps = _with_hidden(_recall_episodes(4, 4, T, 2, seed=0), seed=1)
+    pc = dataclasses.replace(_recall_policy(3), hidden=1)
+    tc = _stored(T, batch_size=4, chain=2, hidden=("h",), hidden_weight=1.0)
+    with pytest.raises(ValueError, match="reads 1 hidden parameters"):
+        train(tmp_path, pc, tc, eps, progress=False)
 
 
 def _first_image_episodes(count, intervals, T, N, seed):

@@ -1,7 +1,9 @@
 import numpy as np
 import pytest
 
-from infuser.streams import Episode, Stream, drop_mask, make_windows
+from infuser.data import collect_episodes
+from infuser.envs import OscillatorConfig
+from infuser.streams import Episode, Stream, drop_mask, hidden_width, make_windows
 
 
 def episode(K=8, N=3, T0=2, n=2, m=1, seed=0):
@@ -95,3 +97,36 @@ def test_window_errors():
         make_windows([ep], 2, p_drop=1.5, rng=np.random.default_rng(0))
     with pytest.raises(ValueError, match="explicit `rng`"):
         make_windows([ep], 2, p_drop=0.1)
+
+
+def test_windows_carry_the_privileged_state_at_their_start():
+    # The oscillator's first two sensors are its position, so the privileged
+    # position at each window's start is the window's first sample: an
+    # independent record of the same state.
+    eps = collect_episodes("oscillator", OscillatorConfig(max_steps=12), 3)
+    w = make_windows(eps, 4, hidden=("goal", "position"))
+    assert w.hidden is not None and w.hidden.shape == (9, 4)
+    assert hidden_width(eps[0], ("goal", "position")) == 4
+    np.testing.assert_allclose(w.hidden[:, 2:], w.x[:, 0, :2], atol=1e-6)
+    for e, ep in enumerate(eps):
+        np.testing.assert_allclose(
+            w.hidden[3 * e : 3 * e + 3, :2], ep.privileged["goal"][:3]
+        )
+        assert np.ptp(ep.privileged["goal"], axis=0).max() == 0  # drawn per episode
+    assert make_windows(eps, 4).hidden is None
+    np.testing.assert_array_equal(w.take(np.array([4, 1])).hidden, w.hidden[[4, 1]])
+
+
+def test_windows_refuse_hidden_state_the_episodes_do_not_hold():
+    eps = collect_episodes("oscillator", OscillatorConfig(max_steps=12), 1)
+    with pytest.raises(ValueError, match=r"no privileged \['mass'\].*goal"):
+        make_windows(eps, 4, hidden=("mass",))
+    short = Episode(
+        eps[0].images,
+        eps[0].sensors,
+        eps[0].actions,
+        eps[0].control_dt,
+        privileged={"goal": eps[0].privileged["goal"][:5]},
+    )
+    with pytest.raises(ValueError, match="has 5 rows; expected one at reset"):
+        make_windows([short], 4, hidden=("goal",))

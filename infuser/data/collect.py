@@ -70,13 +70,15 @@ def expert_episode(
         if obs["image_new"]:
             img_t.append(float(obs["image_t"][0]))
             imgs.append(obs["image"])
+    privileged = _flatten_privileged(priv)
     episode = Episode(
         images=Stream(np.asarray(img_t), np.stack(imgs), "image"),
         sensors={"x": Stream(np.concatenate(x_t), np.concatenate(xs), "x")},
         actions=Stream(np.asarray(u_t), np.stack(us), "action"),
         control_dt=env.config.control_dt,
+        privileged=privileged,
     )
-    return episode, np.asarray(rewards, np.float32), _flatten_privileged(priv)
+    return episode, np.asarray(rewards, np.float32), privileged
 
 
 def collect_episodes(

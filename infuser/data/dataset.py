@@ -226,12 +226,13 @@ def read_episode(path: str | Path, index: int) -> tuple[Episode, dict[str, Any]]
             sensors={"x": Stream(arrays["x_t"], arrays["x"], "x")},
             actions=Stream(arrays["action_t"], arrays["action"], "action"),
             control_dt=float(cast(float, attrs["control_dt"])),
+            privileged={k[5:]: v for k, v in arrays.items() if k.startswith("priv_")},
         )
     except (ValueError, KeyError) as e:
         raise DatasetError(f"Episode {index} in {path} is invalid: {e}") from None
     extras = {
         "reward": arrays.get("reward"),
-        "privileged": {k[5:]: v for k, v in arrays.items() if k.startswith("priv_")},
+        "privileged": ep.privileged,
         "attrs": attrs,
     }
     return ep, extras

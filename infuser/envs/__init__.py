@@ -31,6 +31,18 @@ _REGISTRY: dict[str, tuple[Callable[..., Any], Any, float]] = {
 }
 
 
+# The privileged parameters an environment draws per episode and shows in no
+# single interval (what a policy's memory must gather).
+_HIDDEN = {"vbic": ("ball_mass", "string_length")}
+
+
+def hidden_parameters(name: str) -> tuple[str, ...]:
+    """The names of `name`'s hidden per-episode parameters in its privileged
+    state (none for most environments)."""
+    _lookup(name)
+    return _HIDDEN.get(name, ())
+
+
 def names() -> tuple[str, ...]:
     return tuple(sorted(_REGISTRY))
 

@@ -16,10 +16,13 @@ class Fusion(eqx.Module):
 
     With `PolicyConfig.memory`, z_s is the context [image embedding, memory] and
     `remember` maps an interval's final latent z_o (and, as a GRU cell, the memory
-    the interval started with) to the next interval's memory."""
+    the interval started with) to the next interval's memory. With
+    `PolicyConfig.hidden`, `reader` is a linear head on that memory, trained to
+    predict the episode's hidden parameters."""
 
     net: eqx.nn.MLP
     remember: eqx.nn.Linear | eqx.nn.GRUCell | None
+    reader: eqx.nn.Linear | None
 
     def __init__(self, cfg: PolicyConfig, *, key: PRNGKeyArray):
         self.net = mlp(
@@ -35,6 +38,11 @@ class Fusion(eqx.Module):
         self.remember = (
             cell(latent_dim(cfg), cfg.memory, key=jax.random.fold_in(key, 1))
             if cfg.memory
+            else None
+        )
+        self.reader = (
+            eqx.nn.Linear(cfg.memory, cfg.hidden, key=jax.random.fold_in(key, 2))
+            if cfg.hidden
             else None
         )
 
@@ -53,6 +61,13 @@ class Fusion(eqx.Module):
         if isinstance(self.remember, eqx.nn.GRUCell):
             return self.remember(latent, previous)
         return jnp.tanh(self.remember(latent))
+
+    def read_hidden(self, memory: Float[Array, " mem"]) -> Float[Array, " p"]:
+        """The episode's hidden parameters (standardised) as the head reads them
+        from a memory; only training calls it."""
+        if self.reader is None:
+            raise ValueError("This policy has no head for hidden parameters.")
+        return self.reader(memory)
 
 
 def latent_dim(cfg: PolicyConfig) -> int:
