@@ -58,17 +58,17 @@ def probe_r2(
     if ridge is None:
         predicted = np.empty_like(targets)
         for train, test in _folds(len(memory), folds):
+            X, Y = memory[train], targets[train]
             sse = np.stack(
-                [
-                    _squared_errors(memory[train], targets[train], folds, r)
-                    for r in RIDGES
-                ]
+                [((Y - _cross_predict(X, Y, folds, r)) ** 2).sum(0) for r in RIDGES]
             )
             best = np.asarray(RIDGES)[np.argmin(sse, 0)]
-            for c, r in enumerate(best):
-                predicted[test, c] = _ridge_predict(
-                    memory[train], targets[train][:, c : c + 1], memory[test], r
-                )[:, 0]
+            # One fit per penalty chosen, for the targets that chose it.
+            for r in np.unique(best):
+                cols = best == r
+                predicted[np.ix_(test, cols)] = _ridge_predict(
+                    X, Y[:, cols], memory[test], float(r)
+                )
     else:
         predicted = _cross_predict(memory, targets, folds, ridge)
     residual = ((targets - predicted) ** 2).sum(0)
@@ -90,13 +90,6 @@ def _cross_predict(
             memory[train], targets[train], memory[test], ridge
         )
     return predicted
-
-
-def _squared_errors(
-    memory: np.ndarray, targets: np.ndarray, folds: int, ridge: float
-) -> np.ndarray:
-    """Each target's summed squared error, predicted out of fold."""
-    return ((targets - _cross_predict(memory, targets, folds, ridge)) ** 2).sum(0)
 
 
 def _ridge_predict(
