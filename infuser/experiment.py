@@ -197,7 +197,7 @@ class Grid:
             min_lr=cell.lr,
             constant_lr=cell.constant_lr,
             max_steps=steps,
-            eval_every=min(e.eval_every, 100),
+            eval_every=min(e.eval_every, e.held_out_every),
             # Often enough that a run cut off (a session's end) loses minutes,
             # not an evaluation interval; resuming is exact, so results match.
             checkpoint_every=min(e.eval_every, 1000),

@@ -72,6 +72,11 @@ class ExperimentPreset:
     # TrainConfig.hidden_weight, on the environment's hidden parameters
     # (`envs.hidden_parameters`); 0: pure behaviour cloning.
     hidden_weight: float = 0.0
+    # Training steps between readings of the held-out loss (TrainConfig.eval_every,
+    # at most `eval_every`). A reading chains the memory over every held-out
+    # episode, so on 3000 episodes' 300 a reading every 100 steps costs about as
+    # much as the 100 steps themselves.
+    held_out_every: int = 100
     # Per environment, the environment config and EnvProtocol fields this preset
     # changes from their defaults.
     env_overrides: Mapping[str, Mapping[str, Any]] = dataclasses.field(
@@ -97,6 +102,11 @@ class ExperimentPreset:
             raise ValueError(
                 f"Preset {self.name}: the window ({self.window} evaluations every "
                 f"{self.eval_every} steps) must fit in {self.steps_t0} T0 steps."
+            )
+        if self.held_out_every < 1:
+            raise ValueError(
+                f"Preset {self.name}: held_out_every must be at least 1 step; got "
+                f"{self.held_out_every}."
             )
         if self.steps_finetune < self.eval_every * self.window:
             raise ValueError(
@@ -453,6 +463,10 @@ _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE_M128_3000_HIDDEN = dataclasses.re
     _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE_M128_3000,
     name="cpu-converged-b64-proprio-dart-chain8-gru-w128-m128-3000ep-hidden",
     hidden_weight=0.01,
+    # `-m128-3000ep` read its 300 held-out episodes every 100 steps, which took
+    # as long as training; the stall/stop spans are in epochs, so the rule is
+    # the same at this cadence.
+    held_out_every=500,
 )
 
 # The perception split: `-chain8` with the ball's position and velocity in the

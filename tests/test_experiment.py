@@ -193,6 +193,7 @@ def test_a_preset_changes_the_environment_and_protocol_fields_it_names(tmp_path)
         get_preset("smoke"),
         env_overrides={"oscillator": {"N": 4}, "cc": {"N": 5}},
         protocol_overrides={"oscillator": {"lr_t0": 3e-3}},
+        held_out_every=1,
     )
     g = Grid(tmp_path, "oscillator", exp, seeds=1, log=lambda s: None)
     assert g.meta["env_config"]["N"] == 4
@@ -201,6 +202,10 @@ def test_a_preset_changes_the_environment_and_protocol_fields_it_names(tmp_path)
     run = json.loads((g.dir / "throttled" / "sb" / "T2" / "config.json").read_text())
     assert run["train"]["min_lr"] == 3e-3
     assert run["policy"]["samples_per_step"] == 4
+    # The held-out loss is read at the preset's cadence (smoke evaluates every 2).
+    assert run["train"]["eval_every"] == 1
+    with pytest.raises(ValueError, match="held_out_every"):
+        dataclasses.replace(exp, held_out_every=0)
 
 
 def test_a_preset_replaces_its_fields_for_the_environments_it_names(tmp_path):
