@@ -443,7 +443,9 @@ _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE_M128 = dataclasses.replace(
 # learnt the training episodes far better than new ones. The ceiling's MLP had
 # gone from success 0.38 on 200 episodes to 0.58 on 1000 (issue 15). The first
 # 1000 episodes are `-m128`'s (collection seeds run in order), and the budget
-# is 5400 s, against `-m128`'s 7200, so that a gain is the data's.
+# is 5400 s, against `-m128`'s 7200, so that a gain is the data's. Its T0
+# fitted 23310 steps (16 epochs) to a held-out loss of 0.013 and scored 0.783
+# against 0.748: more data helped, by 1.4 standard errors.
 _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE_M128_3000 = dataclasses.replace(
     _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE_M128,
     name="cpu-converged-b64-proprio-dart-chain8-gru-w128-m128-3000ep",
