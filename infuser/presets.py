@@ -74,8 +74,8 @@ class ExperimentPreset:
     hidden_weight: float = 0.0
     # Training steps between readings of the held-out loss (TrainConfig.eval_every,
     # at most `eval_every`). A reading chains the memory over every held-out
-    # episode, so on 3000 episodes' 300 a reading every 100 steps costs about as
-    # much as the 100 steps themselves.
+    # episode, outside the budget: `-m128-3000ep`, reading its 300 every 100
+    # steps, took 1.8 times its budget in wall time.
     held_out_every: int = 100
     # Per environment, the environment config and EnvProtocol fields this preset
     # changes from their defaults.
@@ -465,9 +465,20 @@ _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE_M128_3000_HIDDEN = dataclasses.re
     _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE_M128_3000,
     name="cpu-converged-b64-proprio-dart-chain8-gru-w128-m128-3000ep-hidden",
     hidden_weight=0.01,
-    # `-m128-3000ep` read its 300 held-out episodes every 100 steps, which took
-    # as long as training; the stall/stop spans are in epochs, so the rule is
-    # the same at this cadence.
+    # The stall/stop spans are in epochs, so the rule is the same at this
+    # cadence as at `-m128-3000ep`'s 100.
+    held_out_every=500,
+)
+
+# `-m128-3000ep` on 6000 episodes, with `-m128`'s 7200 s budget. Tripling the
+# data took the held-out loss from 0.016 to 0.013 and r_max from 0.748 to 0.783
+# in a shorter budget, and its train loss (0.002-0.009) still sat below the
+# held-out loss at the end. The first 3000 episodes are `-m128-3000ep`'s.
+_CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE_M128_6000 = dataclasses.replace(
+    _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE_M128_3000,
+    name="cpu-converged-b64-proprio-dart-chain8-gru-w128-m128-6000ep",
+    episodes=6000,
+    max_seconds=7200.0,
     held_out_every=500,
 )
 
@@ -512,6 +523,7 @@ PRESETS = {
         _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE_M128,
         _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE_M128_3000,
         _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE_M128_3000_HIDDEN,
+        _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE_M128_6000,
         _CPU_CONVERGED_B64_PROPRIO_BALL_DART_CHAIN,
         # The image-resolution ablation: `cpu` on the full 64 px images.
         dataclasses.replace(_CPU, name="cpu-fullres", pool=1),
