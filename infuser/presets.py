@@ -460,7 +460,9 @@ _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE_M128_3000 = dataclasses.replace(
 # and only from interval 10 on, where the privileged expert told the nominal
 # mass scores about what InFuser scores (0.774). A departure from pure
 # behaviour cloning: the targets are privileged, so it needs simulated
-# demonstrations; the policy still acts on images and the stream alone.
+# demonstrations; the policy still acts on images and the stream alone. Its
+# T0 fitted 19919 steps in the same 5400 s to a held-out BC loss of 0.0105
+# (0.013 without the head) and scored 0.822 against 0.783.
 _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE_M128_3000_HIDDEN = dataclasses.replace(
     _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE_M128_3000,
     name="cpu-converged-b64-proprio-dart-chain8-gru-w128-m128-3000ep-hidden",
@@ -470,16 +472,16 @@ _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE_M128_3000_HIDDEN = dataclasses.re
     held_out_every=500,
 )
 
-# `-m128-3000ep` on 6000 episodes, with `-m128`'s 7200 s budget. Tripling the
-# data took the held-out loss from 0.016 to 0.013 and r_max from 0.748 to 0.783
-# in a shorter budget, and its train loss (0.002-0.009) still sat below the
-# held-out loss at the end. The first 3000 episodes are `-m128-3000ep`'s.
-_CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE_M128_6000 = dataclasses.replace(
-    _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE_M128_3000,
-    name="cpu-converged-b64-proprio-dart-chain8-gru-w128-m128-6000ep",
+# `-m128-3000ep-hidden` on 6000 episodes, with `-m128`'s 7200 s budget.
+# Tripling the data took r_max from 0.748 to 0.783 (held-out loss 0.016 to
+# 0.013), and the head on hidden parameters from 0.783 to 0.822 (0.0105), each
+# in a shorter budget; both runs' train losses still sat below their held-out
+# losses at the end. The first 3000 episodes are `-m128-3000ep`'s.
+_CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE_M128_6000_HIDDEN = dataclasses.replace(
+    _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE_M128_3000_HIDDEN,
+    name="cpu-converged-b64-proprio-dart-chain8-gru-w128-m128-6000ep-hidden",
     episodes=6000,
     max_seconds=7200.0,
-    held_out_every=500,
 )
 
 # The perception split: `-chain8` with the ball's position and velocity in the
@@ -523,7 +525,7 @@ PRESETS = {
         _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE_M128,
         _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE_M128_3000,
         _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE_M128_3000_HIDDEN,
-        _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE_M128_6000,
+        _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE_M128_6000_HIDDEN,
         _CPU_CONVERGED_B64_PROPRIO_BALL_DART_CHAIN,
         # The image-resolution ablation: `cpu` on the full 64 px images.
         dataclasses.replace(_CPU, name="cpu-fullres", pool=1),
