@@ -739,9 +739,14 @@ def train(
         models, opt_state = put_members((models, opt_state), mesh)
     test_arrays = None if test_windows is None else _held_out(models, test_windows)
     feed = _Feed(cfg, policy_cfg, train_eps, base_windows, mesh)
-    loss_of: Any = chain_loss if cfg.chain else ensemble_loss
-    if cfg.hidden:
-        loss_of = functools.partial(chain_loss, hidden_weight=cfg.hidden_weight)
+    # A jax Partial is compared by its function and weight, so a grid's repeated
+    # calls of train() (one per tracked evaluation) reuse the compiled step,
+    # where a functools.partial is a new static argument, compiled again.
+    loss_of: Any = (
+        jax.tree_util.Partial(chain_loss, hidden_weight=cfg.hidden_weight)
+        if cfg.chain
+        else ensemble_loss
+    )
     if step:
         feed.resume_received(run_dir / runs.RECEIVED, step)
     steps_per_epoch = feed.steps_per_epoch
