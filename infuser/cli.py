@@ -610,7 +610,7 @@ def cmd_experiment_report(args) -> None:
 def cmd_experiment_keep(args) -> None:
     for name in args.grids:
         try:
-            kept = keep_grid(args.root, args.out, name)
+            kept = keep_grid(args.root, args.out, name, memory=not args.without_memory)
         except (FileNotFoundError, ValueError) as e:
             raise SystemExit(str(e)) from None
         console.print(f"{name}: kept {len(kept)} checkpoint(s) under {args.out}")
@@ -1175,6 +1175,12 @@ def _add_experiment(sub: Any) -> None:
     ek.add_argument("grids", nargs="+", help="grid directories, e.g. bic-cpu")
     ek.add_argument("--root", default="runs/experiments")
     ek.add_argument("--out", default="results/experiments")
+    ek.add_argument(
+        "--without-memory",
+        action="store_true",
+        help="leave unfinished runs' stored memory behind (hundreds of MB for a "
+        "large dataset); a resumed run refills it from its checkpoint's weights",
+    )
     ek.set_defaults(func=cmd_experiment_keep)
     rs = es.add_parser(
         "restore", help="put committed runs and kept checkpoints back under --root"

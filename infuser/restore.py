@@ -5,7 +5,10 @@ results, since run directories (datasets, checkpoints) are not committed.
 a grid still needs: each model's T0 run, which every fine-tune warm-starts from,
 its Dropped-BC fine-tune, which the p_drop sweep evaluates, and any run that has
 not finished, so that it resumes where it stopped instead of from scratch. With
-each checkpoint go its run's JSON files, as of the same moment.
+each checkpoint go its run's JSON files, as of the same moment, and an unfinished
+run's stored memory unless it is left behind (`memory=False`: it is as large as
+the training set's windows times the memory width), when the resumed run refills
+it from the checkpoint's weights.
 
 `restore` puts the committed runs back under a run root: a finished run's JSON,
 an unfinished one's JSON with its checkpoint. It never overwrites: a run already
@@ -78,12 +81,14 @@ def _json_files(run: Path) -> list[Path]:
     return [p for p in run.iterdir() if p.suffix in (".json", ".jsonl")]
 
 
-def keep(root: str | Path, results: str | Path, grid_name: str) -> list[Path]:
+def keep(
+    root: str | Path, results: str | Path, grid_name: str, *, memory: bool = True
+) -> list[Path]:
     """Copy the checkpoints grid `grid_name` under `root` still needs, with their
     runs' JSON, into `results`; drop kept checkpoints of fine-tunes that have
     finished since. An unfinished run's stored memory (`runs.RECEIVED`) goes with
-    its checkpoint, so that it resumes exactly on another machine. Returns the
-    kept checkpoints' paths under `results`."""
+    its checkpoint, so that it resumes exactly on another machine, unless
+    `memory` is False. Returns the kept checkpoints' paths under `results`."""
     grid = Path(root) / grid_name
     if not grid.is_dir():
         raise FileNotFoundError(f"No grid {grid_name!r} under {root}.")
@@ -95,8 +100,10 @@ def keep(root: str | Path, results: str | Path, grid_name: str) -> list[Path]:
         target = dest / rel / runs.CHECKPOINT
         ckpt = run / runs.CHECKPOINT
         received = run / runs.RECEIVED
-        resuming = not (run / runs.RESULT).exists() and received.exists()
-        if not resuming:
+        with_memory = memory and received.exists() and not (run / runs.RESULT).exists()
+        if not with_memory:
+            # A finished run needs none; an older step's kept copy would be
+            # passed over on resume.
             (dest / rel / runs.RECEIVED).unlink(missing_ok=True)
         if not needed(run):
             target.unlink(missing_ok=True)
@@ -107,8 +114,8 @@ def keep(root: str | Path, results: str | Path, grid_name: str) -> list[Path]:
             continue
         # Verified before it replaces a good copy: a torn file is refused. The
         # stored memory first, as training writes it: a memory newer than its
-        # checkpoint is refused on resume, which then starts it from zero.
-        if resuming:
+        # checkpoint is passed over on resume, which then refills it.
+        if with_memory:
             _copy(received, dest / rel / runs.RECEIVED)
         write_bytes_atomic(target, read_verified_bytes(ckpt))
         for p in _json_files(run):

@@ -506,7 +506,7 @@ def _held_out_loss(
     chained: bool = False,
 ) -> np.ndarray:
     if chained and arrays.prev is not None:
-        return _chained_loss(models, arrays, chunk, mesh)
+        return _chained(models, arrays, chunk, mesh)[0]
     n = len(arrays.u)
     total = None
     for lo in range(0, n, chunk):
@@ -521,12 +521,13 @@ def _held_out_loss(
     return total / n
 
 
-def _chained_loss(
+def _chained(
     models: AbstractPolicy, arrays: _Arrays, chunk: int, mesh: Any = None
-) -> np.ndarray:
-    """The held-out loss with each episode's memory chained from its first window:
-    the windows at each place in the chain run together, after those before them,
-    so each window is run once as itself and once as a predecessor."""
+) -> tuple[np.ndarray, Float[np.ndarray, "E n mem"]]:
+    """Each member's loss with each episode's memory chained from its first
+    window, and the memory each window received so: the windows at each place in
+    the chain run together, after those before them, so each window is run once
+    as itself and once as a predecessor."""
     members = jax.tree_util.tree_leaves(models)[0].shape[0]
     n, levels = len(arrays.u), arrays.levels
     received = np.zeros((members, n, models.config.memory), np.float32)
@@ -544,7 +545,7 @@ def _chained_loss(
             losses, m = _chain_link(models, *batch)
             total += to_host(losses)[:, : len(real)].sum(axis=1)
             received[:, real] = to_host(m)[:, : len(real)]
-    return total / n
+    return total / n, received
 
 
 ANNEAL_FLOOR = 0.02
@@ -748,7 +749,7 @@ def train(
         else ensemble_loss
     )
     if step:
-        feed.resume_received(run_dir / runs.RECEIVED, step)
+        feed.resume_received(run_dir / runs.RECEIVED, step, models)
     steps_per_epoch = feed.steps_per_epoch
 
     bar = Progress(
@@ -940,6 +941,9 @@ class _Feed:
         self._received: np.ndarray | None = None
         self._drawn: dict[int, tuple[int, np.ndarray]] = {}
         self._resumed: dict[int, np.ndarray] = {}
+        # A resumed run without its stored memory: the key of the windows whose
+        # memory the resumed weights refill, and those weights.
+        self._refill: tuple[int, AbstractPolicy] | None = None
 
     def _key(self, epoch: int) -> int:
         """Which windows an epoch trains on: its own when images drop, else one
@@ -965,6 +969,11 @@ class _Feed:
                 # unless a resumed run saved these very windows' memory.
                 shape = (cfg.seeds, len(w), self.memory_width)
                 saved = self._resumed.pop(key, None)
+                if saved is None and self._refill and self._refill[0] == key:
+                    saved = _chained(
+                        self._refill[1], self._arrays[key], 256, self.mesh
+                    )[1]
+                self._refill = None
                 ok = saved is not None and saved.shape == shape
                 self._received = saved if ok else np.zeros(shape, np.float32)
         return self._arrays[key]
@@ -977,20 +986,27 @@ class _Feed:
         np.savez(buf, received=self._received, step=step, key=key)
         ckpt.write_bytes_atomic(path, buf.getvalue())
 
-    def resume_received(self, path: Path, step: int) -> None:
-        """The stored memory saved with the checkpoint of `step`, if it is there;
-        else the run goes on from zero memory, which refills within epochs."""
-        if not self.cfg.stored_memory or not path.exists():
+    def resume_received(self, path: Path, step: int, models: AbstractPolicy) -> None:
+        """The stored memory saved with the checkpoint of `step`, if it is there.
+        Else (a run carried to another machine leaves it behind: it holds every
+        training window's memory, hundreds of MB) the resumed weights refill it,
+        chaining each episode's memory from its first window as the held-out
+        loss does: what the stored memory holds, but from the newest weights
+        instead of those of each window's last draw."""
+        if not self.cfg.stored_memory:
             return
-        try:
-            with np.load(path) as z:
-                if int(z["step"]) == step:
-                    self._resumed[int(z["key"])] = np.asarray(z["received"])
-        except (OSError, ValueError, KeyError) as e:
-            raise ckpt.CheckpointError(
-                f"{path}: stored memory unreadable ({e}); delete it to resume "
-                "from zero memory."
-            ) from None
+        if path.exists():
+            try:
+                with np.load(path) as z:
+                    if int(z["step"]) == step:
+                        self._resumed[int(z["key"])] = np.asarray(z["received"])
+                        return
+            except (OSError, ValueError, KeyError) as e:
+                raise ckpt.CheckpointError(
+                    f"{path}: stored memory unreadable ({e}); delete it to refill "
+                    "it from the checkpoint's weights."
+                ) from None
+        self._refill = (self._key(step // self.steps_per_epoch), models)
 
     def batch(self, step: int) -> tuple[jax.Array, ...]:
         cfg = self.cfg

@@ -310,19 +310,57 @@ def test_stored_memory_converges_to_the_chain_when_the_weights_stand_still(
     models = train(tmp_path, pc, tc, eps, progress=False)
     with np.load(tmp_path / runs.RECEIVED) as z:
         stored = z["received"]
-    passed = eqx.filter_jit(passed_memory)
     for i in range(2):
-        policy, want = member(models, i), np.zeros((len(windows), pc.memory))
-        for w in range(len(windows)):
-            p = int(windows.prev[w])
-            if p >= 0:
-                want[w] = passed(
-                    policy,
-                    embed(policy, jnp.asarray(windows.image[p])),
-                    jnp.asarray(windows.tau[p]),
-                    jnp.asarray(windows.x[p]),
-                    memory=jnp.asarray(want[p], jnp.float32),
-                )
+        want = _chain_written_out(member(models, i), windows, pc.memory)
+        assert np.abs(want).max() > 1e-3
+        np.testing.assert_allclose(stored[i], want, rtol=1e-4, atol=1e-6)
+
+
+def _chain_written_out(policy, windows, width):
+    """The memory each window receives when its episode's chain runs window by
+    window from zero memory."""
+    passed = eqx.filter_jit(passed_memory)
+    want = np.zeros((len(windows), width))
+    for w in range(len(windows)):
+        p = int(windows.prev[w])
+        if p >= 0:
+            want[w] = passed(
+                policy,
+                embed(policy, jnp.asarray(windows.image[p])),
+                jnp.asarray(windows.tau[p]),
+                jnp.asarray(windows.x[p]),
+                memory=jnp.asarray(want[p], jnp.float32),
+            )
+    return want
+
+
+def test_a_run_resumed_without_its_stored_memory_refills_it_from_its_weights(
+    tmp_path,
+):
+    # The stored memory stays behind when a run moves machines. With the weights
+    # standing still (a rate of 1e-12) the refill is exact at once: one step after
+    # the resume every window holds the chain written out, where zero memory would
+    # leave most windows, those that step did not draw, at zero.
+    T, N, intervals = 2, 2, 4
+    eps = _recall_episodes(6, intervals, T, N, seed=2)
+    pc = _recall_policy(3)
+    windows = make_windows(eps, T)
+    fields = dict(batch_size=6, seeds=2, min_lr=1e-12, chain=3)
+    train(tmp_path, pc, _stored(T, max_steps=2, **fields), eps, progress=False)
+    (tmp_path / runs.RECEIVED).unlink()
+    models = train(
+        tmp_path,
+        pc,
+        _stored(T, max_steps=3, **fields),
+        eps,
+        resume=True,
+        progress=False,
+    )
+    with np.load(tmp_path / runs.RECEIVED) as z:
+        assert int(z["step"]) == 3
+        stored = z["received"]
+    for i in range(2):
+        want = _chain_written_out(member(models, i), windows, pc.memory)
         assert np.abs(want).max() > 1e-3
         np.testing.assert_allclose(stored[i], want, rtol=1e-4, atol=1e-6)
 

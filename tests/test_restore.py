@@ -108,6 +108,18 @@ def test_an_unfinished_runs_stored_memory_travels_with_its_checkpoint(grid, tmp_
     assert not (base / "throttled/sb/T4" / runs.RECEIVED).exists()
 
 
+def test_keep_can_leave_the_stored_memory_behind(grid, tmp_path):
+    (grid / "throttled/sb/T4" / runs.RECEIVED).write_bytes(b"stored memory")
+    results = tmp_path / "results"
+    _commit(grid, results)
+    base = results / "checkpoints" / GRID / "throttled/sb/T4"
+    assert (base / runs.RECEIVED).exists()
+    # Left behind, its older kept copy goes too: the checkpoint moves on.
+    kept = keep(grid.parent, results, GRID, memory=False)
+    assert base / runs.CHECKPOINT in kept
+    assert not (base / runs.RECEIVED).exists()
+
+
 def test_restore_never_overwrites_a_run_already_there(grid, tmp_path):
     results = tmp_path / "results"
     _commit(grid, results)
