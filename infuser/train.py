@@ -33,6 +33,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
+from zipfile import BadZipFile
 
 import equinox as eqx
 import jax
@@ -997,11 +998,12 @@ class _Feed:
             return
         if path.exists():
             try:
-                with np.load(path) as z:
+                # Opened here: np.load leaks its own handle on a torn zip.
+                with path.open("rb") as f, np.load(f) as z:
                     if int(z["step"]) == step:
                         self._resumed[int(z["key"])] = np.asarray(z["received"])
                         return
-            except (OSError, ValueError, KeyError) as e:
+            except (OSError, ValueError, KeyError, EOFError, BadZipFile) as e:
                 raise ckpt.CheckpointError(
                     f"{path}: stored memory unreadable ({e}); delete it to refill "
                     "it from the checkpoint's weights."

@@ -19,6 +19,7 @@ from hypothesis import strategies as st
 
 from infuser import runs
 from infuser.actions import ActionSpec
+from infuser.checkpoint import CheckpointError
 from infuser.controller import Controller
 from infuser.ensemble import make_ensemble, member
 from infuser.loss import window_loss_embedded
@@ -347,15 +348,16 @@ def test_a_run_resumed_without_its_stored_memory_refills_it_from_its_weights(
     windows = make_windows(eps, T)
     fields = dict(batch_size=6, seeds=2, min_lr=1e-12, chain=3)
     train(tmp_path, pc, _stored(T, max_steps=2, **fields), eps, progress=False)
-    (tmp_path / runs.RECEIVED).unlink()
-    models = train(
-        tmp_path,
-        pc,
-        _stored(T, max_steps=3, **fields),
-        eps,
-        resume=True,
-        progress=False,
+    resumed = functools.partial(
+        train, tmp_path, pc, _stored(T, max_steps=3, **fields), eps, resume=True
     )
+    # A torn one is refused by name, not refilled over.
+    saved = tmp_path / runs.RECEIVED
+    saved.write_bytes(saved.read_bytes()[:-20])
+    with pytest.raises(CheckpointError, match="received.npz: stored memory unread"):
+        resumed(progress=False)
+    saved.unlink()
+    models = resumed(progress=False)
     with np.load(tmp_path / runs.RECEIVED) as z:
         assert int(z["step"]) == 3
         stored = z["received"]
