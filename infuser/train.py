@@ -942,9 +942,6 @@ class _Feed:
         self._received: np.ndarray | None = None
         self._drawn: dict[int, tuple[int, np.ndarray]] = {}
         self._resumed: dict[int, np.ndarray] = {}
-        # A resumed run without its stored memory: the key of the windows whose
-        # memory the resumed weights refill, and those weights.
-        self._refill: tuple[int, AbstractPolicy] | None = None
 
     def _key(self, epoch: int) -> int:
         """Which windows an epoch trains on: its own when images drop, else one
@@ -970,11 +967,6 @@ class _Feed:
                 # unless a resumed run saved these very windows' memory.
                 shape = (cfg.seeds, len(w), self.memory_width)
                 saved = self._resumed.pop(key, None)
-                if saved is None and self._refill and self._refill[0] == key:
-                    saved = _chained(
-                        self._refill[1], self._arrays[key], 256, self.mesh
-                    )[1]
-                self._refill = None
                 ok = saved is not None and saved.shape == shape
                 self._received = saved if ok else np.zeros(shape, np.float32)
         return self._arrays[key]
@@ -1008,7 +1000,8 @@ class _Feed:
                     f"{path}: stored memory unreadable ({e}); delete it to refill "
                     "it from the checkpoint's weights."
                 ) from None
-        self._refill = (self._key(step // self.steps_per_epoch), models)
+        arrays = self._epoch_arrays(step // self.steps_per_epoch)
+        self._received = _chained(models, arrays, 256, self.mesh)[1]
 
     def batch(self, step: int) -> tuple[jax.Array, ...]:
         cfg = self.cfg
