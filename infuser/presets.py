@@ -476,12 +476,26 @@ _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE_M128_3000_HIDDEN = dataclasses.re
 # Tripling the data took r_max from 0.748 to 0.783 (held-out loss 0.016 to
 # 0.013), and the head on hidden parameters from 0.783 to 0.822 (0.0105), each
 # in a shorter budget; both runs' train losses still sat below their held-out
-# losses at the end. The first 3000 episodes are `-m128-3000ep`'s.
+# losses at the end. The first 3000 episodes are `-m128-3000ep`'s. Its T0
+# fitted 21532 steps to a held-out loss of 0.0093-0.0096 and scored 0.822
+# against 0.822: past 3000 episodes the held-out loss falls and r_max does not.
 _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE_M128_6000_HIDDEN = dataclasses.replace(
     _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE_M128_3000_HIDDEN,
     name="cpu-converged-b64-proprio-dart-chain8-gru-w128-m128-6000ep-hidden",
     episodes=6000,
     max_seconds=7200.0,
+)
+
+# `-m128-3000ep-hidden` on chains of 16 intervals (32 control steps), 4 chains a
+# step. The ceiling's GRU of 128 scored 0.769 trained on segments of 4 control
+# steps, 0.864 on 16 and 0.955 through whole episodes (results/ceiling), and
+# InFuser on chains of 8 (16 steps) sits at 0.822 however much data it gets: the
+# depth of the gradient through the memory is the lever left. The same data
+# (`-m128-3000ep`'s 3000 episodes) and budget, so that a gain is the chains'.
+_CPU_CONVERGED_B64_PROPRIO_DART_CHAIN16_GRU_WIDE_M128_3000_HIDDEN = dataclasses.replace(
+    _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE_M128_3000_HIDDEN,
+    name="cpu-converged-b64-proprio-dart-chain16-gru-w128-m128-3000ep-hidden",
+    chain=16,
 )
 
 # The perception split: `-chain8` with the ball's position and velocity in the
@@ -526,6 +540,7 @@ PRESETS = {
         _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE_M128_3000,
         _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE_M128_3000_HIDDEN,
         _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE_M128_6000_HIDDEN,
+        _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN16_GRU_WIDE_M128_3000_HIDDEN,
         _CPU_CONVERGED_B64_PROPRIO_BALL_DART_CHAIN,
         # The image-resolution ablation: `cpu` on the full 64 px images.
         dataclasses.replace(_CPU, name="cpu-fullres", pool=1),
