@@ -35,7 +35,13 @@ from .evaluate import evaluate_checkpoint, expert_rollouts, policy_rollouts, sum
 from .executors import EXECUTORS, make_executor
 from .experiment import Grid, check_drop_modes, parse_models
 from .experts import check_expert_for, make_expert
-from .memory_probe import FOLDS, RIDGES, interval_memories, probe_r2
+from .memory_probe import (
+    FOLDS,
+    RIDGES,
+    interval_memories,
+    probe_r2,
+    success_by_quantile,
+)
 from .presets import PRESETS, get_preset
 from .restore import keep as keep_grid
 from .restore import restore as restore_grids
@@ -768,6 +774,11 @@ def cmd_diagnose_memory(args) -> dict[str, Any]:
         raise ValueError(
             f"--rollouts must be at least 5 (5 folds); got {args.rollouts}."
         )
+    if not 1 <= args.bins <= args.rollouts:
+        raise ValueError(
+            f"--bins must be between 1 and --rollouts ({args.rollouts}); got "
+            f"{args.bins}."
+        )
     env, T = args.env, args.T
     env_cfg = dataclasses.asdict(_checkpoint_env(args, header, p_drop=0.0))
 
@@ -808,6 +819,12 @@ def cmd_diagnose_memory(args) -> dict[str, Any]:
                 named = dict(zip(hidden, r2, strict=True))
                 probes.append({"interval": j, "episodes": len(which), "r2": named})
         row["probe"] = probes
+        ok = np.array([r.reward_max > cut and r.failed is None for r in rolls])
+        row["r_max_per_episode"] = [r.reward_max for r in rolls]
+        row["success_by_hidden"] = {
+            k: success_by_quantile(targets[:, c], ok, args.bins)
+            for c, k in enumerate(hidden)
+        }
         rows.append(row)
         console.print(
             f"member {i}: r_max {kept['r_max_mean']:.3f} with its memory, "
@@ -821,6 +838,11 @@ def cmd_diagnose_memory(args) -> dict[str, Any]:
                 f"  interval {p['interval']:>3} ({p['episodes']} episodes): "
                 f"held-out R² {r2s}"
             )
+        for k, parts in row["success_by_hidden"].items():
+            cells = "  ".join(
+                f"{q['low']:.3g}-{q['high']:.3g}: {q['success']:.2f}" for q in parts
+            )
+            console.print(f"  success by {k}: {cells}")
     result = {
         "env": env,
         "env_config": env_cfg,
@@ -829,6 +851,8 @@ def cmd_diagnose_memory(args) -> dict[str, Any]:
         "memory_cell": header["policy"].get("memory_cell"),
         "rollouts_per_member": len(seeds),
         "hidden": list(hidden),
+        "seeds": seeds,
+        "hidden_per_episode": targets.tolist(),
         "probe": (
             f"ridge {args.ridge} per row"
             if args.ridge is not None
@@ -1264,6 +1288,12 @@ def _add_diagnose(sub: Any) -> None:
         nargs="+",
         default=[1, 2, 5, 10, 20, 40],
         help="interval indices at which the memory is probed",
+    )
+    dm.add_argument(
+        "--bins",
+        type=int,
+        default=4,
+        help="equal-count ranges of each hidden parameter that success is shown in",
     )
     dm.add_argument(
         "--ridge",

@@ -6,7 +6,9 @@ not use its memory. The probe: a cross-validated ridge regression from the
 memory an interval starts with to the episode's hidden parameters (vBiC's ball
 mass and string length, which no single interval shows). Its held-out R² says how
 much of them the memory has gathered by that interval: 1 is all, 0 no more than
-their mean.
+their mean. And where the policy fails: its success within each quantile range of
+every hidden parameter, which says whether failures gather where the memory has
+least to go on (a light ball pulls least on the force-torque sensor).
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
-from jaxtyping import Float
+from jaxtyping import Bool, Float
 
 # The penalties the probe chooses from, per training row, on standardised memory:
 # 16 or 128 numbers on about 100 episodes overfit under a fixed small one, and
@@ -117,4 +119,39 @@ def interval_memories(
                 np.asarray(which),
                 np.stack([frames[b][j * T]["memory"] for b in which]),
             )
+    return out
+
+
+def success_by_quantile(
+    values: Float[np.ndarray, " E"], success: Bool[np.ndarray, " E"], bins: int = 4
+) -> list[dict[str, float]]:
+    """The share of successes in each of `bins` runs of the episodes sorted by
+    `values`, of equal count (the first runs one longer where `bins` does not
+    divide the episodes): [{"low", "high", "episodes", "success"}], low and high
+    the run's least and greatest value."""
+    values = np.asarray(values, np.float64)
+    ok = np.asarray(success, bool)
+    if values.ndim != 1 or ok.shape != values.shape:
+        raise ValueError(
+            f"success_by_quantile takes values [E] and success [E]; got "
+            f"{values.shape} and {ok.shape}."
+        )
+    if bins < 1 or len(values) < bins:
+        raise ValueError(
+            f"success_by_quantile needs 1 <= bins <= episodes; got {bins} bins "
+            f"for {len(values)} episodes."
+        )
+    if not np.isfinite(values).all():
+        raise ValueError("success_by_quantile takes finite values.")
+    order = np.argsort(values, kind="stable")
+    out = []
+    for part in np.array_split(order, bins):
+        out.append(
+            {
+                "low": float(values[part].min()),
+                "high": float(values[part].max()),
+                "episodes": len(part),
+                "success": float(ok[part].mean()),
+            }
+        )
     return out

@@ -77,11 +77,16 @@ def test_cli_train_and_eval(tmp_path, capsys):
     assert [m["member"] for m in result["members"]] == [1]
     row = result["members"][0]
     assert row["with_memory"]["rollouts"] == row["forgotten"]["rollouts"] == 5
-    assert row["probe"] == []  # the oscillator hides no parameter
+    assert row["probe"] == [] and row["success_by_hidden"] == {}  # none hidden
+    assert len(row["r_max_per_episode"]) == len(result["seeds"]) == 5
     printed = " ".join(capsys.readouterr().out.split())
     assert "with every interval's memory empty" in printed
     assert main([*args, "--members", "2"]) == 2
     assert "indices into the checkpoint's 2 members" in capsys.readouterr().out
+    assert main([*args, "--bins", "6"]) == 2
+    assert "--bins must be between 1 and --rollouts (5); got 6" in " ".join(
+        capsys.readouterr().out.split()
+    )
     (tmp_path / "junk.ckpt").write_bytes(b"junk")
     with pytest.raises(SystemExit, match="not an infuser checkpoint"):
         main(["eval", "--checkpoint", str(tmp_path / "junk.ckpt")])

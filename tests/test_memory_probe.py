@@ -5,7 +5,9 @@ The probe is checked against analytic R²: a target read exactly from the memory
 (about 0, also among many channels of noise, where a fixed small penalty
 overfits). The ablation is checked against what it claims: every interval starts
 from the empty memory an episode's first interval starts from, so the first
-interval acts as with memory and the memory is zero throughout.
+interval acts as with memory and the memory is zero throughout. Success by
+quantile is checked against counts written out by hand and against a shuffle of
+the episodes, which must not change it.
 """
 
 import inspect
@@ -17,7 +19,7 @@ from hypothesis import strategies as st
 
 from infuser import envs
 from infuser.evaluate import policy_rollouts
-from infuser.memory_probe import interval_memories, probe_r2
+from infuser.memory_probe import interval_memories, probe_r2, success_by_quantile
 
 from .helpers import oscillator_policy
 from .test_memory import _loud
@@ -80,6 +82,45 @@ def test_the_probe_refuses_what_it_cannot_fit():
     probe_r2(np.zeros((24, 3)), np.zeros((24, 1)), ridge=0.1)
     with pytest.raises(ValueError, match="finite"):
         probe_r2(np.full((30, 3), np.nan), np.zeros((30, 1)))
+
+
+def test_success_by_quantile_counts_each_run_of_the_sorted_episodes():
+    # Ten episodes, out of order; those valued 5 and from 7 up succeed.
+    values = np.array([9.0, 1.0, 5.0, 3.0, 7.0, 2.0, 10.0, 4.0, 8.0, 6.0])
+    won = (values >= 7) | (values == 5)
+    got = success_by_quantile(values, won, bins=3)
+    # 10 episodes in 3 runs: 4, 3, 3 (the first one longer).
+    assert [(q["low"], q["high"], q["episodes"]) for q in got] == [
+        (1.0, 4.0, 4),
+        (5.0, 7.0, 3),
+        (8.0, 10.0, 3),
+    ]
+    assert [q["success"] for q in got] == [0.0, 2 / 3, 1.0]
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), n=st.integers(4, 60), bins=st.integers(1, 4))
+def test_success_by_quantile_does_not_depend_on_the_episodes_order(seed, n, bins):
+    rng = np.random.default_rng(seed)
+    values = rng.uniform(0.04, 0.09, n)
+    won = rng.random(n) < 0.7
+    perm = rng.permutation(n)
+    assert success_by_quantile(values, won, bins) == success_by_quantile(
+        values[perm], won[perm], bins
+    )
+    got = success_by_quantile(values, won, bins)
+    assert sum(q["episodes"] for q in got) == n
+    assert sum(q["success"] * q["episodes"] for q in got) == pytest.approx(won.sum())
+
+
+def test_success_by_quantile_refuses_what_it_cannot_split():
+    f = inspect.unwrap(success_by_quantile)
+    with pytest.raises(ValueError, match=r"values \[E\] and success \[E\]"):
+        f(np.zeros(5), np.ones(4, bool))
+    with pytest.raises(ValueError, match="1 <= bins <= episodes"):
+        success_by_quantile(np.zeros(3), np.ones(3, bool), bins=4)
+    with pytest.raises(ValueError, match="finite"):
+        success_by_quantile(np.array([0.0, np.nan]), np.ones(2, bool), bins=1)
 
 
 def test_interval_memories_take_each_interval_start_of_the_rollouts_that_reach_it():
