@@ -492,10 +492,23 @@ _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE_M128_6000_HIDDEN = dataclasses.re
 # InFuser on chains of 8 (16 steps) sits at 0.822 however much data it gets: the
 # depth of the gradient through the memory is the lever left. The same data
 # (`-m128-3000ep`'s 3000 episodes) and budget, so that a gain is the chains'.
+# Its T0 spent the budget at step 13889 (19919 on chains of 8), its held-out
+# loss still falling (0.0118), and scored 0.839 against 0.822.
 _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN16_GRU_WIDE_M128_3000_HIDDEN = dataclasses.replace(
     _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE_M128_3000_HIDDEN,
     name="cpu-converged-b64-proprio-dart-chain16-gru-w128-m128-3000ep-hidden",
     chain=16,
+)
+
+# `-chain16-...-3000ep-hidden` on chains of 32 intervals (64 control steps, about
+# half an episode; 2 chains a step), with `-m128`'s 7200 s budget, as chains of
+# 16 ended their 5400 s with the held-out loss still falling: 16 intervals took
+# r_max from 0.822 to 0.839 in 30% fewer steps.
+_CPU_CONVERGED_B64_PROPRIO_DART_CHAIN32_GRU_WIDE_M128_3000_HIDDEN = dataclasses.replace(
+    _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN16_GRU_WIDE_M128_3000_HIDDEN,
+    name="cpu-converged-b64-proprio-dart-chain32-gru-w128-m128-3000ep-hidden",
+    chain=32,
+    max_seconds=7200.0,
 )
 
 # The perception split: `-chain8` with the ball's position and velocity in the
@@ -541,6 +554,7 @@ PRESETS = {
         _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE_M128_3000_HIDDEN,
         _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE_M128_6000_HIDDEN,
         _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN16_GRU_WIDE_M128_3000_HIDDEN,
+        _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN32_GRU_WIDE_M128_3000_HIDDEN,
         _CPU_CONVERGED_B64_PROPRIO_BALL_DART_CHAIN,
         # The image-resolution ablation: `cpu` on the full 64 px images.
         dataclasses.replace(_CPU, name="cpu-fullres", pool=1),
