@@ -31,7 +31,13 @@ from .diagnose import (
 )
 from .diagnose import rollouts as ceiling_rollouts
 from .ensemble import load_policy, member
-from .evaluate import evaluate_checkpoint, expert_rollouts, policy_rollouts, summarise
+from .evaluate import (
+    evaluate_checkpoint,
+    expert_rollouts,
+    policy_rollouts,
+    successes,
+    summarise,
+)
 from .executors import EXECUTORS, make_executor
 from .experiment import Grid, check_drop_modes, parse_models
 from .experts import check_expert_for, make_expert
@@ -819,7 +825,7 @@ def cmd_diagnose_memory(args) -> dict[str, Any]:
                 named = dict(zip(hidden, r2, strict=True))
                 probes.append({"interval": j, "episodes": len(which), "r2": named})
         row["probe"] = probes
-        ok = np.array([r.reward_max > cut and r.failed is None for r in rolls])
+        ok = successes(rolls, cut)
         row["r_max_per_episode"] = [r.reward_max for r in rolls]
         row["success_by_hidden"] = {
             k: success_by_quantile(targets[:, c], ok, args.bins)

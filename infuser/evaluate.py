@@ -242,6 +242,14 @@ def expert_rollouts(
     return out
 
 
+def successes(rollouts: list[Rollout], success_above: float = 0.0) -> np.ndarray:
+    """Which rollouts succeeded: r_max above `success_above`, and no environment
+    fault ended them."""
+    return np.asarray(
+        [r.reward_max > success_above and r.failed is None for r in rollouts], bool
+    )
+
+
 def summarise(rollouts: list[Rollout], success_above: float = 0.0) -> dict[str, float]:
     """Means of r_max and r_sum, and the share of rollouts whose r_max exceeds
     `success_above` (a catch in Ball-in-Cup: r_max = 1); a failed rollout is never
@@ -252,7 +260,7 @@ def summarise(rollouts: list[Rollout], success_above: float = 0.0) -> dict[str, 
     return {
         "rollouts": len(rollouts),
         "failed": int((~ok).sum()),
-        "success": float(np.mean((rm > success_above) & ok)),
+        "success": float(np.mean(successes(rollouts, success_above))),
         "r_sum_mean": float(rs.mean()),
         "r_sum_std": float(rs.std()),
         "r_max_mean": float(rm.mean()),
