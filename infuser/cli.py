@@ -20,6 +20,7 @@ from . import seeds as seed_ranges
 from .actions import ActionSpec
 from .checkpoint import CheckpointError, write_json_atomic
 from .config import DROP_MODES, MEMORY_CELLS, MODELS, ndp_stable_substeps, policy_preset
+from .dagger import collect_dagger
 from .data import DatasetError, collect_episodes, collect_to_store, load_episodes
 from .data.dataset import metadata
 from .diagnose import (
@@ -220,6 +221,23 @@ def cmd_collect(args) -> dict[str, Any]:
         f"{args.env}: {stats['new_episodes']} new episodes, {stats['skipped']} "
         f"already complete, {stats['steps_per_s']:.0f} control steps/s, "
         f"expert success {stats['success']}"
+    )
+    return stats
+
+
+def cmd_dagger(args) -> dict[str, Any]:
+    stats = collect_dagger(
+        args.data,
+        args.checkpoint,
+        args.episodes,
+        source=args.source or Path(args.checkpoint).name,
+        beta=args.beta,
+        batch=args.batch,
+    )
+    console.print(
+        f"{args.data}: {stats['new_episodes']} new DAgger episodes from index "
+        f"{stats['first']}, {stats['failed']} failed in all, "
+        f"{stats['steps_per_s']:.0f} control steps/s"
     )
     return stats
 
@@ -878,6 +896,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
     _add_train(sub)
     _add_collect(sub)
+    _add_dagger(sub)
     _add_lerobot(sub)
     _add_eval(sub)
     _add_expert(sub)
@@ -1023,6 +1042,31 @@ def _add_collect(sub: Any) -> None:
     )
     _add_option(c)
     c.set_defaults(func=cmd_collect)
+
+
+def _add_dagger(sub: Any) -> None:
+    d = sub.add_parser(
+        "dagger",
+        help="add to an expert dataset the states a trained policy visits, "
+        "labelled by the expert",
+    )
+    d.add_argument("--data", required=True, help="the expert dataset to add to")
+    d.add_argument("--checkpoint", required=True, help="the policy that drives")
+    d.add_argument("--episodes", type=int, required=True)
+    d.add_argument(
+        "--beta",
+        type=float,
+        default=0.0,
+        help="share of steps that execute the expert's action instead",
+    )
+    d.add_argument("--batch", type=int, default=50, help="environments in lockstep")
+    d.add_argument(
+        "--source",
+        default=None,
+        help="the policy's name in the dataset's record (default: the "
+        "checkpoint's file name)",
+    )
+    d.set_defaults(func=cmd_dagger)
 
 
 def _add_option(p: Any, which: str = "") -> None:

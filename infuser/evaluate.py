@@ -88,6 +88,78 @@ def _start(policy, images, x0):
     return jax.vmap(lambda im, x: online_start(policy, im, x))(images, x0)
 
 
+class Lockstep:
+    """A policy driving a batch of environments in lockstep: one batched policy
+    call per control step, each policy seeing only what a real loop would. An
+    interval restarts on a delivered image, or (drop_mode "stale") when an image
+    was due (every `T` control steps of the environment's config) and dropped.
+    With `forget_memory`, every interval starts from an empty memory, as an
+    episode's first does."""
+
+    def __init__(
+        self,
+        policy: AbstractPolicy,
+        env: Any,
+        obs: Sequence[Mapping[str, Any]],
+        *,
+        drop_mode: str = "stale",
+        forget_memory: bool = False,
+    ):
+        if drop_mode not in DROP_MODES:
+            raise ValueError(
+                f"drop_mode must be 'stale' or 'continue', got {drop_mode!r}."
+            )
+        got = env.observation_space["x"].shape[0]
+        if got != policy.config.samples_per_step:
+            raise ValueError(
+                f"The policy was trained on {policy.config.samples_per_step} "
+                f"high-rate samples per control step; this environment sends {got}. "
+                "Build the environment with the config its training data was "
+                "collected with."
+            )
+        self.policy = policy
+        self.drop_mode, self.forget_memory = drop_mode, forget_memory
+        self._for_env = env.action_spec.for_env
+        self._dt = env.config.control_dt
+        self._image_period = env.config.T
+        self._t0 = np.zeros(len(obs))
+        self._k = 0
+        # A carry of the right structure to start from; every env restarts at
+        # step 0.
+        img0 = jnp.asarray(np.stack([o["image"] for o in obs]))
+        x0 = jnp.asarray(np.stack([o["x"][-1] for o in obs]))
+        self.carry, _ = _start(policy, img0, x0)
+
+    def act(self, obs: Sequence[Mapping[str, Any]]) -> np.ndarray:
+        """The environments' actions for this control step, from their latest
+        observations (one per environment, in the batch's order)."""
+        B, dt, k = len(obs), self._dt, self._k
+        t = k * dt
+        new = np.array([bool(o["image_new"]) for o in obs])
+        due = (t - self._t0) >= self._image_period * dt - 1e-6 * dt
+        restart = new | (due & (self.drop_mode == "stale"))
+        self._t0 = np.where(restart, t, self._t0)
+        x = np.stack([o["x"] for o in obs]).reshape(
+            B, -1, self.policy.config.sensor_dim
+        )
+        tau = (np.stack([o["x_t"] for o in obs]) - self._t0[:, None]) / dt
+        args = (
+            jnp.asarray(restart),
+            jnp.full(B, k == 0 or self.forget_memory),
+            jnp.asarray(tau, jnp.float32),
+            jnp.asarray(x),
+        )
+        if new.any():
+            images = jnp.asarray(np.stack([o["image"] for o in obs]))
+            self.carry, raw = _with_images(
+                self.policy, self.carry, images, jnp.asarray(new), *args
+            )
+        else:
+            self.carry, raw = _without_images(self.policy, self.carry, *args)
+        self._k += 1
+        return self._for_env(self.policy.norm.action(raw, self.policy.config.action))
+
+
 def policy_rollouts(
     make_env: Callable[[], Any],
     policy: AbstractPolicy,
@@ -97,70 +169,34 @@ def policy_rollouts(
     record: int = 0,
     forget_memory: bool = False,
 ) -> tuple[list[Rollout], list[list[dict[str, Any]]]]:
-    """Roll out `policy` in len(seeds) environments in lockstep. An interval restarts
-    on a delivered image, or (drop_mode "stale") when an image was due (every
-    `T` control steps of the environment's config) and dropped. With
-    `forget_memory`, every interval starts from an empty memory, as an episode's
-    first does: the policy's own memory ablated. Returns the rollouts and, for the
-    first `record` of them, per-step frames (with the memory the step's interval
+    """Roll out `policy` in len(seeds) environments in lockstep (see `Lockstep`
+    for `drop_mode` and `forget_memory`). Returns the rollouts and, for the first
+    `record` of them, per-step frames (with the memory the step's interval
     started from)."""
-    if drop_mode not in DROP_MODES:
-        raise ValueError(f"drop_mode must be 'stale' or 'continue', got {drop_mode!r}.")
-    spec = policy.config.action
     envs_ = [make_env() for _ in seeds]
-    got = envs_[0].observation_space["x"].shape[0]
-    if got != policy.config.samples_per_step:
-        raise ValueError(
-            f"The policy was trained on {policy.config.samples_per_step} high-rate "
-            f"samples per control step; this environment sends {got}. Build the "
-            f"environment with the config its training data was collected with."
-        )
-    B = len(envs_)
     obs = [env.reset(seed=s)[0] for env, s in zip(envs_, seeds, strict=True)]
-    dt = envs_[0].config.control_dt
-    image_period = envs_[0].config.T
-    eps = 1e-6 * dt
-    t0 = np.zeros(B)
+    ctl = Lockstep(
+        policy, envs_[0], obs, drop_mode=drop_mode, forget_memory=forget_memory
+    )
+    B = len(envs_)
     alive = np.ones(B, bool)
     failed: list[str | None] = [None] * B
     rewards: list[list[float]] = [[] for _ in range(B)]
     frames: list[list[dict[str, Any]]] = [[] for _ in range(min(record, B))]
-    n = policy.config.sensor_dim
-    # A carry of the right structure to start from; every env restarts at step 0.
-    img0 = jnp.asarray(np.stack([o["image"] for o in obs]))
-    x0 = jnp.asarray(np.stack([o["x"][-1] for o in obs]))
-    carry, _ = _start(policy, img0, x0)
     k = 0
     while alive.any():
-        t = k * dt
-        new = np.array([bool(o["image_new"]) for o in obs])
-        due = (t - t0) >= image_period * dt - eps
-        restart = new | (due & (drop_mode == "stale"))
-        t0 = np.where(restart, t, t0)
-        x = np.stack([o["x"] for o in obs]).reshape(B, -1, n)
-        tau = (np.stack([o["x_t"] for o in obs]) - t0[:, None]) / dt
-        args = (
-            jnp.asarray(restart),
-            jnp.full(B, k == 0 or forget_memory),
-            jnp.asarray(tau, jnp.float32),
-            jnp.asarray(x),
-        )
-        if new.any():
-            images = jnp.asarray(np.stack([o["image"] for o in obs]))
-            carry, raw = _with_images(policy, carry, images, jnp.asarray(new), *args)
-        else:
-            carry, raw = _without_images(policy, carry, *args)
-        act = envs_[0].action_spec.for_env(policy.norm.action(raw, spec))
+        new = [bool(o["image_new"]) for o in obs]
+        act = ctl.act(obs)
         for b in np.flatnonzero(alive):
             if b < len(frames):
                 frames[b].append(
                     {
                         "image": obs[b]["image"],
-                        "image_new": bool(new[b]),
+                        "image_new": new[b],
                         "x": obs[b]["x"],
                         "x_t": obs[b]["x_t"],
                         "action": act[b],
-                        "memory": np.asarray(carry.memory[b]),
+                        "memory": np.asarray(ctl.carry.memory[b]),
                     }
                 )
             try:

@@ -37,10 +37,11 @@ from .actions import ActionSpec
 from .checkpoint import read as read_checkpoint
 from .checkpoint import write_json_atomic
 from .config import DROP_MODES, MODELS, PolicyConfig
+from .dagger import collect_dagger
 from .data import collect_to_store, load_episodes
 from .data.dataset import metadata
 from .evaluate import evaluate_checkpoint, summarise
-from .presets import ExperimentPreset, policy_config, protocol
+from .presets import Dagger, ExperimentPreset, get_preset, policy_config, protocol
 from .streams import Episode
 from .train import TrainConfig, stop_reason, train
 
@@ -122,6 +123,9 @@ class Grid:
         """Collect whatever part of the grid's expert data is missing (resumable);
         the dataset's metadata."""
         if self._meta is None:
+            spec = self.exp.dagger.get(self.env)
+            # Checked before any collection, which a missing source would waste.
+            source = None if spec is None else self._dagger_source(spec)
             stats = collect_to_store(
                 self.env,
                 self._env_cfg,
@@ -138,8 +142,51 @@ class Grid:
                     f"{self.env}: collected {stats['new_episodes']} expert episodes "
                     f"({stats['steps_per_s']:.0f} control steps/s)"
                 )
+            if spec is not None and source is not None:
+                self._collect_dagger(spec, source)
             self._meta = metadata(self.data)
         return self._meta
+
+    def _dagger_source(self, spec: Dagger) -> Path:
+        """The checkpoint that rolls out this grid's DAgger episodes, checked to
+        be a finished T0 on the same expert data."""
+        base = Grid(self.root, self.env, get_preset(spec.source), seeds=self.seeds)
+        same = (
+            base._env_cfg == self._env_cfg
+            and base.exp.episodes == self.exp.episodes
+            and base.exp.dart.get(self.env) == self.exp.dart.get(self.env)
+            and base.exp.expert.get(self.env) == self.exp.expert.get(self.env)
+        )
+        if not same:
+            raise ValueError(
+                f"Preset {self.exp.name}: DAgger from {spec.source} needs that "
+                "preset's expert data (environment config, episodes, DART noise "
+                "and expert), and they differ."
+            )
+        run = base.t0_dir(spec.model)
+        if not (run / runs.RESULT).exists() or not (run / runs.CHECKPOINT).exists():
+            raise RuntimeError(
+                f"Preset {self.exp.name} adds DAgger episodes rolled out by "
+                f"{spec.model}'s finished T0 at {spec.source} ({run}), which is not "
+                "there: run that grid's T0 first, or `infuser experiment restore` "
+                "its kept checkpoint."
+            )
+        return run / runs.CHECKPOINT
+
+    def _collect_dagger(self, spec: Dagger, checkpoint: Path) -> None:
+        stats = collect_dagger(
+            self.data,
+            checkpoint,
+            spec.episodes,
+            source=f"{spec.source}/{spec.model}/T{self.proto.Ts[0]}",
+            beta=spec.beta,
+        )
+        if stats["new_episodes"]:
+            self.log(
+                f"{self.env}: collected {stats['new_episodes']} DAgger episodes "
+                f"({stats['steps_per_s']:.0f} control steps/s, "
+                f"{stats['failed']} failed)"
+            )
 
     @property
     def meta(self) -> dict[str, Any]:

@@ -18,6 +18,26 @@ OBSERVATION_OPTIONS = ("action_in_stream", "proprio_in_stream", "ball_in_stream"
 
 
 @dataclasses.dataclass(frozen=True)
+class Dagger:
+    """DAgger episodes that a grid adds after its expert episodes
+    (`dagger.collect_dagger`): rolled out by `model`'s finished T0 of the same
+    environment at preset `source`, labelled by the expert, the expert's action
+    executed at a share `beta` of the steps."""
+
+    source: str
+    episodes: int
+    beta: float = 0.0
+    model: str = "infuser"
+
+    def __post_init__(self) -> None:
+        if self.episodes < 1 or not 0.0 <= self.beta <= 1.0:
+            raise ValueError(
+                f"DAgger from {self.source}: episodes must be at least 1 and beta "
+                f"in [0, 1]; got {self.episodes} and {self.beta}."
+            )
+
+
+@dataclasses.dataclass(frozen=True)
 class ExperimentPreset:
     """How big a grid runs. `paper` is the published scale (for a GPU); `cpu` is
     sized for a 2-core machine; `smoke` is for tests."""
@@ -55,6 +75,8 @@ class ExperimentPreset:
     # Per environment, a named expert that collects its data instead of the
     # environment's own (`vbic-blind`).
     expert: Mapping[str, str] = dataclasses.field(default_factory=dict)
+    # Per environment, DAgger episodes added to the expert data.
+    dagger: Mapping[str, Dagger] = dataclasses.field(default_factory=dict)
     # TrainConfig.anneal for every run of the grid.
     anneal: float = 0.0
     # The CDE solver, instead of the policy preset's (the paper's rk4).
@@ -140,6 +162,8 @@ class ExperimentPreset:
             parts.append(f"chain={e.chain}")
         if e.hidden_weight and envs.hidden_parameters(env):
             parts.append(f"hidden={e.hidden_weight:g}")
+        if env in e.dagger:
+            parts.append(f"dagger={e.dagger[env].episodes}")
         return "+".join(parts) or "default"
 
     def for_env(self, env: str) -> ExperimentPreset:

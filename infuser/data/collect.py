@@ -33,6 +33,54 @@ def _flatten_privileged(rows: list[dict[str, Any]]) -> dict[str, np.ndarray]:
     return {k: np.stack([np.asarray(r[k], np.float64) for r in rows]) for k in keys}
 
 
+class EpisodeRecorder:
+    """One episode's streams as the environment delivers them, in the store's
+    layout: each image, every high-rate sample, the label of each control step,
+    and the reward and privileged state after each step."""
+
+    def __init__(self, obs: dict[str, Any], info: dict[str, Any]):
+        self.img_t, self.imgs = [float(obs["image_t"][0])], [obs["image"]]
+        self.x_t, self.xs = [obs["x_t"][-1:]], [obs["x"][-1:]]
+        self.u_t: list[float] = []
+        self.us: list[np.ndarray] = []
+        self.rewards: list[float] = []
+        self.priv = [info["privileged"]]
+
+    def label(self, t: float, action: np.ndarray) -> None:
+        """The action recorded for the control step that starts at `t` (the
+        expert's, whatever the environment then executes)."""
+        self.u_t.append(t)
+        self.us.append(action)
+
+    def observe(
+        self, obs: dict[str, Any], reward: float, info: dict[str, Any], last: bool
+    ) -> None:
+        """What a step returned; `last`: it ended the episode (an image it
+        delivers then begins no interval, so it is not kept)."""
+        self.rewards.append(reward)
+        self.priv.append(info["privileged"])
+        self.x_t.append(obs["x_t"])
+        self.xs.append(obs["x"])
+        if not last and obs["image_new"]:
+            self.img_t.append(float(obs["image_t"][0]))
+            self.imgs.append(obs["image"])
+
+    def episode(
+        self, control_dt: float
+    ) -> tuple[Episode, np.ndarray, dict[str, np.ndarray]]:
+        privileged = _flatten_privileged(self.priv)
+        episode = Episode(
+            images=Stream(np.asarray(self.img_t), np.stack(self.imgs), "image"),
+            sensors={
+                "x": Stream(np.concatenate(self.x_t), np.concatenate(self.xs), "x")
+            },
+            actions=Stream(np.asarray(self.u_t), np.stack(self.us), "action"),
+            control_dt=control_dt,
+            privileged=privileged,
+        )
+        return episode, np.asarray(self.rewards, np.float32), privileged
+
+
 def expert_episode(
     env: Any,
     expert: Callable[[dict[str, Any]], np.ndarray],
@@ -50,35 +98,18 @@ def expert_episode(
     obs, info = env.reset(seed=seed)
     noise = np.random.default_rng([seed, 7])
     cont = env.action_spec.continuous
-    img_t, imgs = [float(obs["image_t"][0])], [obs["image"]]
-    x_t, xs = [obs["x_t"][-1:]], [obs["x"][-1:]]
-    u_t, us, rewards, priv = [], [], [], [info["privileged"]]
+    rec = EpisodeRecorder(obs, info)
     while True:
         a = np.asarray(expert(info), np.float32)
-        u_t.append(env.time)
-        us.append(env.action_spec.stored(a))
+        rec.label(env.time, env.action_spec.stored(a))
         if dart:
             a = a.copy()
             a[:cont] = np.clip(a[:cont] + noise.normal(0, dart, cont), -1.0, 1.0)
         obs, r, terminated, truncated, info = env.step(a)
-        rewards.append(r)
-        priv.append(info["privileged"])
-        x_t.append(obs["x_t"])
-        xs.append(obs["x"])
+        rec.observe(obs, r, info, last=terminated or truncated)
         if terminated or truncated:
             break
-        if obs["image_new"]:
-            img_t.append(float(obs["image_t"][0]))
-            imgs.append(obs["image"])
-    privileged = _flatten_privileged(priv)
-    episode = Episode(
-        images=Stream(np.asarray(img_t), np.stack(imgs), "image"),
-        sensors={"x": Stream(np.concatenate(x_t), np.concatenate(xs), "x")},
-        actions=Stream(np.asarray(u_t), np.stack(us), "action"),
-        control_dt=env.config.control_dt,
-        privileged=privileged,
-    )
-    return episode, np.asarray(rewards, np.float32), privileged
+    return rec.episode(env.config.control_dt)
 
 
 def collect_episodes(
@@ -141,6 +172,12 @@ def collect_to_store(
     dataset.create_or_open(
         out, meta, config_defaults=dataclasses.asdict(type(config)())
     )
+    dagger = dataset.dagger_record(out)
+    if dagger is not None and count > dagger["first"]:
+        raise dataset.DatasetError(
+            f"{out} holds DAgger episodes from index {dagger['first']}, where its "
+            f"expert episodes end; it cannot take {count} expert episodes."
+        )
     have = set(dataset.complete_indices(out))
     todo = [(str(out), i, seed) for i in range(count) if i not in have]
     results: list[dict[str, Any]] = []

@@ -28,12 +28,17 @@ import numpy as np
 import zarr
 from zarr.core.sync import sync
 
+from ..checkpoint import write_json_atomic
 from ..streams import Episode, Stream
 
 FORMAT = "infuser-dataset"
 VERSION = 1
 _EPISODE = re.compile(r"^\d{6}$")
 _STREAMS = ("image", "image_t", "x", "x_t", "action", "action_t")
+# Beside the root's zarr.json, not in its attributes: zarr rewrites that file in
+# place, and a write cut short there would lose the whole store.
+DAGGER = "dagger.json"
+_DAGGER_KEYS = {"source", "beta", "first", "failed"}
 
 
 class DatasetError(ValueError):
@@ -85,6 +90,29 @@ def create_or_open(
     root.attrs.update(meta)
     root.create_group("episodes")
     return path
+
+
+def dagger_record(path: str | Path) -> dict[str, Any] | None:
+    """Where the store's DAgger episodes came from (`dagger.collect_dagger`): the
+    source that drove them, beta, the first index (the expert episodes end
+    there) and the indices whose rollout failed; None if it holds none."""
+    f = Path(path) / DAGGER
+    if not f.exists():
+        return None
+    try:
+        record = json.loads(f.read_text())
+    except (OSError, ValueError) as e:
+        raise DatasetError(f"{f}: unreadable DAgger record: {e}") from None
+    if not isinstance(record, dict) or set(record) != _DAGGER_KEYS:
+        raise DatasetError(
+            f"{f}: a DAgger record holds the keys {sorted(_DAGGER_KEYS)}; got "
+            f"{sorted(record) if isinstance(record, dict) else type(record).__name__}."
+        )
+    return record
+
+
+def write_dagger_record(path: str | Path, record: dict[str, Any]) -> None:
+    write_json_atomic(Path(path) / DAGGER, record)
 
 
 def complete_indices(path: str | Path) -> list[int]:
