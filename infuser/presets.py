@@ -535,6 +535,26 @@ _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN32_GRU_WIDE_M128_3000_HIDDEN = dataclasses.
     max_seconds=7200.0,
 )
 
+# `-chain16-...-3000ep-hidden` and `-chain32-...` on their 3000 expert episodes
+# plus 1500 DAgger episodes (`dagger`): rolled out by that preset's own finished
+# InFuser T0 and labelled by the expert at every state the policy reached. More
+# expert data lowered the held-out loss and left r_max where it was (6000
+# episodes: 0.822, as 3000), so what is missing is not the expert's states but
+# the policy's own: its failures gather on light balls and long strings, where it
+# strays from every demonstration. The episodes reuse the collection seeds of the
+# 6000-episode grid's expert episodes 3000-4499. Each keeps its base's budget.
+_DAGGER_1500 = {
+    base.name: dataclasses.replace(
+        base,
+        name=f"{base.name}-dagger1500",
+        dagger={"vbic": Dagger(base.name, 1500)},
+    )
+    for base in (
+        _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN16_GRU_WIDE_M128_3000_HIDDEN,
+        _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN32_GRU_WIDE_M128_3000_HIDDEN,
+    )
+}
+
 # The perception split: `-chain8` with the ball's position and velocity in the
 # high-rate stream as well (`ball_in_stream`, privileged: a real robot would not
 # have it). The feed-forward ceiling, which reads those from privileged state,
@@ -579,6 +599,7 @@ PRESETS = {
         _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN_GRU_WIDE_M128_6000_HIDDEN,
         _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN16_GRU_WIDE_M128_3000_HIDDEN,
         _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN32_GRU_WIDE_M128_3000_HIDDEN,
+        *_DAGGER_1500.values(),
         _CPU_CONVERGED_B64_PROPRIO_BALL_DART_CHAIN,
         # The image-resolution ablation: `cpu` on the full 64 px images.
         dataclasses.replace(_CPU, name="cpu-fullres", pool=1),
