@@ -527,7 +527,9 @@ _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN16_GRU_WIDE_M128_3000_HIDDEN = dataclasses.
 # `-chain16-...-3000ep-hidden` on chains of 32 intervals (64 control steps, about
 # half an episode; 2 chains a step), with `-m128`'s 7200 s budget, as chains of
 # 16 ended their 5400 s with the held-out loss still falling: 16 intervals took
-# r_max from 0.822 to 0.839 in 30% fewer steps.
+# r_max from 0.822 to 0.839 in 30% fewer steps. Its T0 spent the budget at step
+# 12642 at a held-out loss of 0.0144 (0.0118 on chains of 16) and scored 0.675:
+# with 2 chains a step the loss fell more slowly at every step.
 _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN32_GRU_WIDE_M128_3000_HIDDEN = dataclasses.replace(
     _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN16_GRU_WIDE_M128_3000_HIDDEN,
     name="cpu-converged-b64-proprio-dart-chain32-gru-w128-m128-3000ep-hidden",
