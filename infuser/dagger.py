@@ -25,8 +25,7 @@ from . import envs
 from .data import dataset
 from .data.collect import EpisodeRecorder, episode_seed
 from .ensemble import load_policy, member
-from .envs.multirate import PhysicsError
-from .evaluate import Lockstep
+from .evaluate import Lockstep, guarded_step
 from .experts import make_expert
 from .policies import AbstractPolicy
 from .streams import Episode
@@ -68,18 +67,13 @@ def dagger_episodes(
             label = np.asarray(experts[b](infos[b]), np.float32)
             recs[b].label(env.time, spec.stored(label))
             a = label if take_expert[b] else act[b]
-            try:
-                o, r, term, trunc, info = env.step(a)
-            except PhysicsError as e:
-                failed[b] = f"step {k}: {e}"
+            out, failed[b] = guarded_step(env, a, k)
+            if out is not None:
+                o, r, term, trunc, info = out
+                obs[b], infos[b] = o, info
+                recs[b].observe(o, r, info, last=term or trunc)
+                alive[b] = not (term or trunc)
             else:
-                if np.isfinite(r) and np.all(np.isfinite(o["x"])):
-                    obs[b], infos[b] = o, info
-                    recs[b].observe(o, r, info, last=term or trunc)
-                    alive[b] = not (term or trunc)
-                else:
-                    failed[b] = f"step {k}: non-finite observation or reward"
-            if failed[b] is not None:
                 alive[b] = False
         k += 1
     dt = envs_[0].config.control_dt if envs_ else 0.0

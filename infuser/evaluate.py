@@ -160,6 +160,20 @@ class Lockstep:
         return self._for_env(self.policy.norm.action(raw, self.policy.config.action))
 
 
+def guarded_step(
+    env: Any, action: np.ndarray, k: int
+) -> tuple[tuple[Any, float, bool, bool, dict[str, Any]] | None, str | None]:
+    """`env.step(action)`'s five results, or None and why the environment failed
+    at step `k`: an unstable simulation, or a non-finite observation or reward."""
+    try:
+        o, r, term, trunc, info = env.step(action)
+    except PhysicsError as e:
+        return None, f"step {k}: {e}"
+    if not (np.isfinite(r) and np.all(np.isfinite(o["x"]))):
+        return None, f"step {k}: non-finite observation or reward"
+    return (o, r, term, trunc, info), None
+
+
 def policy_rollouts(
     make_env: Callable[[], Any],
     policy: AbstractPolicy,
@@ -199,18 +213,12 @@ def policy_rollouts(
                         "memory": np.asarray(ctl.carry.memory[b]),
                     }
                 )
-            try:
-                o, r, term, trunc, _ = envs_[b].step(act[b])
-            except PhysicsError as e:
-                failed[b] = f"step {k}: {e}"
+            out, failed[b] = guarded_step(envs_[b], act[b], k)
+            if out is not None:
+                obs[b], r, term, trunc, _ = out
+                rewards[b].append(r)
+                alive[b] = not (term or trunc)
             else:
-                if np.isfinite(r) and np.all(np.isfinite(o["x"])):
-                    obs[b] = o
-                    rewards[b].append(r)
-                    alive[b] = not (term or trunc)
-                else:
-                    failed[b] = f"step {k}: non-finite observation or reward"
-            if failed[b] is not None:
                 # Its last good observation stays in the batch; its outputs are
                 # never read again.
                 alive[b] = False

@@ -153,3 +153,24 @@ def test_a_full_disk_during_an_episode_write_keeps_the_others(tmp_path, monkeypa
     write(2)  # with space again, the episode is written whole
     assert complete_indices(out) == [0, 1, 2]
     read_episode(out, 2)
+
+
+def test_dagger_keeps_nothing_of_a_rollout_an_unstable_simulation_ends(
+    getkey, monkeypatch
+):
+    import dataclasses
+
+    from infuser import dagger
+
+    cfg = envs.default_config("bic")
+    made = []
+
+    def make(name, **config):
+        made.append(None)
+        return (_Blows if len(made) == 2 else BallInCupEnv)(cfg)
+
+    monkeypatch.setattr(dagger.envs, "make", make)
+    policy = _bic_policy(getkey())
+    got = dagger.dagger_episodes("bic", dataclasses.asdict(cfg), policy, [11, 12, 13])
+    assert isinstance(got[1], str) and got[1].startswith("step 3:")
+    assert not isinstance(got[0], str) and not isinstance(got[2], str)
