@@ -97,7 +97,7 @@ def collect_dagger(
     episode i). Resumable: a re-run collects only the indices still missing.
     `source` names the checkpoint in the dataset's attributes (no path: the store
     must read the same on any machine); a store already holding DAgger episodes
-    from another source, beta or first index is refused.
+    from another source or beta is refused.
 
     The environment is built from the dataset's own config, so the new episodes
     are shaped like the old; an unstable simulation's episode is not kept and its
@@ -114,6 +114,9 @@ def collect_dagger(
                 f"{data} has no expert episodes: DAgger adds to an expert dataset."
             )
         record = {"source": source, "beta": beta, "first": first, "failed": []}
+        # Before any episode: one written first would pass for an expert
+        # episode on a re-run, and the DAgger ones would begin after it.
+        dataset.write_dagger_record(data, record)
     asked = {"source": source, "beta": beta}
     if {k: record.get(k) for k in asked} != asked:
         raise dataset.DatasetError(

@@ -178,3 +178,35 @@ def test_a_grid_adds_the_dagger_episodes_of_its_source_t0(tmp_path):
         Grid(tmp_path, "oscillator", other, seeds=2, log=lambda s: None).collect()
     with pytest.raises(ValueError, match="beta in"):
         Dagger("smoke", 3, beta=2.0)
+
+
+def test_a_collection_cut_short_resumes_where_its_dagger_episodes_begin(
+    trained, tmp_path, monkeypatch
+):
+    from infuser import dagger
+
+    _, ckpt = trained
+    data = tmp_path / "ds"
+    collect_to_store("oscillator", ENV, 3, data, workers=1, progress=False)
+    real, calls = dagger.dataset.write_episode, []
+
+    def cut(*args, **kwargs):
+        calls.append(None)
+        if len(calls) == 2:
+            raise OSError(28, "No space left on device")
+        real(*args, **kwargs)
+
+    monkeypatch.setattr(dagger.dataset, "write_episode", cut)
+    with pytest.raises(OSError):
+        collect_dagger(data, ckpt, 4, source="t0", batch=4)
+    monkeypatch.undo()
+    # One DAgger episode was written before the fault; it is not taken for an
+    # expert episode, and the rest follow it.
+    assert dagger_record(data)["first"] == 3
+    assert collect_dagger(data, ckpt, 4, source="t0")["new_episodes"] == 3
+    assert [i for i in range(7) if "dagger" in read_episode(data, i)[1]["attrs"]] == [
+        3,
+        4,
+        5,
+        6,
+    ]
