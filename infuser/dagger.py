@@ -55,7 +55,7 @@ def dagger_episodes(
     recs = [EpisodeRecorder(o, i) for o, i in started]
     ctl = Lockstep(policy, envs_[0], obs)
     spec = envs_[0].action_spec
-    coin = np.random.default_rng([seeds[0] if seeds else 0, len(seeds), 11])
+    coin = np.random.default_rng([seeds[0], len(seeds), 11])
     alive = np.ones(len(seeds), bool)
     failed: list[str | None] = [None] * len(seeds)
     k = 0
@@ -76,7 +76,7 @@ def dagger_episodes(
             else:
                 alive[b] = False
         k += 1
-    dt = envs_[0].config.control_dt if envs_ else 0.0
+    dt = envs_[0].config.control_dt
     return [
         f if f is not None else rec.episode(dt)
         for rec, f in zip(recs, failed, strict=True)
@@ -142,6 +142,7 @@ def collect_dagger(
             got = dagger_episodes(
                 env_name, env_config, policy, seeds, beta=beta, expert=expert
             )
+            before = len(failed)
             for i, s, out in zip(part, seeds, got, strict=True):
                 if isinstance(out, str):
                     failed.append(i)
@@ -157,7 +158,9 @@ def collect_dagger(
                 )
                 steps += ep.num_steps
                 new += 1
-            dataset.write_dagger_record(data, {**record, "failed": failed})
+            # The record changes only when a rollout fails.
+            if len(failed) > before:
+                dataset.write_dagger_record(data, {**record, "failed": failed})
     seconds = time.perf_counter() - t0
     return {
         "new_episodes": new,

@@ -142,8 +142,8 @@ class Grid:
                     f"{self.env}: collected {stats['new_episodes']} expert episodes "
                     f"({stats['steps_per_s']:.0f} control steps/s)"
                 )
-            if spec is not None and source is not None:
-                self._collect_dagger(spec, source)
+            if source is not None:
+                self._collect_dagger(self.exp.dagger[self.env], source)
             self._meta = metadata(self.data)
         return self._meta
 
