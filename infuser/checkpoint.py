@@ -12,14 +12,14 @@ from __future__ import annotations
 import hashlib
 import io
 import json
-import os
 import struct
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import equinox as eqx
 from jaxtyping import PyTree
+
+from .atomic import write_bytes_atomic
 
 MAGIC = b"INFUSER-CKPT\x01"
 FORMAT = 1
@@ -58,34 +58,6 @@ def header_field(path: Path | str, header: dict[str, Any], name: str, *kinds: ty
             f"found {type(value).__name__} {value!r:.60}."
         )
     return value
-
-
-def write_bytes_atomic(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException as e:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        if isinstance(e, OSError):
-            # A full disk or a failing device: say which file, and that the
-            # previous version (if any) was not touched.
-            raise OSError(
-                e.errno,
-                f"{e.strerror}: writing {path} failed; the previous file is intact",
-            ) from e
-        raise
-
-
-def write_json_atomic(path: Path, obj: Any) -> None:
-    write_bytes_atomic(
-        Path(path), (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode()
-    )
 
 
 def save(path: str | Path, header: dict[str, Any], tree: PyTree) -> None:

@@ -18,7 +18,8 @@ from rich.console import Console
 from . import envs, runs
 from . import seeds as seed_ranges
 from .actions import ActionSpec
-from .checkpoint import CheckpointError, write_json_atomic
+from .atomic import write_json_atomic
+from .checkpoint import CheckpointError
 from .config import DROP_MODES, MEMORY_CELLS, MODELS, ndp_stable_substeps, policy_preset
 from .dagger import collect_dagger
 from .data import DatasetError, collect_episodes, collect_to_store, load_episodes

@@ -34,8 +34,8 @@ import numpy as np
 from . import envs, runs
 from . import seeds as seed_ranges
 from .actions import ActionSpec
+from .atomic import write_json_atomic
 from .checkpoint import read as read_checkpoint
-from .checkpoint import write_json_atomic
 from .config import DROP_MODES, MODELS, PolicyConfig
 from .dagger import collect_dagger
 from .data import collect_to_store, load_episodes

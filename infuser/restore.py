@@ -23,7 +23,8 @@ from collections.abc import Callable
 from pathlib import Path
 
 from . import runs
-from .checkpoint import CheckpointError, read_verified_bytes, write_bytes_atomic
+from .atomic import write_bytes_atomic
+from .checkpoint import CheckpointError, read_verified_bytes
 from .presets import PROTOCOLS
 
 CHECKPOINTS = "checkpoints"

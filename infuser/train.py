@@ -45,6 +45,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from . import checkpoint as ckpt
 from . import runs
+from .atomic import write_bytes_atomic, write_json_atomic
 from .config import PolicyConfig
 from .ensemble import checked_header, make_ensemble, member, untrained
 from .loss import batch_loss_embedded, window_loss_and_memory, window_loss_embedded
@@ -903,7 +904,7 @@ def _fresh(
         epoch_steps=0,
     )
     if is_writer():
-        ckpt.write_json_atomic(
+        write_json_atomic(
             run_dir / runs.CONFIG,
             {"policy": policy_cfg.to_json(), "train": dataclasses.asdict(cfg)},
         )
@@ -977,7 +978,7 @@ class _Feed:
         buf = io.BytesIO()
         key = self._key(step // self.steps_per_epoch)
         np.savez(buf, received=self._received, step=step, key=key)
-        ckpt.write_bytes_atomic(path, buf.getvalue())
+        write_bytes_atomic(path, buf.getvalue())
 
     def resume_received(self, path: Path, step: int, models: AbstractPolicy) -> None:
         """The stored memory saved with the checkpoint of `step`, if it is there.

@@ -28,7 +28,7 @@ import numpy as np
 import zarr
 from zarr.core.sync import sync
 
-from ..checkpoint import write_json_atomic
+from ..atomic import write_json_atomic
 from ..streams import Episode, Stream
 
 FORMAT = "infuser-dataset"

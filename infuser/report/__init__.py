@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from .. import runs
-from ..checkpoint import write_json_atomic
+from ..atomic import write_json_atomic
 from ..config import MODEL_NAMES, MODELS
 from ..data.dataset import metadata
 from ..experiment import machine
