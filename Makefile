@@ -49,8 +49,12 @@ lint: $(STAMP)
 typecheck: $(STAMP)
 	$(BIN)/mypy infuser
 
+# Two workers, one per core of the 2-core machines the suite is sized for; whole
+# files to a worker, as several share a module-scoped grid or dataset fixture.
+TEST_WORKERS ?= 2
+
 pytest: $(STAMP)
-	MUJOCO_GL=egl $(BIN)/python -m pytest -q --durations=15
+	MUJOCO_GL=egl $(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile --durations=25
 
 test: lint typecheck pytest
 
