@@ -92,12 +92,14 @@ def collect_dagger(
     beta: float = 0.0,
     batch: int = 50,
 ) -> dict[str, Any]:
-    """Add `count` DAgger episodes to the expert dataset at `data`, after its
-    expert episodes, driven by the checkpoint's ensemble (member i % size rolls out
-    episode i). Resumable: a re-run collects only the indices still missing.
-    `source` names the checkpoint in the dataset's attributes (no path: the store
-    must read the same on any machine); a store already holding DAgger episodes
-    from another source or beta is refused.
+    """Add a round of `count` DAgger episodes to the expert dataset at `data`,
+    driven by the checkpoint's ensemble (member i % size rolls out episode i):
+    after its expert episodes, or after its last round (DAgger's next iteration,
+    driven by a policy trained on the store so far). Resumable: a re-run from the
+    same `source` collects only that round's indices still missing, and a larger
+    `count` extends the last round. `source` names the checkpoint in the
+    dataset's record (no path: the store must read the same on any machine); a
+    round from that source at another beta is refused.
 
     The environment is built from the dataset's own config, so the new episodes
     are shaped like the old; an unstable simulation's episode is not kept and its
@@ -106,33 +108,48 @@ def collect_dagger(
         raise ValueError(f"count and batch must be at least 1, got {count}, {batch}.")
     meta = dataset.metadata(data)
     have = dataset.complete_indices(data)
-    record = dataset.dagger_record(data)
-    if record is None:
-        first = (max(have) + 1) if have else 0
-        if first == 0:
+    rounds = dataset.dagger_record(data)
+    at = next((k for k, r in enumerate(rounds) if r["source"] == source), None)
+    if at is None:
+        if rounds:
+            first = int(rounds[-1]["first"]) + int(rounds[-1]["count"])
+        elif have:
+            first = max(have) + 1
+        else:
             raise dataset.DatasetError(
                 f"{data} has no expert episodes: DAgger adds to an expert dataset."
             )
-        record = {"source": source, "beta": beta, "first": first, "failed": []}
+        at = len(rounds)
+        rounds.append(
+            {"source": source, "beta": beta, "first": first, "count": 0, "failed": []}
+        )
+    rnd = rounds[at]
+    if rnd["beta"] != beta:
+        raise dataset.DatasetError(
+            f"{data} already holds DAgger episodes from source {source!r} at beta "
+            f"{rnd['beta']}; asked for beta {beta}. Use another source name or "
+            "dataset."
+        )
+    if count > rnd["count"]:
+        if at < len(rounds) - 1:
+            raise dataset.DatasetError(
+                f"{data}: the DAgger round from {source!r} holds {rnd['count']} "
+                f"episodes and the round from {rounds[at + 1]['source']!r} follows "
+                f"it; it cannot take {count}."
+            )
+        rnd["count"] = count
         # Before any episode: one written first would pass for an expert
         # episode on a re-run, and the DAgger ones would begin after it.
-        dataset.write_dagger_record(data, record)
-    asked = {"source": source, "beta": beta}
-    if {k: record.get(k) for k in asked} != asked:
-        raise dataset.DatasetError(
-            f"{data} already holds DAgger episodes from source "
-            f"{record.get('source')!r} at beta {record.get('beta')}; asked for "
-            f"{source!r} at beta {beta}. Use another dataset."
-        )
-    first = int(record["first"])
+        dataset.write_dagger_record(data, rounds)
+    first = int(rnd["first"])
     ensemble, header = load_policy(checkpoint)
     size = int(header["ensemble"])
-    skip = set(have) | set(record["failed"])
+    skip = set(have) | set(rnd["failed"])
     todo = [i for i in range(first, first + count) if i not in skip]
     env_name, env_config = meta["env"], meta["env_config"]
     expert = meta.get("expert")
     t0 = time.perf_counter()
-    steps, new, failed = 0, 0, list(record["failed"])
+    steps, new, failed = 0, 0, rnd["failed"]
     for m in range(size):
         mine = [i for i in todo if i % size == m]
         policy = member(ensemble, m)
@@ -160,12 +177,13 @@ def collect_dagger(
                 new += 1
             # The record changes only when a rollout fails.
             if len(failed) > before:
-                dataset.write_dagger_record(data, {**record, "failed": failed})
+                dataset.write_dagger_record(data, rounds)
     seconds = time.perf_counter() - t0
     return {
         "new_episodes": new,
         "failed": len(failed),
         "first": first,
+        "round": at,
         "seconds": seconds,
         "steps_per_s": steps / seconds if seconds > 0 else 0.0,
     }

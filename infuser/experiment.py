@@ -123,9 +123,11 @@ class Grid:
         """Collect whatever part of the grid's expert data is missing (resumable);
         the dataset's metadata."""
         if self._meta is None:
-            spec = self.exp.dagger.get(self.env)
+            rounds = self.exp.dagger.get(self.env, ())
             # Checked before any collection, which a missing source would waste.
-            source = None if spec is None else self._dagger_source(spec)
+            sources = [
+                self._dagger_source(spec, rounds[:k]) for k, spec in enumerate(rounds)
+            ]
             stats = collect_to_store(
                 self.env,
                 self._env_cfg,
@@ -142,26 +144,28 @@ class Grid:
                     f"{self.env}: collected {stats['new_episodes']} expert episodes "
                     f"({stats['steps_per_s']:.0f} control steps/s)"
                 )
-            if source is not None:
-                self._collect_dagger(self.exp.dagger[self.env], source)
+            for spec, source in zip(rounds, sources, strict=True):
+                self._collect_dagger(spec, source)
             self._meta = metadata(self.data)
         return self._meta
 
-    def _dagger_source(self, spec: Dagger) -> Path:
-        """The checkpoint that rolls out this grid's DAgger episodes, checked to
-        be a finished T0 on the same expert data."""
+    def _dagger_source(self, spec: Dagger, before: tuple[Dagger, ...]) -> Path:
+        """The checkpoint that rolls out a round of this grid's DAgger episodes,
+        checked to be a finished T0 on the data the grid holds before that round:
+        the same expert episodes and DAgger rounds `before`."""
         base = Grid(self.root, self.env, get_preset(spec.source), seeds=self.seeds)
         same = (
             base._env_cfg == self._env_cfg
             and base.exp.episodes == self.exp.episodes
             and base.exp.dart.get(self.env) == self.exp.dart.get(self.env)
             and base.exp.expert.get(self.env) == self.exp.expert.get(self.env)
+            and tuple(base.exp.dagger.get(self.env, ())) == before
         )
         if not same:
             raise ValueError(
                 f"Preset {self.exp.name}: DAgger from {spec.source} needs that "
-                "preset's expert data (environment config, episodes, DART noise "
-                "and expert), and they differ."
+                "preset's data (environment config, expert episodes, DART noise, "
+                "expert and the DAgger rounds before this one), and they differ."
             )
         run = base.t0_dir(spec.model)
         if not (run / runs.RESULT).exists() or not (run / runs.CHECKPOINT).exists():

@@ -19,10 +19,11 @@ OBSERVATION_OPTIONS = ("action_in_stream", "proprio_in_stream", "ball_in_stream"
 
 @dataclasses.dataclass(frozen=True)
 class Dagger:
-    """DAgger episodes that a grid adds after its expert episodes
-    (`dagger.collect_dagger`): rolled out by `model`'s finished T0 of the same
-    environment at preset `source`, labelled by the expert, the expert's action
-    executed at a share `beta` of the steps."""
+    """A round of DAgger episodes that a grid adds after its expert episodes and
+    earlier rounds (`dagger.collect_dagger`): rolled out by `model`'s finished T0
+    of the same environment at preset `source`, whose data are the grid's up to
+    this round, labelled by the expert, the expert's action executed at a share
+    `beta` of the steps."""
 
     source: str
     episodes: int
@@ -75,8 +76,9 @@ class ExperimentPreset:
     # Per environment, a named expert that collects its data instead of the
     # environment's own (`vbic-blind`).
     expert: Mapping[str, str] = dataclasses.field(default_factory=dict)
-    # Per environment, DAgger episodes added to the expert data.
-    dagger: Mapping[str, Dagger] = dataclasses.field(default_factory=dict)
+    # Per environment, DAgger rounds added to the expert data in order, each
+    # rolled out by a T0 trained on the data before it.
+    dagger: Mapping[str, tuple[Dagger, ...]] = dataclasses.field(default_factory=dict)
     # TrainConfig.anneal for every run of the grid.
     anneal: float = 0.0
     # The CDE solver, instead of the policy preset's (the paper's rk4).
@@ -162,8 +164,8 @@ class ExperimentPreset:
             parts.append(f"chain={e.chain}")
         if e.hidden_weight and envs.hidden_parameters(env):
             parts.append(f"hidden={e.hidden_weight:g}")
-        if env in e.dagger:
-            parts.append(f"dagger={e.dagger[env].episodes}")
+        if e.dagger.get(env):
+            parts.append("dagger=" + ",".join(str(r.episodes) for r in e.dagger[env]))
         return "+".join(parts) or "default"
 
     def for_env(self, env: str) -> ExperimentPreset:
@@ -549,13 +551,28 @@ _DAGGER_1500 = {
     base.name: dataclasses.replace(
         base,
         name=f"{base.name}-dagger1500",
-        dagger={"vbic": Dagger(base.name, 1500)},
+        dagger={"vbic": (Dagger(base.name, 1500),)},
     )
     for base in (
         _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN16_GRU_WIDE_M128_3000_HIDDEN,
         _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN32_GRU_WIDE_M128_3000_HIDDEN,
     )
 }
+
+# DAgger's second round on `-chain16-...-dagger1500`: 1500 more episodes rolled
+# out by that preset's T0, trained on the expert episodes and the first round, so
+# the new states are those the better policy reaches (the 6000-episode grid's
+# collection seeds 4500-5999). The same budget.
+_CHAIN16_DAGGER = _DAGGER_1500[
+    _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN16_GRU_WIDE_M128_3000_HIDDEN.name
+]
+_CHAIN16_DAGGER_2 = dataclasses.replace(
+    _CHAIN16_DAGGER,
+    name=f"{_CHAIN16_DAGGER.name}x2",
+    dagger={
+        "vbic": (*_CHAIN16_DAGGER.dagger["vbic"], Dagger(_CHAIN16_DAGGER.name, 1500))
+    },
+)
 
 # The perception split: `-chain8` with the ball's position and velocity in the
 # high-rate stream as well (`ball_in_stream`, privileged: a real robot would not
@@ -602,6 +619,7 @@ PRESETS = {
         _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN16_GRU_WIDE_M128_3000_HIDDEN,
         _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN32_GRU_WIDE_M128_3000_HIDDEN,
         *_DAGGER_1500.values(),
+        _CHAIN16_DAGGER_2,
         _CPU_CONVERGED_B64_PROPRIO_BALL_DART_CHAIN,
         # The image-resolution ablation: `cpu` on the full 64 px images.
         dataclasses.replace(_CPU, name="cpu-fullres", pool=1),

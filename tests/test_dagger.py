@@ -15,7 +15,13 @@ from infuser.config import EncoderConfig, PolicyConfig
 from infuser.dagger import collect_dagger, dagger_episodes
 from infuser.data import DatasetError, collect_to_store, load_episodes, read_episode
 from infuser.data.collect import expert_episode
-from infuser.data.dataset import DAGGER, create_or_open, dagger_record, metadata
+from infuser.data.dataset import (
+    DAGGER,
+    complete_indices,
+    create_or_open,
+    dagger_record,
+    metadata,
+)
 from infuser.ensemble import load_policy, member
 from infuser.envs import OscillatorConfig
 from infuser.evaluate import policy_rollouts
@@ -111,24 +117,29 @@ def test_a_store_takes_dagger_episodes_after_its_expert_ones_and_resumes(
     for i in (3, 4, 5):
         attrs = read_episode(data, i)[1]["attrs"]
         assert attrs["dagger"]["member"] == i % 2
-    assert dagger_record(data) == {
-        "source": "t0",
-        "beta": 0.0,
-        "first": 3,
-        "failed": [],
-    }
+    assert dagger_record(data) == [
+        {"source": "t0", "beta": 0.0, "first": 3, "count": 3, "failed": []}
+    ]
     assert collect_dagger(data, ckpt, 3, source="t0")["new_episodes"] == 0
     # More DAgger episodes from the same source go on from where they stopped.
     assert collect_dagger(data, ckpt, 4, source="t0")["new_episodes"] == 1
     with pytest.raises(DatasetError, match="already holds DAgger episodes"):
         collect_dagger(data, ckpt, 4, source="t0", beta=0.5)
+    # A second round, from another policy, begins where the first ends.
+    stats = collect_dagger(data, ckpt, 2, source="t1", batch=2)
+    assert (stats["round"], stats["first"], stats["new_episodes"]) == (1, 7, 2)
+    assert [r["first"] for r in dagger_record(data)] == [3, 7]
+    assert complete_indices(data) == list(range(9))
+    with pytest.raises(DatasetError, match="the round from 't1' follows it"):
+        collect_dagger(data, ckpt, 5, source="t0")
+    assert collect_dagger(data, ckpt, 4, source="t0")["new_episodes"] == 0
     with pytest.raises(DatasetError, match="from index 3, where its expert"):
         collect_to_store("oscillator", ENV, 4, data, workers=1, progress=False)
     # Fewer expert episodes than it has is still fine.
     collect_to_store("oscillator", ENV, 3, data, workers=1, progress=False)
 
     (data / DAGGER).write_text(json.dumps({"source": "t0"}))
-    with pytest.raises(DatasetError, match="a DAgger record holds the keys"):
+    with pytest.raises(DatasetError, match="a DAgger record is"):
         collect_dagger(data, ckpt, 4, source="t0")
     (data / DAGGER).write_text('{"source": ')
     with pytest.raises(DatasetError, match="unreadable DAgger record"):
@@ -141,7 +152,7 @@ def test_the_command_adds_episodes_and_refuses_bad_input(trained, tmp_path):
     collect_to_store("oscillator", ENV, 2, data, workers=1, progress=False)
     run = ["dagger", "--data", str(data), "--checkpoint", str(ckpt)]
     assert main([*run, "--episodes", "2"]) == 0
-    assert dagger_record(data)["source"] == CHECKPOINT
+    assert dagger_record(data)[0]["source"] == CHECKPOINT
     assert len(load_episodes(data)) == 4
     assert main([*run, "--episodes", "0"]) == 2
     empty = tmp_path / "empty"
@@ -159,7 +170,7 @@ def test_the_command_adds_episodes_and_refuses_bad_input(trained, tmp_path):
 def test_a_grid_adds_the_dagger_episodes_of_its_source_t0(tmp_path):
     smoke = get_preset("smoke")
     exp = dataclasses.replace(
-        smoke, name="smoke-dagger", dagger={"oscillator": Dagger("smoke", 3)}
+        smoke, name="smoke-dagger", dagger={"oscillator": (Dagger("smoke", 3),)}
     )
     assert exp.variant("oscillator") == "dagger=3"
     g = Grid(tmp_path, "oscillator", exp, seeds=2, log=lambda s: None)
@@ -170,11 +181,17 @@ def test_a_grid_adds_the_dagger_episodes_of_its_source_t0(tmp_path):
     base.throttled(["infuser"], [2])
     g.collect()
     assert len(g.episodes) == smoke.episodes + 3
-    assert dagger_record(g.data)["source"] == "smoke/infuser/T2"
+    assert dagger_record(g.data)[0]["source"] == "smoke/infuser/T2"
+    # A second round's source must hold the rounds before it: smoke holds none.
+    twice = dataclasses.replace(
+        exp, name="smoke-dagger2", dagger={"oscillator": (Dagger("smoke", 3),) * 2}
+    )
+    with pytest.raises(ValueError, match="the DAgger rounds before this one"):
+        Grid(tmp_path, "oscillator", twice, seeds=2, log=lambda s: None).collect()
     other = dataclasses.replace(
         exp, name="smoke-dagger-more", episodes=smoke.episodes + 1
     )
-    with pytest.raises(ValueError, match="needs that preset's expert data"):
+    with pytest.raises(ValueError, match="needs that preset's data"):
         Grid(tmp_path, "oscillator", other, seeds=2, log=lambda s: None).collect()
     with pytest.raises(ValueError, match="beta in"):
         Dagger("smoke", 3, beta=2.0)
@@ -202,7 +219,7 @@ def test_a_collection_cut_short_resumes_where_its_dagger_episodes_begin(
     monkeypatch.undo()
     # One DAgger episode was written before the fault; it is not taken for an
     # expert episode, and the rest follow it.
-    assert dagger_record(data)["first"] == 3
+    assert dagger_record(data)[0]["first"] == 3
     assert collect_dagger(data, ckpt, 4, source="t0")["new_episodes"] == 3
     assert [i for i in range(7) if "dagger" in read_episode(data, i)[1]["attrs"]] == [
         3,

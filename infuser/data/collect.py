@@ -173,9 +173,9 @@ def collect_to_store(
         out, meta, config_defaults=dataclasses.asdict(type(config)())
     )
     dagger = dataset.dagger_record(out)
-    if dagger is not None and count > dagger["first"]:
+    if dagger and count > dagger[0]["first"]:
         raise dataset.DatasetError(
-            f"{out} holds DAgger episodes from index {dagger['first']}, where its "
+            f"{out} holds DAgger episodes from index {dagger[0]['first']}, where its "
             f"expert episodes end; it cannot take {count} expert episodes."
         )
     have = set(dataset.complete_indices(out))

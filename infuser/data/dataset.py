@@ -38,7 +38,7 @@ _STREAMS = ("image", "image_t", "x", "x_t", "action", "action_t")
 # Beside the root's zarr.json, not in its attributes: zarr rewrites that file in
 # place, and a write cut short there would lose the whole store.
 DAGGER = "dagger.json"
-_DAGGER_KEYS = {"source", "beta", "first", "failed"}
+_DAGGER_ROUND_KEYS = {"source", "beta", "first", "count", "failed"}
 
 
 class DatasetError(ValueError):
@@ -92,27 +92,33 @@ def create_or_open(
     return path
 
 
-def dagger_record(path: str | Path) -> dict[str, Any] | None:
-    """Where the store's DAgger episodes came from (`dagger.collect_dagger`): the
-    source that drove them, beta, the first index (the expert episodes end
-    there) and the indices whose rollout failed; None if it holds none."""
+def dagger_record(path: str | Path) -> list[dict[str, Any]]:
+    """The store's DAgger rounds in order (`dagger.collect_dagger`), each the
+    source that drove it, beta, its first index and episode count (the first
+    round begins where the expert episodes end, each next one where the last
+    ends) and the indices whose rollout failed; empty if it holds none."""
     f = Path(path) / DAGGER
     if not f.exists():
-        return None
+        return []
     try:
         record = json.loads(f.read_text())
     except (OSError, ValueError) as e:
         raise DatasetError(f"{f}: unreadable DAgger record: {e}") from None
-    if not isinstance(record, dict) or set(record) != _DAGGER_KEYS:
+    rounds = record.get("rounds") if isinstance(record, dict) else None
+    if (
+        not isinstance(rounds, list)
+        or not rounds
+        or not all(isinstance(r, dict) and set(r) == _DAGGER_ROUND_KEYS for r in rounds)
+    ):
         raise DatasetError(
-            f"{f}: a DAgger record holds the keys {sorted(_DAGGER_KEYS)}; got "
-            f"{sorted(record) if isinstance(record, dict) else type(record).__name__}."
+            f'{f}: a DAgger record is {{"rounds": [...]}}, each round with the '
+            f"keys {sorted(_DAGGER_ROUND_KEYS)}; got {json.dumps(record)[:200]}."
         )
-    return record
+    return rounds
 
 
-def write_dagger_record(path: str | Path, record: dict[str, Any]) -> None:
-    write_json_atomic(Path(path) / DAGGER, record)
+def write_dagger_record(path: str | Path, rounds: list[dict[str, Any]]) -> None:
+    write_json_atomic(Path(path) / DAGGER, {"rounds": rounds})
 
 
 def complete_indices(path: str | Path) -> list[int]:
