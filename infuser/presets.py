@@ -547,6 +547,8 @@ _CPU_CONVERGED_B64_PROPRIO_DART_CHAIN32_GRU_WIDE_M128_3000_HIDDEN = dataclasses.
 # the policy's own: its failures gather on light balls and long strings, where it
 # strays from every demonstration. The episodes reuse the collection seeds of the
 # 6000-episode grid's expert episodes 3000-4499. Each keeps its base's budget.
+# On chains of 16 its T0 spent the budget at step 15221 and scored 0.913 against
+# 0.839 without DAgger, every seed above 0.88: the preset vBiC's grid runs at.
 _DAGGER_1500 = {
     base.name: dataclasses.replace(
         base,
