@@ -8,8 +8,8 @@ import time
 import numpy as np
 import pytest
 
+from infuser import atomic, envs
 from infuser import checkpoint as ckpt
-from infuser import envs
 from infuser.actions import ActionSpec
 from infuser.data import collect_to_store
 from infuser.data.dataset import (
@@ -103,7 +103,7 @@ def test_a_full_disk_during_a_checkpoint_write_keeps_the_previous(
 ):
     path = tmp_path / "c.ckpt"
     ckpt.save(path, {"step": 1}, {"w": np.ones(1000, np.float32)})
-    _full_disk_after(monkeypatch, ckpt.os, "fsync", 1)
+    _full_disk_after(monkeypatch, atomic.os, "fsync", 1)
     with pytest.raises(OSError, match="No space left.*c.ckpt.*previous file is intact"):
         ckpt.save(path, {"step": 2}, {"w": np.zeros(1000, np.float32)})
     monkeypatch.undo()
