@@ -142,10 +142,12 @@ def collect_dagger(
         # episode on a re-run, and the DAgger ones would begin after it.
         dataset.write_dagger_record(data, rounds)
     first = int(rnd["first"])
-    ensemble, header = load_policy(checkpoint)
-    size = int(header["ensemble"])
     skip = set(have) | set(rnd["failed"])
     todo = [i for i in range(first, first + count) if i not in skip]
+    size = 0
+    if todo:  # a grid re-checks every round on each start: a finished one loads none
+        ensemble, header = load_policy(checkpoint)
+        size = int(header["ensemble"])
     env_name, env_config = meta["env"], meta["env_config"]
     expert = meta.get("expert")
     t0 = time.perf_counter()
