@@ -32,6 +32,43 @@ def make_ensemble(
     config: PolicyConfig, norm: Normaliser, seeds: int, seed: int
 ) -> AbstractPolicy:
     keys = jax.random.split(jax.random.key(seed), seeds)
+    leaves, treedef = jax.tree_util.tree_flatten(norm)
+    shapes = tuple((leaf.shape, str(leaf.dtype)) for leaf in leaves)
+    init, static = _initialiser(config, seeds, treedef, shapes)
+    return eqx.combine(init(keys, norm), static)
+
+
+@functools.lru_cache(maxsize=8)
+def _initialiser(config: PolicyConfig, seeds: int, norm_treedef, norm_shapes):
+    """The compiled initialisation of `seeds` members of `config`, and the
+    ensemble's non-array part.
+
+    One program for the whole initialisation, lightly optimised, as it runs once.
+    Run op by op, each weight shape's random draw was a compilation of its own
+    (16-20 s for the `cpu` InFuser); one program at XLA's default level took 22 s,
+    most of it LLVM on the unrolled random-bit generator; at level 1 it takes
+    6.5 s. Level 1 gives the op-by-op weights bit for bit (level 0 does not: it
+    rounds the scaling of the draws differently), so earlier runs' initialisations
+    are unchanged."""
+    static = None
+
+    def arrays(keys, norm):
+        nonlocal static
+        values, static = eqx.partition(_members(config, norm, keys), eqx.is_array)
+        return values
+
+    keys = jax.ShapeDtypeStruct((seeds,), jax.random.key(0).dtype)
+    norm = jax.tree_util.tree_unflatten(
+        norm_treedef, [jax.ShapeDtypeStruct(s, d) for s, d in norm_shapes]
+    )
+    compiled = jax.jit(arrays).lower(keys, norm).compile(_LIGHTLY_OPTIMISED)
+    return compiled, static
+
+
+_LIGHTLY_OPTIMISED: dict[str, str | bool] = {"xla_backend_optimization_level": "1"}
+
+
+def _members(config: PolicyConfig, norm: Normaliser, keys) -> AbstractPolicy:
     return eqx.filter_vmap(lambda k: make_policy(config, norm, key=k))(keys)
 
 
@@ -44,7 +81,7 @@ def untrained(config: PolicyConfig, seeds: int) -> AbstractPolicy:
     """A fresh ensemble of `config` with identity normalisation: the structure a
     checkpoint is read into (trace it with `eqx.filter_eval_shape`)."""
     norm = Normaliser.identity(config.image_shape[2], config.sensor_dim, config.action)
-    return make_ensemble(config, norm, seeds, 0)
+    return _members(config, norm, jax.random.split(jax.random.key(0), seeds))
 
 
 def checked_header(path: str | Path, header: dict[str, Any]) -> PolicyConfig:

@@ -149,6 +149,11 @@ class Episode:
         return np.round(steps).astype(np.int64)
 
 
+# Windows checked at a time, so the check's temporaries stay small beside a
+# converged grid's windows.
+_CHECK_CHUNK = 4096
+
+
 @dataclasses.dataclass(frozen=True)
 class Windows:
     """A batch of (T, N) windows: one image, then T control steps of data.
@@ -169,6 +174,25 @@ class Windows:
     # The episode's hidden parameters at each window's start (make_windows'
     # `hidden`), flattened in order. None: not asked for.
     hidden: Float[np.ndarray, "B p"] | None = None
+
+    def __post_init__(self) -> None:
+        # Where training's inputs are checked: the policy's compiled programs do
+        # not check the values they are given (`flow` says why).
+        for start in range(0, len(self.tau), _CHECK_CHUNK):
+            tau = self.tau[start : start + _CHECK_CHUNK]
+            x = self.x[start : start + _CHECK_CHUNK]
+            bad = np.flatnonzero((np.diff(tau, axis=1) <= 0).any(axis=1))
+            if bad.size:
+                i = int(bad[0])
+                raise ValueError(
+                    f"Window {start + i}: tau must be monotonically strictly "
+                    f"increasing, got {tau[i].tolist()}."
+                )
+            bad = np.flatnonzero(~np.isfinite(x.reshape(len(x), -1)).all(axis=1))
+            if bad.size:
+                raise ValueError(
+                    f"Window {start + int(bad[0])}: x must be finite (no NaN or inf)."
+                )
 
     @property
     def T(self) -> int:

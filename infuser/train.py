@@ -305,6 +305,8 @@ def split_episodes(
 
 
 _optimiser = optax.scale_by_adam()
+# Compiled as one program: op by op, each leaf's zeros were a compilation.
+_init_optimiser = eqx.filter_jit(eqx.filter_vmap(_optimiser.init))
 
 
 def ensemble_loss(
@@ -894,7 +896,7 @@ def _fresh(
         models = make_ensemble(
             policy_cfg, Normaliser.fit(windows, policy_cfg.action), E, cfg.seed
         )
-    opt_state = eqx.filter_vmap(_optimiser.init)(eqx.filter(models, eqx.is_array))
+    opt_state = _init_optimiser(eqx.filter(models, eqx.is_array))
     schedule = _Schedule(
         max_lr=np.full(E, cfg.min_lr * cfg.lr_ratio),
         best=np.full(E, np.inf),

@@ -1,13 +1,32 @@
+import atexit
 import gc
 import os
+import shutil
+import tempfile
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("MUJOCO_GL", "egl")
+
+# Most of the suite's time was XLA compiling the same programs again: in each of a
+# kill test's restarted processes, in each Ray cell, in each module after
+# `_free_compiled_code` below. One persistent compilation cache for the run, made
+# by the first process (pytest itself, before it starts its xdist workers) and
+# inherited by every process after it, compiles each program once. JAX writes an
+# entry in place, so a process killed mid-write can leave a torn one: zlib's
+# checksum fails on it, and JAX warns and compiles afresh (the warning is let
+# through in pyproject.toml), so a torn entry costs a compilation, never a result.
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    _cache = tempfile.mkdtemp(prefix="infuser-tests-xla-cache-")
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = _cache
+    atexit.register(shutil.rmtree, _cache, ignore_errors=True)
 
 import jax  # noqa: E402
 import pytest  # noqa: E402
 
 jax.config.update("jax_numpy_rank_promotion", "raise")
+# Read from the environment when jax was first imported, which a plugin may have
+# done before this file ran.
+jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
 
 
 @pytest.fixture

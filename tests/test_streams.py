@@ -1,3 +1,5 @@
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -97,6 +99,21 @@ def test_window_errors():
         make_windows([ep], 2, p_drop=1.5, rng=np.random.default_rng(0))
     with pytest.raises(ValueError, match="explicit `rng`"):
         make_windows([ep], 2, p_drop=0.1)
+
+
+def test_windows_refuse_times_out_of_order_and_values_not_finite():
+    # What the policy's compiled programs no longer check (see `flow`). More
+    # windows than one chunk of the check, so the index it names is the batch's.
+    w = make_windows([episode(K=8)], 2)
+    w = w.take(np.arange(5000) % len(w))
+    tau = w.tau.copy()
+    tau[4500, 2] = tau[4500, 1]
+    with pytest.raises(ValueError, match="Window 4500: tau must be monotonically"):
+        dataclasses.replace(w, tau=tau)
+    x = w.x.copy()
+    x[4, 1, 0] = np.inf
+    with pytest.raises(ValueError, match=r"Window 4: x must be finite"):
+        dataclasses.replace(w, x=x)
 
 
 def test_windows_carry_the_privileged_state_at_their_start():

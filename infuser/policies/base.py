@@ -171,7 +171,21 @@ def flow(
 ) -> tuple[Float[Array, "T out"], Scalar]:
     """Outputs at the T action times of a window, and the integral of `integrand`
     over [0, T-1]. Raw high-rate samples in, raw outputs out. `memory`: what the
-    previous interval passed on (`passed_memory`); none is an episode's start."""
+    previous interval passed on (`passed_memory`); none is an episode's start.
+
+    The one entry point that checks the values of its window, inside the traced
+    program: the others take windows that were checked where they were made
+    (`Windows`, the controller's messages). A check in the program is a host
+    callback, and a program with one is never kept in a persistent compilation
+    cache, so the training step does without."""
+    tau = eqx.error_if(
+        tau,
+        jnp.any(jnp.diff(tau) <= 0),
+        "`tau` must be monotonically strictly increasing.",
+    )
+    x = eqx.error_if(
+        x, ~jnp.all(jnp.isfinite(x)), "`x` must be finite (no NaN or inf)."
+    )
     return flow_embedded(
         policy, embed(policy, image), tau, x, integrand=integrand, memory=memory
     )
@@ -243,14 +257,6 @@ def _run(
         raise ValueError(
             f"A window needs (T-1) * N + 1 samples for N={N}, got {tau.shape[0]}."
         )
-    tau = eqx.error_if(
-        tau,
-        jnp.any(jnp.diff(tau) <= 0),
-        "`tau` must be monotonically strictly increasing.",
-    )
-    x = eqx.error_if(
-        x, ~jnp.all(jnp.isfinite(x)), "`x` must be finite (no NaN or inf)."
-    )
     xn = policy.norm.x(x)
     state, u0 = _x0_state(policy, c, xn[0])
     X_end = jnp.concatenate([xn[-1], tau[-1:]])
