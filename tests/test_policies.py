@@ -6,7 +6,9 @@ import numpy as np
 import pytest
 
 from infuser.actions import ActionSpec
+from infuser.ensemble import make_ensemble
 from infuser.interpolation import KINDS
+from infuser.normalise import Normaliser
 from infuser.policies import embed, flow, make_policy, online_start, online_step
 from infuser.policies.infuser import InFuser
 
@@ -149,3 +151,18 @@ def test_every_model_name_has_one_policy_class_and_one_display_name():
     from infuser.policies import POLICIES
 
     assert tuple(POLICIES) == MODELS == tuple(MODEL_NAMES)
+
+
+def test_a_compiled_ensemble_has_the_weights_of_one_built_op_by_op():
+    # make_ensemble compiles its initialisation as one program; earlier runs built
+    # theirs op by op, and a seed must keep giving the weights it gave them. One
+    # model: InFuser holds every kind of layer the others do.
+    cfg = tiny_config("infuser", memory=2)
+    norm = Normaliser.identity(3, cfg.sensor_dim, cfg.action)
+    keys = jax.random.split(jax.random.key(5), 2)
+    op_by_op = eqx.filter_vmap(lambda k: make_policy(cfg, norm, key=k))(keys)
+    compiled = make_ensemble(cfg, norm, 2, 5)
+    a, b = (jax.tree_util.tree_flatten(e) for e in (op_by_op, compiled))
+    assert a[1] == b[1]
+    for x, y in zip(a[0], b[0], strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
