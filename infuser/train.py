@@ -689,9 +689,7 @@ def load_train_state(path: str | Path):
 
     def build():
         models = untrained(policy_cfg, header["ensemble"])
-        return models, eqx.filter_vmap(_optimiser.init)(
-            eqx.filter(models, eqx.is_array)
-        )
+        return models, _init_optimiser(eqx.filter(models, eqx.is_array))
 
     models, opt_state = ckpt.restore(payload, eqx.filter_eval_shape(build))
     return header, models, opt_state
