@@ -56,7 +56,6 @@ from .restore import restore as restore_grids
 from .sharding import initialize, is_writer
 from .streams import hidden_width
 from .train import TrainConfig, train
-from .video import write_video
 
 console = Console()
 
@@ -332,6 +331,10 @@ def cmd_eval(args) -> dict[str, Any]:
             f"over {len(rolls)} rollouts"
         )
         if frames:
+            # Imported here: matplotlib's import is most of a second of every
+            # command's start-up.
+            from .video import write_video
+
             path = write_video(out / "rollouts.gif", frames, env_cfg.control_dt)
             console.print(f"wrote {path}")
     steps = sum(r["steps"] for m in result["members"] for r in m["per_rollout"])
