@@ -123,31 +123,37 @@ class Grid:
         """Collect whatever part of the grid's expert data is missing (resumable);
         the dataset's metadata."""
         if self._meta is None:
-            rounds = self.exp.dagger.get(self.env, ())
-            # Checked before any collection, which a missing source would waste.
-            sources = [
-                self._dagger_source(spec, rounds[:k]) for k, spec in enumerate(rounds)
-            ]
-            stats = collect_to_store(
-                self.env,
-                self._env_cfg,
-                self.exp.episodes,
-                self.data,
-                seed=0,
-                workers=self._workers,
-                progress=False,
-                dart=self.exp.dart.get(self.env, 0.0),
-                expert=self.exp.expert.get(self.env),
-            )
-            if stats["new_episodes"]:
-                self.log(
-                    f"{self.env}: collected {stats['new_episodes']} expert episodes "
-                    f"({stats['steps_per_s']:.0f} control steps/s)"
-                )
-            for spec, source in zip(rounds, sources, strict=True):
-                self._collect_dagger(spec, source)
-            self._meta = metadata(self.data)
+            # Another grid process collecting the same data: wait for it, then
+            # find the store complete.
+            with runs.hold(self.data):
+                self._meta = self._collect()
         return self._meta
+
+    def _collect(self) -> dict[str, Any]:
+        rounds = self.exp.dagger.get(self.env, ())
+        # Checked before any collection, which a missing source would waste.
+        sources = [
+            self._dagger_source(spec, rounds[:k]) for k, spec in enumerate(rounds)
+        ]
+        stats = collect_to_store(
+            self.env,
+            self._env_cfg,
+            self.exp.episodes,
+            self.data,
+            seed=0,
+            workers=self._workers,
+            progress=False,
+            dart=self.exp.dart.get(self.env, 0.0),
+            expert=self.exp.expert.get(self.env),
+        )
+        if stats["new_episodes"]:
+            self.log(
+                f"{self.env}: collected {stats['new_episodes']} expert episodes "
+                f"({stats['steps_per_s']:.0f} control steps/s)"
+            )
+        for spec, source in zip(rounds, sources, strict=True):
+            self._collect_dagger(spec, source)
+        return metadata(self.data)
 
     def _dagger_source(self, spec: Dagger, before: tuple[Dagger, ...]) -> Path:
         """The checkpoint that rolls out a round of this grid's DAgger episodes,
@@ -232,14 +238,24 @@ class Grid:
 
     # -- one training run with evaluations along the way ------------------------
 
-    def _tracked_run(self, cell: Cell) -> dict[str, Any]:
+    def _tracked_run(self, cell: Cell, *, wait: bool) -> dict[str, Any]:
+        result_path = cell.run_dir / runs.RESULT
+        if result_path.exists():
+            return json.loads(result_path.read_text())
+        if cell.init_from is not None and not cell.init_from.exists():
+            raise RuntimeError(
+                f"{cell.run_dir} warm-starts from {cell.init_from}, missing."
+            )
+        with runs.hold(cell.run_dir, wait=wait):
+            # Finished by the process this one waited for.
+            if result_path.exists():
+                return json.loads(result_path.read_text())
+            return self._train_and_evaluate(cell)
+
+    def _train_and_evaluate(self, cell: Cell) -> dict[str, Any]:
         run_dir, model, T, steps = cell.run_dir, cell.model, cell.T, cell.steps
         init_from, p_drop, track = cell.init_from, cell.p_drop, cell.track
         result_path = run_dir / runs.RESULT
-        if result_path.exists():
-            return json.loads(result_path.read_text())
-        if init_from is not None and not init_from.exists():
-            raise RuntimeError(f"{run_dir} warm-starts from {init_from}, missing.")
         run_dir.mkdir(parents=True, exist_ok=True)
         e = self.exp
         tc = TrainConfig(
@@ -405,21 +421,41 @@ class Grid:
             self.proto.constant_lr_t0,
         )
 
-    def run_cell(self, cell: Cell) -> dict[str, Any]:
+    def run_cell(self, cell: Cell, *, wait: bool = True) -> dict[str, Any]:
         """One cell's training run with its evaluations (skipped when its result is
-        written, resumed when it was interrupted); its result."""
+        written, resumed when it was interrupted); its result. A cell another
+        process is training is waited for, or without `wait` refused (`runs.Busy`)."""
         self.log(cell.label)
-        return self._tracked_run(cell)
+        return self._tracked_run(cell, wait=wait)
 
     def run(self, cells: list[Cell], executor: Executor | None = None) -> None:
-        """The cells in order here, or on `executor` (infuser.executors), which
-        starts a cell once the cells it warm-starts from are done."""
+        """The cells here, or on `executor` (infuser.executors), which starts a
+        cell once the cells it warm-starts from are done.
+
+        Here they run in order, but for a cell that another grid process is
+        training: this process goes on to the next cell it can start, and waits
+        for the busy one only when no other is left. Two processes on one grid
+        (say, one per model) thus share its cells without running one twice."""
         self.collect()
-        if executor is None:
-            for cell in cells:
-                self.run_cell(cell)
-        else:
+        if executor is not None:
             executor.run(self.spec(), cells)
+            return
+        pending = list(range(len(cells)))
+        while pending:
+            # The first pending cell's warm starts are done (they come before it).
+            ready = [i for i in pending if not set(cells[i].after) & set(pending)]
+            for i in ready:
+                try:
+                    self.run_cell(cells[i], wait=False)
+                except runs.Busy:
+                    self.log(f"  {cells[i].label}: another process is training it")
+                    continue
+                pending.remove(i)
+                break
+            else:
+                self.log(f"  waiting for {cells[ready[0]].label}")
+                self.run_cell(cells[ready[0]])
+                pending.remove(ready[0])
 
     def spec(self) -> GridSpec:
         """What rebuilds this grid in another process."""

@@ -12,13 +12,17 @@ in them: the one place that knows these paths.
     GRID/throttled/{model}/T{T}/               one run per model and T
     GRID/dropped/{model}/finetune/             the run trained with drops
     GRID/dropped/{model}/{mode}_p{p:.1f}.json  its evaluation per drop rate
+
+    DIR.lock beside a run directory or GRID/data: held by the process writing it
 """
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -55,6 +59,31 @@ def dropped_finetune(grid: Path, model: str) -> Path:
 
 def dropped_result(grid: Path, model: str, mode: str, p: float) -> Path:
     return grid / "dropped" / model / f"{mode}_p{p:.1f}.json"
+
+
+class Busy(RuntimeError):
+    """Another process holds the directory (it is training that run or collecting
+    that dataset)."""
+
+
+@contextlib.contextmanager
+def hold(directory: Path, *, wait: bool = True) -> Iterator[None]:
+    """Hold `directory` for this process, so that two grid processes never write
+    one run or one dataset at once; without `wait`, raise `Busy` if another
+    process holds it. The lock file sits beside the directory, where nothing that
+    reads or copies the directory sees it. The kernel releases the lock when its
+    holder exits, however it exits (SIGKILL included), so what a dead process
+    left is free to resume."""
+    directory.parent.mkdir(parents=True, exist_ok=True)
+    fd = os.open(directory.with_name(directory.name + ".lock"), os.O_RDWR | os.O_CREAT)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | (0 if wait else fcntl.LOCK_NB))
+        except BlockingIOError:
+            raise Busy(f"{directory} is held by another process.") from None
+        yield
+    finally:
+        os.close(fd)
 
 
 def dropped_results(grid: Path, model: str, mode: str) -> list[Path]:

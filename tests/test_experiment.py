@@ -3,11 +3,17 @@ and resuming an interrupted run."""
 
 import dataclasses
 import json
+import os
 import shutil
+import signal
+import subprocess
+import sys
+import threading
 
 import numpy as np
 import pytest
 
+from infuser import runs
 from infuser.actions import ActionSpec
 from infuser.data import collect_episodes
 from infuser.envs import OscillatorConfig
@@ -429,3 +435,59 @@ def test_bad_grid_arguments_are_refused_before_any_collection(tmp_path):
     with pytest.raises(ValueError, match="Unknown drop modes"):
         g.dropped(["sb"], ("sideways",))
     assert not g.data.exists(), "a refused grid collected data"
+
+
+# Holds a directory's lock as a grid process training that run would, until killed.
+_HOLDER = """
+import sys, time
+from pathlib import Path
+from infuser import runs
+with runs.hold(Path(sys.argv[1])):
+    print("held", flush=True)
+    time.sleep(600)
+"""
+
+
+def test_a_second_grid_process_skips_a_busy_cell_and_resumes_it_when_its_holder_dies(
+    grid, tmp_path
+):
+    # On a copy of the module's grid, two runs left unfinished: their results
+    # unwritten, everything they trained still there.
+    shutil.copytree(grid.dir, tmp_path / grid.dir.name)
+    logs: list[str] = []
+    g = Grid(tmp_path, "oscillator", get_preset("smoke"), seeds=2, log=logs.append)
+    busy, free = g.t0_dir("infuser"), g.t0_dir("sb")
+    for run in (busy, free):
+        (run / runs.RESULT).unlink()
+    with subprocess.Popen(
+        [sys.executable, "-c", _HOLDER, str(busy)],
+        stdout=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "JAX_PLATFORMS": "cpu"},
+    ) as holder:
+        try:
+            assert holder.stdout is not None and holder.stdout.readline() == "held\n"
+            with pytest.raises(runs.Busy, match="held by another process"):
+                with runs.hold(busy, wait=False):
+                    pass
+            worker = threading.Thread(target=g.throttled, args=(["infuser", "sb"], [2]))
+            worker.start()
+            waiting = "  waiting for oscillator throttled infuser T=2"
+            while waiting not in logs and worker.is_alive():
+                worker.join(0.1)
+            assert worker.is_alive(), f"the grid returned without the busy cell: {logs}"
+            # SB's run was finished past the busy one, which nothing here touched.
+            assert (free / runs.RESULT).exists()
+            assert not (busy / runs.RESULT).exists()
+            skipped = (
+                "  oscillator throttled infuser T=2: another process is training it"
+            )
+            assert skipped in logs
+        finally:
+            holder.send_signal(signal.SIGKILL)
+    # The kernel freed the dead holder's lock: the waiting grid finishes the cell.
+    worker.join()
+    for run in (busy, free):
+        was = json.loads((grid.dir / run.relative_to(g.dir) / runs.RESULT).read_text())
+        now = json.loads((run / runs.RESULT).read_text())
+        assert {**now, "seconds": 0} == {**was, "seconds": 0}
