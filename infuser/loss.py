@@ -1,9 +1,9 @@
 """The behaviour-cloning loss (1/T) * integral_0^{T-1} l(u_theta(tau), uhat(tau)) dtau.
 
 uhat is the piecewise-linear interpolant of the expert's actions at tau = 0..T-1. The
-integral is an extra state integrated by the policy's own solver alongside its latent
-(an augmented cost ODE), so it is exact for the solver's order, not a sum over
-samples.
+integral is what the policy's own solver gives an extra state integrated alongside its
+latent (an augmented cost ODE), so it is exact for the solver's order, not a sum over
+samples (`policies.base.advance` makes its readouts after the solver's scan).
 """
 
 from __future__ import annotations

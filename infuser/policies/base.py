@@ -29,6 +29,7 @@ import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float, Scalar
 
 from ..config import PolicyConfig
@@ -124,28 +125,30 @@ def advance(
 ) -> tuple[State, Scalar, Float[Array, " out"]]:
     """Integrate over one interval's path; returns the new state, the integral of
     `integrand` against dtau over the interval (0 without one), and the output at
-    the interval's end."""
+    the interval's end.
+
+    The integral is the one the solver would give the augmented system
+    (state, cost), d cost = integrand(u(s), tau(s)) dtau: the cost feeds nothing
+    back, so each step adds h * sum_i b_i * g(stage i), from the stages the state's
+    own step went through. Those readouts are made after the scan, all in one
+    batched call, rather than one small call per stage inside it: in SB and MA-SB
+    the readout is the whole network (the scan then carries only their filter
+    state), in InFuser and NDP it is the decoder."""
     solver = make_solver(policy.config.solver)
     sub = policy.config.substeps
 
-    def vector_field(s, y, piece):
-        st, _ = y
+    def vector_field(s, st, piece):
         X = path.piece_value(piece, s)
         dX = path.piece_derivative(piece, s)
-        d_state = policy.drift(z_s, st, X, dX)
-        if integrand is None:
-            d_cost = jnp.zeros(())
-        else:
-            d_cost = integrand(policy.readout(z_s, st, X), X[-1]) * dX[-1]
-        return d_state, d_cost
+        return policy.drift(z_s, st, X, dX)
 
     term = diffrax.ODETerm(vector_field)
 
-    def one_step(y, inputs):
+    def one_step(st, inputs):
         piece, s0, s1 = inputs
-        solver_state = solver.init(term, s0, s1, y, piece)
-        y1, *_ = solver.step(term, s0, s1, y, piece, solver_state, True)
-        return y1, None
+        solver_state = solver.init(term, s0, s1, st, piece)
+        st1, _, dense, *_ = solver.step(term, s0, s1, st, piece, solver_state, True)
+        return st1, (_stage_states(solver, st, dense) if integrand else None)
 
     knots = path.knots
     pieces = jnp.arange(knots.shape[0] - 1)
@@ -154,10 +157,54 @@ def advance(
     s0 = grid[:, :-1].reshape(-1)
     s1 = grid[:, 1:].reshape(-1)
     piece_ids = jnp.repeat(pieces, sub)
-    y0 = (state, jnp.zeros(()))
-    (state, cost), _ = jax.lax.scan(one_step, y0, (piece_ids, s0, s1))
+    state, stages = jax.lax.scan(one_step, state, (piece_ids, s0, s1))
     X_end = path.piece_value(pieces[-1], knots[-1])
-    return state, cost, policy.readout(z_s, state, X_end)
+    u_end = policy.readout(z_s, state, X_end)
+    if integrand is None:
+        return state, jnp.zeros(()), u_end
+    c, b = _nodes_and_weights(solver)
+    h = s1 - s0
+    times = s0[:, None] + h[:, None] * c[None, :]
+
+    def density(st, piece, s):
+        X = path.piece_value(piece, s)
+        dX = path.piece_derivative(piece, s)
+        return integrand(policy.readout(z_s, st, X), X[-1]) * dX[-1]
+
+    # [steps, stages] from one vmap over both.
+    g = jax.vmap(jax.vmap(density, in_axes=(0, None, 0)))(stages, piece_ids, times)
+    return state, jnp.sum(h * (g @ b)), u_end
+
+
+def _nodes_and_weights(solver: diffrax.AbstractSolver) -> tuple[Array, Array]:
+    """Where in a step (fraction c of it) each stage sits, and its weight b."""
+    tableau = getattr(solver, "tableau", None)
+    if tableau is None:
+        if not isinstance(solver, diffrax.Euler):
+            raise TypeError(f"No Butcher tableau for {type(solver).__name__}.")
+        return jnp.zeros(1), jnp.ones(1)
+    return (
+        jnp.asarray(np.concatenate([[0.0], tableau.c])),
+        jnp.asarray(tableau.b_sol),
+    )
+
+
+def _stage_states(solver: diffrax.AbstractSolver, y0: State, dense: dict) -> State:
+    """The states a step's stages were evaluated at, stacked on a leading axis:
+    y0, then y0 + sum_j a_ij k_j from the step's increments k (Diffrax's dense
+    output, k_j = f(stage j) * h)."""
+    tableau = getattr(solver, "tableau", None)
+    if tableau is None:  # Euler: one stage, at y0
+        return jax.tree_util.tree_map(lambda y: y[None], y0)
+
+    def leaf(y, k):
+        rows = [y] + [
+            y + jnp.tensordot(jnp.asarray(a, k.dtype), k[: len(a)], axes=1)
+            for a in tableau.a_lower
+        ]
+        return jnp.stack(rows)
+
+    return jax.tree_util.tree_map(leaf, y0, dense["k"])
 
 
 def flow(
