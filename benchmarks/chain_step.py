@@ -14,6 +14,7 @@ another, not their arithmetic.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import time
 
@@ -47,7 +48,8 @@ def run(env: str, preset: str, T: int, models: list[str], repeats: int) -> None:
     episode = collect_episodes(env, cfg, 1, seed=0)[0]
     hidden = envs.hidden_parameters(env) if exp.hidden_weight else ()
     E, L = 3, exp.chain
-    S = protocol(env).batch_size // L
+    proto = dataclasses.replace(protocol(env), **exp.protocol_overrides.get(env, {}))
+    S = proto.batch_size // L
     print(
         f"{env}, preset {preset}, T = {T}: {E} members x {S} chains of {L} windows; "
         f"{jax.device_count()} {jax.devices()[0].platform} device(s)"
