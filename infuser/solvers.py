@@ -3,6 +3,7 @@ neither) and the named Diffrax explicit solvers a policy may be configured with.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from typing import ClassVar, final
 
@@ -100,3 +101,26 @@ def make_solver(name: str) -> diffrax.AbstractSolver:
         raise ValueError(
             f"Unknown solver {name!r}; expected one of {sorted(SOLVERS)}."
         ) from None
+
+
+@dataclasses.dataclass(frozen=True)
+class Stages:
+    """Where an explicit step's stages sit (`c`, as fractions of the step, the
+    first 0), their weights `b`, and `a`: the rows of the tableau under its
+    diagonal, one per stage after the first."""
+
+    c: np.ndarray
+    b: np.ndarray
+    a: tuple[np.ndarray, ...]
+
+
+def stages(solver: diffrax.AbstractSolver) -> Stages:
+    """A solver's stages; Euler, which Diffrax gives no tableau, has one."""
+    tableau = getattr(solver, "tableau", None)
+    if tableau is None:
+        if not isinstance(solver, diffrax.Euler):
+            raise TypeError(f"No Butcher tableau for {type(solver).__name__}.")
+        return Stages(np.zeros(1), np.ones(1), ())
+    return Stages(
+        np.concatenate([[0.0], tableau.c]), np.asarray(tableau.b_sol), tableau.a_lower
+    )

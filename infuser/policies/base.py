@@ -29,14 +29,13 @@ import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import numpy as np
 from jaxtyping import Array, Float, Scalar
 
 from ..config import PolicyConfig
 from ..interpolation import PiecewisePath, interval_path, window_paths
 from ..nn import ImageEncoder
 from ..normalise import Normaliser
-from ..solvers import make_solver
+from ..solvers import Stages, make_solver, stages
 from ._common import Fusion
 
 State = Any  # a PyTree of arrays; its structure is the policy's own
@@ -135,6 +134,7 @@ def advance(
     the readout is the whole network (the scan then carries only their filter
     state), in InFuser and NDP it is the decoder."""
     solver = make_solver(policy.config.solver)
+    tab = stages(solver)
     sub = policy.config.substeps
 
     def vector_field(s, st, piece):
@@ -148,7 +148,8 @@ def advance(
         piece, s0, s1 = inputs
         solver_state = solver.init(term, s0, s1, st, piece)
         st1, _, dense, *_ = solver.step(term, s0, s1, st, piece, solver_state, True)
-        return st1, (_stage_states(solver, st, dense) if integrand else None)
+        kept = None if integrand is None else _stage_states(tab, st, dense)
+        return st1, kept
 
     knots = path.knots
     pieces = jnp.arange(knots.shape[0] - 1)
@@ -157,14 +158,13 @@ def advance(
     s0 = grid[:, :-1].reshape(-1)
     s1 = grid[:, 1:].reshape(-1)
     piece_ids = jnp.repeat(pieces, sub)
-    state, stages = jax.lax.scan(one_step, state, (piece_ids, s0, s1))
+    state, kept = jax.lax.scan(one_step, state, (piece_ids, s0, s1))
     X_end = path.piece_value(pieces[-1], knots[-1])
     u_end = policy.readout(z_s, state, X_end)
     if integrand is None:
         return state, jnp.zeros(()), u_end
-    c, b = _nodes_and_weights(solver)
     h = s1 - s0
-    times = s0[:, None] + h[:, None] * c[None, :]
+    times = s0[:, None] + h[:, None] * jnp.asarray(tab.c)[None, :]
 
     def density(st, piece, s):
         X = path.piece_value(piece, s)
@@ -172,35 +172,21 @@ def advance(
         return integrand(policy.readout(z_s, st, X), X[-1]) * dX[-1]
 
     # [steps, stages] from one vmap over both.
-    g = jax.vmap(jax.vmap(density, in_axes=(0, None, 0)))(stages, piece_ids, times)
-    return state, jnp.sum(h * (g @ b)), u_end
+    g = jax.vmap(jax.vmap(density, in_axes=(0, None, 0)))(kept, piece_ids, times)
+    return state, jnp.sum(h * (g @ jnp.asarray(tab.b))), u_end
 
 
-def _nodes_and_weights(solver: diffrax.AbstractSolver) -> tuple[Array, Array]:
-    """Where in a step (fraction c of it) each stage sits, and its weight b."""
-    tableau = getattr(solver, "tableau", None)
-    if tableau is None:
-        if not isinstance(solver, diffrax.Euler):
-            raise TypeError(f"No Butcher tableau for {type(solver).__name__}.")
-        return jnp.zeros(1), jnp.ones(1)
-    return (
-        jnp.asarray(np.concatenate([[0.0], tableau.c])),
-        jnp.asarray(tableau.b_sol),
-    )
-
-
-def _stage_states(solver: diffrax.AbstractSolver, y0: State, dense: dict) -> State:
+def _stage_states(tab: Stages, y0: State, dense: dict) -> State:
     """The states a step's stages were evaluated at, stacked on a leading axis:
     y0, then y0 + sum_j a_ij k_j from the step's increments k (Diffrax's dense
     output, k_j = f(stage j) * h)."""
-    tableau = getattr(solver, "tableau", None)
-    if tableau is None:  # Euler: one stage, at y0
+    if not tab.a:  # one stage, at y0 (Euler, whose output holds no k)
         return jax.tree_util.tree_map(lambda y: y[None], y0)
 
     def leaf(y, k):
         rows = [y] + [
             y + jnp.tensordot(jnp.asarray(a, k.dtype), k[: len(a)], axes=1)
-            for a in tableau.a_lower
+            for a in tab.a
         ]
         return jnp.stack(rows)
 
