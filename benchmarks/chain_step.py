@@ -14,9 +14,7 @@ another, not their arithmetic.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import os
-import time
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -26,11 +24,12 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
+from benchmarks.preset_step import median_ms  # noqa: E402
 from infuser import envs  # noqa: E402
 from infuser.data import collect_episodes  # noqa: E402
 from infuser.ensemble import make_ensemble  # noqa: E402
 from infuser.normalise import Normaliser  # noqa: E402
-from infuser.presets import get_preset, policy_config, protocol  # noqa: E402
+from infuser.presets import get_preset, policy_config  # noqa: E402
 from infuser.train import _optimiser, _train_step, chain_loss  # noqa: E402
 
 # The vBiC Throttled-BC grid's preset.
@@ -43,13 +42,10 @@ def run(env: str, preset: str, T: int, models: list[str], repeats: int) -> None:
     exp = get_preset(preset).for_env(env)
     if not exp.chain:
         raise ValueError(f"Preset {preset} does not train on chains (chain = 0).")
-    cfg = envs.default_config(env)
-    cfg = type(cfg)(**{**cfg.__dict__, **exp.env_overrides.get(env, {})})
-    episode = collect_episodes(env, cfg, 1, seed=0)[0]
+    episode = collect_episodes(env, exp.env_config(env), 1, seed=0)[0]
     hidden = envs.hidden_parameters(env) if exp.hidden_weight else ()
     E, L = 3, exp.chain
-    proto = dataclasses.replace(protocol(env), **exp.protocol_overrides.get(env, {}))
-    S = proto.batch_size // L
+    S = exp.env_protocol(env).batch_size // L
     print(
         f"{env}, preset {preset}, T = {T}: {E} members x {S} chains of {L} windows; "
         f"{jax.device_count()} {jax.devices()[0].platform} device(s)"
@@ -87,13 +83,7 @@ def run(env: str, preset: str, T: int, models: list[str], repeats: int) -> None:
         def step(ens=ens, opt=opt, batch=batch, loss=loss, lr=lr):
             return _train_step(ens, opt, lr, 1e-4, *batch, loss=loss)
 
-        jax.block_until_ready(step())  # compile
-        times = []
-        for _ in range(repeats):
-            t = time.perf_counter()
-            jax.block_until_ready(step())
-            times.append(time.perf_counter() - t)
-        ms = float(np.median(times)) * 1e3
+        ms = median_ms(step, repeats=repeats)
         print(f"  {model:8s} step {ms:8.1f} ms median of {repeats} ({1e3 / ms:.2f}/s)")
 
 

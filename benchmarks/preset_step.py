@@ -53,7 +53,7 @@ from infuser.train import (  # noqa: E402
 )
 
 
-def _median_ms(fn, *args, repeats: int) -> float:
+def median_ms(fn, *args, repeats: int) -> float:
     jax.block_until_ready(fn(*args))  # compile
     times = []
     for _ in range(repeats):
@@ -95,9 +95,7 @@ def run(
 ):
     exp = get_preset(preset_name).for_env(env)
     proto = protocol(env)
-    cfg = envs.default_config(env)
-    cfg = type(cfg)(**{**cfg.__dict__, **exp.env_overrides.get(env, {})})
-    eps = collect_episodes(env, cfg, episodes, seed=0)
+    eps = collect_episodes(env, exp.env_config(env), episodes, seed=0)
     T = proto.Ts[0]
     train_eps, test_eps = split_episodes(eps, 0.1, 0)
     windows = make_windows(train_eps, T)
@@ -121,7 +119,7 @@ def run(
         batch = arrays.batch(idx)
         lr = jnp.full(E, 1e-3, jnp.float32)
 
-        full = _median_ms(
+        full = median_ms(
             lambda e, s, b, lr=lr: _train_step(e, s, lr, 1e-4, *b),
             ens,
             opt_state,
@@ -129,13 +127,13 @@ def run(
             repeats=repeats,
         )
         image, tau, x, u = batch
-        enc = _median_ms(_encoder_grad, ens, image, repeats=repeats)
+        enc = median_ms(_encoder_grad, ens, image, repeats=repeats)
         z_s = jnp.stack(
             [embed_batch(member(ens, i), image[i], pooled=True) for i in range(E)]
         )
-        rest = _median_ms(_rest_grad, ens, z_s, tau, x, u, repeats=repeats)
+        rest = median_ms(_rest_grad, ens, z_s, tau, x, u, repeats=repeats)
         grads = eqx.filter(ens, eqx.is_array)
-        opt = _median_ms(_optimise, ens, opt_state, lr, grads, repeats=repeats)
+        opt = median_ms(_optimise, ens, opt_state, lr, grads, repeats=repeats)
         t = time.perf_counter()
         for _ in range(repeats):
             jax.block_until_ready(arrays.batch(idx))

@@ -41,7 +41,7 @@ from .dagger import collect_dagger
 from .data import collect_to_store, load_episodes
 from .data.dataset import metadata
 from .evaluate import evaluate_checkpoint, summarise
-from .presets import Dagger, ExperimentPreset, get_preset, policy_config, protocol
+from .presets import Dagger, ExperimentPreset, get_preset, policy_config
 from .streams import Episode
 from .train import TrainConfig, stop_reason, train
 
@@ -103,16 +103,12 @@ class Grid:
         workers: int = 2,
     ):
         exp = exp.for_env(env)
-        self.proto = dataclasses.replace(
-            protocol(env), **exp.protocol_overrides.get(env, {})
-        )
+        self.proto = exp.env_protocol(env)
         self.env, self.exp, self.seeds, self.log = env, exp, seeds, log
         self.root = Path(root)
         self.dir = runs.grid_dir(root, env, exp.name)
         self.data = runs.data_dir(self.dir)
-        cfg = dataclasses.replace(
-            envs.default_config(env), **exp.env_overrides.get(env, {})
-        )
+        cfg = exp.env_config(env)
         T0 = self.proto.Ts[0]
         self._env_cfg = dataclasses.replace(cfg, T=T0) if cfg.T != T0 else cfg
         self._workers = workers

@@ -175,6 +175,18 @@ class ExperimentPreset:
             return self
         return dataclasses.replace(self, **fields, per_env={})
 
+    def env_config(self, env: str) -> Any:
+        """`env`'s default config with the fields this preset overrides for it."""
+        e = self.for_env(env)
+        return dataclasses.replace(
+            envs.default_config(env), **e.env_overrides.get(env, {})
+        )
+
+    def env_protocol(self, env: str) -> EnvProtocol:
+        """`env`'s protocol with the fields this preset overrides for it."""
+        e = self.for_env(env)
+        return dataclasses.replace(protocol(env), **e.protocol_overrides.get(env, {}))
+
 
 # CC's high-rate stream is thinned from 500 to 100 Hz (its T0 window held 180
 # samples of 28 channels and trained at 0.36 steps/s), and its T0 learning rate
