@@ -250,10 +250,19 @@ def test_timestamp_jitter_keeps_streams_ordered(name):
         envs.make(name, jitter=0.5)
 
 
-def test_bic_environments_share_one_renderer_and_still_draw_their_own_state():
-    a, b = envs.make("bic"), envs.make("bic")
+@pytest.mark.parametrize("name", ["bic", "vbic"])
+def test_environments_share_one_renderer_and_still_draw_their_own_state(name):
+    # vBiC's models differ in mass and string length: each frame must be the one
+    # a renderer made from the environment's own model draws.
+    a, b = envs.make(name), envs.make(name)
     a.reset(seed=0)
     b.reset(seed=1)
+    for _ in range(5):
+        a.step(np.array([0.8, 0.6]))
+        b.step(np.array([-0.7, 0.9]))
+    if name == "vbic":
+        length = [e.privileged()["string_length"] for e in (a, b)]
+        assert length[0] != length[1]
     size = a.config.image_size
     for env in (a, b):
         own = _make_renderer(env.model, size)

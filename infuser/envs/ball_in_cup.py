@@ -125,12 +125,19 @@ def _make_renderer(model: mujoco.MjModel, size: int) -> mujoco.Renderer:
 
 @functools.cache
 def _shared_renderer(size: int) -> mujoco.Renderer:
-    """One renderer per process and image size for the environments that share the
-    template model (BiC). Making one (a GL context, the model's textures) takes
-    about 0.2 s, more than an episode's frames, and evaluation makes many
-    environments. vBiC's own models draw the string differently (its range is part
-    of what is drawn), so each vBiC environment keeps its own."""
+    """One renderer per process and image size for every BiC and vBiC environment.
+    Making one (a GL context, the model's textures) takes about 0.2 s, more than
+    an episode's frames. A vBiC environment with a renderer of its own took about
+    75 MB, 12 MB without: 7.5 GB for an evaluation's 100 environments in lockstep,
+    which the process kept for its next grid cell. A vBiC model differs
+    from the template only in the ball's mass and the string's length; the GL
+    context holds the textures and meshes, alike for all, and the scene is built
+    from each environment's own model (`_draw`), so its string is its own."""
     return _make_renderer(_template_model(), size)
+
+
+# Never changed: the renderer's own default options.
+_SCENE_OPTION = mujoco.MjvOption()
 
 
 class BallInCupEnv(MultiRateEnv):
@@ -146,9 +153,11 @@ class BallInCupEnv(MultiRateEnv):
         # reads the model and shares one (a copy carries ~10 MB of textures).
         template = _template_model()
         self.model = copy.deepcopy(template) if config.variable else template
-        self._renderer: mujoco.Renderer | None = None
         self.data = mujoco.MjData(self.model)
         m = self.model
+        self._camera = mujoco.MjvCamera()
+        self._camera.type = mujoco.mjtCamera.mjCAMERA_FIXED
+        self._camera.fixedcamid = m.camera("fixed").id
         self._ball = m.body("ball").id
         self._nominal_mass = float(m.body_mass[self._ball])
         self._string = m.tendon("string").id
@@ -210,14 +219,17 @@ class BallInCupEnv(MultiRateEnv):
         }
 
     def _draw(self) -> np.ndarray:
-        size = self.config.image_size
-        if not self.config.variable:
-            renderer = _shared_renderer(size)
-        else:
-            if self._renderer is None:
-                self._renderer = _make_renderer(self.model, size)
-            renderer = self._renderer
-        renderer.update_scene(self.data, camera="fixed")
+        renderer = _shared_renderer(self.config.image_size)
+        # Renderer.update_scene would build the scene from the template model.
+        mujoco.mjv_updateScene(
+            self.model,
+            self.data,
+            _SCENE_OPTION,
+            None,
+            self._camera,
+            mujoco.mjtCatBit.mjCAT_ALL.value,
+            renderer.scene,
+        )
         return renderer.render().copy()
 
     def _reset_task(self) -> None:
@@ -260,9 +272,3 @@ class BallInCupEnv(MultiRateEnv):
         self._caught = self.in_cup()
         self._in_cup = self._in_cup + 1 if self._caught else 0
         return (1.0 if self._caught else -0.05), self._in_cup >= IN_CUP_TO_FINISH
-
-    def close(self):
-        # BiC's renderer is shared by the process and stays open.
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
