@@ -765,6 +765,60 @@ def cmd_diagnose_ceiling(args) -> dict[str, Any]:
     return result
 
 
+def cmd_diagnose_localise(args) -> dict[str, Any]:
+    from .config import EncoderConfig
+    from .localise import LocaliseConfig, first_images, localise
+
+    pools = [int(p) for p in args.pool.split(",")]
+    widths = [int(w) for w in args.width.split(",")]
+    if min(pools + widths) < 1 or args.seeds < 1:
+        raise ValueError(
+            f"--pool and --width take integers >= 1 and --seeds >= 1; got "
+            f"{args.pool!r}, {args.width!r} and {args.seeds}."
+        )
+    meta = metadata(args.data)
+    images, shown = first_images(args.data, meta["env"])
+    cfg = LocaliseConfig(steps=args.steps)
+    rows = []
+    for pool in pools:
+        for width in widths:
+            enc = EncoderConfig(width=width, pool=pool)
+            runs_ = [
+                localise(images, shown, enc, cfg, held_out=args.held_out, seed=s)
+                for s in range(args.seeds)
+            ]
+            row: dict[str, Any] = {
+                "pool": pool,
+                "pixels": images.shape[1] // pool,
+                "encoder": dataclasses.asdict(enc),
+                "per_seed": runs_,
+            }
+            for k in shown:
+                rmse = np.array([r[k]["rmse"] for r in runs_])
+                row[k] = {
+                    "rmse_mean": float(rmse.mean()),
+                    "rmse_std": float(rmse.std()),
+                }
+                console.print(
+                    f"{meta['env']} {k} from the first image at {row['pixels']} px, "
+                    f"encoder width {width}: held-out RMSE {100 * rmse.mean():.2f} ± "
+                    f"{100 * rmse.std():.2f} cm (the training mean: "
+                    f"{100 * runs_[0][k]['rmse_of_mean']:.2f} cm; {args.seeds} seeds, "
+                    f"{runs_[0]['held_out_episodes']} held-out episodes)"
+                )
+            rows.append(row)
+    result = {
+        "data": args.data,
+        "env": meta["env"],
+        "config": dataclasses.asdict(cfg),
+        "held_out": args.held_out,
+        "rows": rows,
+    }
+    if args.out:
+        write_json_atomic(Path(args.out), result)
+    return result
+
+
 def cmd_diagnose_hidden(args) -> list[dict[str, Any]]:
     from .experts.hidden import hidden_parameter_rows
 
@@ -1314,6 +1368,19 @@ def _add_diagnose(sub: Any) -> None:
     dc.add_argument("--out", default=None, help="write the figures as JSON")
     dc.add_argument("--root", default="runs/diagnose", help="where data is collected")
     dc.set_defaults(func=cmd_diagnose_ceiling)
+    dl = ds.add_parser(
+        "localise",
+        help="how precisely the policy's image encoder reads the positions the "
+        "first image shows, per image size and width",
+    )
+    dl.add_argument("--data", required=True, help="an expert dataset")
+    dl.add_argument("--pool", default="1,2", help="pooling factors, e.g. 1,2")
+    dl.add_argument("--width", default="16", help="encoder widths, e.g. 16,32")
+    dl.add_argument("--steps", type=int, default=3000)
+    dl.add_argument("--seeds", type=int, default=3)
+    dl.add_argument("--held-out", type=float, default=0.2)
+    dl.add_argument("--out", default=None, help="write the figures as JSON")
+    dl.set_defaults(func=cmd_diagnose_localise)
     dh = ds.add_parser(
         "hidden",
         help="vBiC's privileged expert told nominal (or seen) values of the "
