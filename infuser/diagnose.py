@@ -19,7 +19,7 @@ string length are in no single interval, but the history can reveal them).
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 import equinox as eqx
@@ -34,6 +34,7 @@ from .actions import ActionSpec
 from .data.dataset import complete_indices, read_episode
 from .loss import pointwise_loss
 from .normalise import Normaliser
+from .streams import Episode
 
 # Privileged keys of what each environment's image shows.
 IMAGE_SHOWS = {
@@ -73,6 +74,21 @@ def _shown(env: str) -> tuple[str, ...]:
         ) from None
 
 
+def shown_episodes(
+    path: str, env: str
+) -> Iterator[tuple[int, Episode, dict[str, np.ndarray]]]:
+    """Each complete episode of the dataset with its privileged arrays, checked
+    to hold what the environment's image shows."""
+    keys = _shown(env)
+    for i in complete_indices(path):
+        ep, extras = read_episode(path, i)
+        priv = extras["privileged"]
+        missing = [k for k in keys if k not in priv]
+        if missing:
+            raise ValueError(f"Episode {i} of {path} has no privileged {missing}.")
+        yield i, ep, priv
+
+
 def features(
     shown: Sequence[np.ndarray],
     x_recent: np.ndarray,
@@ -102,12 +118,7 @@ def dataset_arrays(
     episode; `previous`: with the image before the last (see `features`)."""
     keys = _shown(env)
     xs, us, es = [], [], []
-    for i in complete_indices(path):
-        ep, extras = read_episode(path, i)
-        priv = extras["privileged"]
-        missing = [k for k in keys if k not in priv]
-        if missing:
-            raise ValueError(f"Episode {i} of {path} has no privileged {missing}.")
+    for i, ep, priv in shown_episodes(path, env):
         K, N = ep.num_steps, ep.samples_per_step
         x = ep.sensor_values()
         steps = np.arange(K)

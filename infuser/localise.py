@@ -23,8 +23,7 @@ import optax
 from jaxtyping import Array, Float, UInt8
 
 from .config import EncoderConfig
-from .data.dataset import complete_indices, read_episode
-from .diagnose import IMAGE_SHOWS
+from .diagnose import IMAGE_SHOWS, shown_episodes
 from .nn import ImageEncoder, pool_images
 
 
@@ -46,18 +45,14 @@ def first_images(
     path: str, env: str
 ) -> tuple[UInt8[np.ndarray, "E H W C"], dict[str, Float[np.ndarray, "E d"]]]:
     """Each complete episode's first image, and what it shows (privileged)."""
-    keys = IMAGE_SHOWS[env]
     images: list[np.ndarray] = []
-    shown: dict[str, list[np.ndarray]] = {k: [] for k in keys}
-    for i in complete_indices(path):
-        ep, extras = read_episode(path, i)
-        priv = extras["privileged"]
-        missing = [k for k in keys if k not in priv]
-        if missing:
-            raise ValueError(f"Episode {i} of {path} has no privileged {missing}.")
+    shown: dict[str, list[np.ndarray]] = {}
+    # shown_episodes has checked the env before the first episode.
+    for _, ep, priv in shown_episodes(path, env):
         images.append(np.asarray(ep.images.values[0]))
-        for k in keys:
-            shown[k].append(np.asarray(priv[k][0], np.float64).reshape(-1))
+        for k in IMAGE_SHOWS[env]:
+            at_reset = np.asarray(priv[k][0], np.float64).reshape(-1)
+            shown.setdefault(k, []).append(at_reset)
     if len(images) < 2:
         raise ValueError(
             f"Dataset {path} has {len(images)} complete episodes; localisation "
