@@ -188,23 +188,6 @@ def policy_rollouts(
     `record` of them, per-step frames (with the memory the step's interval
     started from)."""
     envs_ = [make_env() for _ in seeds]
-    try:
-        return _lockstep_rollouts(
-            envs_, policy, seeds, drop_mode, record, forget_memory
-        )
-    finally:
-        for env in envs_:
-            env.close()
-
-
-def _lockstep_rollouts(
-    envs_: list[Any],
-    policy: AbstractPolicy,
-    seeds: list[int],
-    drop_mode: str,
-    record: int,
-    forget_memory: bool,
-) -> tuple[list[Rollout], list[list[dict[str, Any]]]]:
     obs = [env.reset(seed=s)[0] for env, s in zip(envs_, seeds, strict=True)]
     ctl = Lockstep(
         policy, envs_[0], obs, drop_mode=drop_mode, forget_memory=forget_memory

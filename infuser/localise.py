@@ -90,9 +90,8 @@ def localise(
         )
     keys = list(shown)
     y = np.concatenate([shown[k] for k in keys], axis=1)
-    widths = [shown[k].shape[1] for k in keys]
-    # Pooled once, then standardised on the training images: what the policy's
-    # normaliser and its pooled training arrays do.
+    # Pooled once, as a policy's training arrays are, then standardised per
+    # channel on the pooled training images.
     x = np.asarray(pool_images(images.astype(np.float32) / 255.0, encoder.pool))
     train, test = slice(0, E - n_test), slice(E - n_test, E)
     mean = x[train].mean((0, 1, 2))
@@ -111,28 +110,27 @@ def localise(
 
     @eqx.filter_jit
     def step(probe, state, xb, yb):
-        loss, grads = eqx.filter_value_and_grad(lambda p: jnp.mean((p(xb) - yb) ** 2))(
-            probe
-        )
+        grads = eqx.filter_grad(lambda p: jnp.mean((p(xb) - yb) ** 2))(probe)
         updates, state = opt.update(grads, state, eqx.filter(probe, eqx.is_array))
-        return eqx.apply_updates(probe, updates), state, loss
+        return eqx.apply_updates(probe, updates), state
 
     rng = np.random.default_rng(seed)
     n_train = E - n_test
     for _ in range(cfg.steps):
         idx = rng.integers(0, n_train, min(cfg.batch_size, n_train))
-        probe, state, _ = step(probe, state, jnp.asarray(x[idx]), target[idx])
-    predict = eqx.filter_jit(lambda p, xb: p(xb))
-    pred = np.asarray(predict(probe, jnp.asarray(x[test]))) * y_std + y_mean
-    err = pred - y[test]
-    base = y_mean - y[test]
+        probe, state = step(probe, state, jnp.asarray(x[idx]), target[idx])
+    pred = np.asarray(probe(jnp.asarray(x[test]))) * y_std + y_mean
+
+    def rmse(err: np.ndarray) -> float:
+        return float(np.sqrt(np.mean(np.sum(err**2, axis=1))))
+
     out: dict[str, Any] = {"train_episodes": n_train, "held_out_episodes": n_test}
-    at = 0
-    for k, w in zip(keys, widths, strict=True):
-        cols = slice(at, at + w)
-        at += w
-        out[k] = {
-            "rmse": float(np.sqrt(np.mean(np.sum(err[:, cols] ** 2, axis=1)))),
-            "rmse_of_mean": float(np.sqrt(np.mean(np.sum(base[:, cols] ** 2, axis=1)))),
-        }
+    at = np.cumsum([shown[k].shape[1] for k in keys])[:-1]
+    for k, err, base in zip(
+        keys,
+        np.split(pred - y[test], at, axis=1),
+        np.split(y_mean - y[test], at, axis=1),
+        strict=True,
+    ):
+        out[k] = {"rmse": rmse(err), "rmse_of_mean": rmse(base)}
     return out
