@@ -25,12 +25,14 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from benchmarks.preset_step import median_ms  # noqa: E402
-from infuser import envs  # noqa: E402
-from infuser.data import collect_episodes  # noqa: E402
-from infuser.ensemble import make_ensemble  # noqa: E402
-from infuser.normalise import Normaliser  # noqa: E402
-from infuser.presets import get_preset, policy_config  # noqa: E402
-from infuser.train import _optimiser, _train_step, chain_loss  # noqa: E402
+from infuser.core.normalise import Normaliser
+from infuser.experiment.configs import get_preset
+from infuser.experiment.presets import policy_config
+from infuser.learn.chain import chain_loss
+from infuser.learn.ensemble import make_ensemble
+from infuser.learn.step import _optimiser, _train_step
+from infuser.sim import envs
+from infuser.sim.data import collect_episodes
 
 # The vBiC Throttled-BC grid's preset.
 DEFAULT = (

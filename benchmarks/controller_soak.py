@@ -24,10 +24,10 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from infuser.actions import ActionSpec
-from infuser.config import policy_preset  # noqa: E402
-from infuser.controller import Controller  # noqa: E402
-from infuser.policies import make_policy  # noqa: E402
+from infuser.core.actions import ActionSpec
+from infuser.core.config import policy_preset
+from infuser.core.policies import make_policy
+from infuser.deploy.controller import Controller
 
 
 def _rss_mb() -> float:

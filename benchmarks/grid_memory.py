@@ -28,9 +28,9 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import jax  # noqa: E402
 
-from infuser import runs  # noqa: E402
-from infuser.experiment import Cell, Grid  # noqa: E402
-from infuser.presets import get_preset  # noqa: E402
+from infuser.experiment.configs import get_preset
+from infuser.experiment.grid import Cell, Grid
+from infuser.learn import runs
 
 
 def _status_kib(field: str) -> int:

@@ -34,23 +34,19 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from infuser import envs  # noqa: E402
-from infuser.data import collect_episodes  # noqa: E402
-from infuser.ensemble import make_ensemble, member  # noqa: E402
-from infuser.loss import batch_loss_embedded  # noqa: E402
-from infuser.normalise import Normaliser  # noqa: E402
-from infuser.policies import embed_batch  # noqa: E402
-from infuser.presets import get_preset, policy_config, protocol  # noqa: E402
-from infuser.streams import make_windows  # noqa: E402
-from infuser.train import (  # noqa: E402
-    _Arrays,
-    _batches,
-    _optimiser,
-    _train_step,
-    _update,
-    evaluate_loss,
-    split_episodes,
-)
+from infuser.core.loss import batch_loss_embedded
+from infuser.core.normalise import Normaliser
+from infuser.core.policies import embed_batch
+from infuser.core.streams import make_windows
+from infuser.experiment.configs import get_preset
+from infuser.experiment.presets import policy_config, protocol
+from infuser.learn.arrays import _Arrays
+from infuser.learn.ensemble import make_ensemble, member
+from infuser.learn.feed import _batches, split_episodes
+from infuser.learn.heldout import evaluate_loss
+from infuser.learn.step import _optimiser, _train_step, _update
+from infuser.sim import envs
+from infuser.sim.data import collect_episodes
 
 
 def median_ms(fn, *args, repeats: int) -> float:

@@ -43,13 +43,13 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from infuser import ActionSpec, Controller, make_policy, policy_preset  # noqa: E402
-from infuser.data import collect_episodes  # noqa: E402
-from infuser.ensemble import make_ensemble  # noqa: E402
-from infuser.envs import OscillatorConfig  # noqa: E402
-from infuser.normalise import Normaliser  # noqa: E402
-from infuser.policies import embed, online_start, online_step  # noqa: E402
-from infuser.streams import make_windows  # noqa: E402
-from infuser.train import _optimiser, _train_step  # noqa: E402
+from infuser.core.normalise import Normaliser  # noqa: E402
+from infuser.core.policies import embed, online_start, online_step  # noqa: E402
+from infuser.core.streams import make_windows  # noqa: E402
+from infuser.learn.ensemble import make_ensemble  # noqa: E402
+from infuser.learn.step import _optimiser, _train_step  # noqa: E402
+from infuser.sim.data import collect_episodes  # noqa: E402
+from infuser.sim.envs import OscillatorConfig  # noqa: E402
 
 MODELS = ("infuser", "sb", "masb", "ndp")
 REFERENCE = ("infuser", "sb", "ndp")
@@ -342,8 +342,8 @@ def training_report(steps: int) -> None:
 def env_report(steps: int, rollouts: int) -> None:
     from dm_control import suite
 
-    from infuser import envs
-    from infuser.evaluate import policy_rollouts
+    from infuser.sim import envs
+    from infuser.sim.evaluate import policy_rollouts
 
     print("\n4a. environment, one process, random actions (control steps/s)")
     rng = np.random.default_rng(0)
@@ -411,8 +411,8 @@ def cloth_report(episodes: int) -> None:
     step's time goes."""
     import mujoco
 
-    from infuser import envs
-    from infuser.experts.cloth_expert import ClothExpert
+    from infuser.sim import envs
+    from infuser.sim.experts.cloth_expert import ClothExpert
 
     print("\n4c. Cloth-Covering, scripted expert, one core (control steps/s)")
     for render in (True, False):

@@ -32,18 +32,24 @@ REPO = Path(__file__).resolve().parent.parent
 
 _DRIVER = r"""
 import dataclasses, json, os, sys
+import importlib
 import infuser
-from infuser import experiment
-from infuser.experiment import Grid
-from infuser.train import TrainConfig, train
 
-# Presets left experiment.py for their own module after the "before" commit. The
-# editable install can still find this checkout's modules that the tree lacks, so
-# ask the tree's own experiment module first and check where everything came from.
-if hasattr(experiment, "get_preset"):
-    get_preset = experiment.get_preset
-else:
-    from infuser.presets import get_preset
+# The tree may be from before the package split (a flat `infuser/`), and before
+# presets left experiment.py for their own module. The editable install can still
+# find this checkout's modules that the tree lacks, so ask the tree's own modules
+# first and check where everything came from.
+try:
+    from infuser.experiment.grid import Grid
+    from infuser.experiment.presets import get_preset
+    from infuser import TrainConfig, train
+except ImportError:
+    experiment = importlib.import_module("infuser.experiment")
+    Grid = experiment.Grid
+    get_preset = getattr(experiment, "get_preset", None) or importlib.import_module(
+        "infuser.presets"
+    ).get_preset
+    from infuser.train import TrainConfig, train
 
 tree = os.path.realpath(os.getcwd())
 a = json.loads(sys.argv[1])

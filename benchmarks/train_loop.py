@@ -36,12 +36,12 @@ from typing import Any
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from infuser.experiment import Grid  # noqa: E402
-from infuser.presets import get_preset  # noqa: E402
-from infuser.train import TrainConfig  # noqa: E402
+from infuser.experiment.configs import get_preset
+from infuser.experiment.grid import Grid
+from infuser.learn.config import TrainConfig
 
-# The module, not the package's re-exported `train` function of the same name.
-train_module = importlib.import_module("infuser.train")
+# The training loop's module, whose globals the timed parts replace.
+train_module = importlib.import_module("infuser.learn.loop")
 
 _PARTS = {
     "_train_step": "train step call",
@@ -106,7 +106,7 @@ def main() -> None:
         inside: list[int] = []
         for name in _PARTS:
             setattr(train_module, name, _timed(originals[name], times[name], inside))
-        train_module._Feed.batch = _timed(original_batch, times["batch"], inside)  # type: ignore[method-assign]
+        train_module._Feed.batch = _timed(original_batch, times["batch"], inside)
         try:
             t0 = time.perf_counter()
             train_module.train(Path(tmp) / "run", pc, tc, episodes, progress=False)
@@ -114,7 +114,7 @@ def main() -> None:
         finally:
             for name, fn in originals.items():
                 setattr(train_module, name, fn)
-            train_module._Feed.batch = original_batch  # type: ignore[method-assign]
+            train_module._Feed.batch = original_batch
 
     n = a.steps
     per_step = {label: sum(times[name]) / n * 1e3 for name, label in _PARTS.items()}

@@ -9,38 +9,38 @@ from typing import TYPE_CHECKING, Any
 # `infuser.envs` or `infuser.data` (or the `infuser` command's parser) then needs
 # no JAX, Equinox or Diffrax.
 _PUBLIC = {
-    "ActionSpec": "actions",
-    "CheckpointError": "checkpoint",
-    "EncoderConfig": "config",
-    "NDPConfig": "config",
-    "PolicyConfig": "config",
-    "policy_preset": "config",
-    "Controller": "controller",
-    "load_policy": "ensemble",
-    "member": "ensemble",
-    "PiecewisePath": "interpolation",
-    "interval_path": "interpolation",
-    "window_paths": "interpolation",
-    "batch_loss": "loss",
-    "window_loss": "loss",
-    "Normaliser": "normalise",
-    "MASB": "policies",
-    "NDP": "policies",
-    "SB": "policies",
-    "AbstractPolicy": "policies",
-    "InFuser": "policies",
-    "flow": "policies",
-    "make_policy": "policies",
-    "online_restart": "policies",
-    "online_start": "policies",
-    "online_step": "policies",
-    "RK4": "solvers",
-    "Episode": "streams",
-    "Stream": "streams",
-    "Windows": "streams",
-    "make_windows": "streams",
-    "TrainConfig": "train",
-    "train": "train",
+    "ActionSpec": "core.actions",
+    "CheckpointError": "learn.checkpoint",
+    "EncoderConfig": "core.config",
+    "NDPConfig": "core.config",
+    "PolicyConfig": "core.config",
+    "policy_preset": "core.config",
+    "Controller": "deploy.controller",
+    "load_policy": "learn.ensemble",
+    "member": "learn.ensemble",
+    "PiecewisePath": "core.interpolation",
+    "interval_path": "core.interpolation",
+    "window_paths": "core.interpolation",
+    "batch_loss": "core.loss",
+    "window_loss": "core.loss",
+    "Normaliser": "core.normalise",
+    "MASB": "core.policies",
+    "NDP": "core.policies",
+    "SB": "core.policies",
+    "AbstractPolicy": "core.policies",
+    "InFuser": "core.policies",
+    "flow": "core.policies",
+    "make_policy": "core.policies",
+    "online_restart": "core.policies",
+    "online_start": "core.policies",
+    "online_step": "core.policies",
+    "RK4": "core.solvers",
+    "Episode": "core.streams",
+    "Stream": "core.streams",
+    "Windows": "core.streams",
+    "make_windows": "core.streams",
+    "TrainConfig": "learn.config",
+    "train": "learn.loop",
 }
 
 __all__ = sorted(_PUBLIC)
@@ -58,35 +58,35 @@ def __getattr__(name: str) -> Any:
 
 
 if TYPE_CHECKING:
-    from .actions import ActionSpec as ActionSpec
-    from .checkpoint import CheckpointError as CheckpointError
-    from .config import EncoderConfig as EncoderConfig
-    from .config import NDPConfig as NDPConfig
-    from .config import PolicyConfig as PolicyConfig
-    from .config import policy_preset as policy_preset
-    from .controller import Controller as Controller
-    from .ensemble import load_policy as load_policy
-    from .ensemble import member as member
-    from .interpolation import PiecewisePath as PiecewisePath
-    from .interpolation import interval_path as interval_path
-    from .interpolation import window_paths as window_paths
-    from .loss import batch_loss as batch_loss
-    from .loss import window_loss as window_loss
-    from .normalise import Normaliser as Normaliser
-    from .policies import MASB as MASB
-    from .policies import NDP as NDP
-    from .policies import SB as SB
-    from .policies import AbstractPolicy as AbstractPolicy
-    from .policies import InFuser as InFuser
-    from .policies import flow as flow
-    from .policies import make_policy as make_policy
-    from .policies import online_restart as online_restart
-    from .policies import online_start as online_start
-    from .policies import online_step as online_step
-    from .solvers import RK4 as RK4
-    from .streams import Episode as Episode
-    from .streams import Stream as Stream
-    from .streams import Windows as Windows
-    from .streams import make_windows as make_windows
-    from .train import TrainConfig as TrainConfig
-    from .train import train as train
+    from infuser.core.actions import ActionSpec as ActionSpec
+    from infuser.core.config import EncoderConfig as EncoderConfig
+    from infuser.core.config import NDPConfig as NDPConfig
+    from infuser.core.config import PolicyConfig as PolicyConfig
+    from infuser.core.config import policy_preset as policy_preset
+    from infuser.core.interpolation import PiecewisePath as PiecewisePath
+    from infuser.core.interpolation import interval_path as interval_path
+    from infuser.core.interpolation import window_paths as window_paths
+    from infuser.core.loss import batch_loss as batch_loss
+    from infuser.core.loss import window_loss as window_loss
+    from infuser.core.normalise import Normaliser as Normaliser
+    from infuser.core.policies import MASB as MASB
+    from infuser.core.policies import NDP as NDP
+    from infuser.core.policies import SB as SB
+    from infuser.core.policies import AbstractPolicy as AbstractPolicy
+    from infuser.core.policies import InFuser as InFuser
+    from infuser.core.policies import flow as flow
+    from infuser.core.policies import make_policy as make_policy
+    from infuser.core.policies import online_restart as online_restart
+    from infuser.core.policies import online_start as online_start
+    from infuser.core.policies import online_step as online_step
+    from infuser.core.solvers import RK4 as RK4
+    from infuser.core.streams import Episode as Episode
+    from infuser.core.streams import Stream as Stream
+    from infuser.core.streams import Windows as Windows
+    from infuser.core.streams import make_windows as make_windows
+    from infuser.deploy.controller import Controller as Controller
+    from infuser.learn.checkpoint import CheckpointError as CheckpointError
+    from infuser.learn.config import TrainConfig as TrainConfig
+    from infuser.learn.ensemble import load_policy as load_policy
+    from infuser.learn.ensemble import member as member
+    from infuser.learn.loop import train as train

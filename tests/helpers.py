@@ -4,9 +4,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from infuser.actions import ActionSpec
-from infuser.config import EncoderConfig, PolicyConfig
-from infuser.policies import make_policy
+from infuser.core.actions import ActionSpec
+from infuser.core.config import EncoderConfig, PolicyConfig
+from infuser.core.policies import make_policy
 
 TINY_ENCODER = EncoderConfig(width=4, embed=8)
 

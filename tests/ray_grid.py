@@ -20,10 +20,10 @@ import threading
 import time
 from pathlib import Path
 
-from infuser import runs
-from infuser.executors import RayExecutor
-from infuser.experiment import Grid
-from infuser.presets import get_preset
+from infuser.experiment.configs import get_preset
+from infuser.experiment.executors import RayExecutor
+from infuser.experiment.grid import Grid
+from infuser.learn import runs
 
 # Long enough that a cell is still training when the killer finds it, with a
 # checkpoint to resume from (every eval_every steps).

@@ -4,9 +4,9 @@ import json
 import numpy as np
 import pytest
 
-from infuser import envs
 from infuser.cli import main
-from infuser.evaluate import expert_rollouts
+from infuser.sim import envs
+from infuser.sim.evaluate import expert_rollouts
 
 
 def test_oscillator_expert_reaches_the_goal():
@@ -156,10 +156,10 @@ def test_environments_and_datasets_import_without_jax():
     import sys
 
     code = (
-        "import sys, infuser, infuser.envs, infuser.data, infuser.experts; "
+        "import sys, infuser, infuser.sim.envs, infuser.sim.data, infuser.sim.experts; "
         "loaded = [m for m in ('jax', 'equinox', 'diffrax') if m in sys.modules]; "
         "assert not loaded, loaded; "
-        "assert infuser.ActionSpec is infuser.envs.action_spec('bic').__class__"
+        "assert infuser.ActionSpec is infuser.sim.envs.action_spec('bic').__class__"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
@@ -174,7 +174,7 @@ def test_lerobot_commands_without_the_extra_say_how_to_get_it(tmp_path):
 
 
 def test_collect_sets_the_environment_options_it_is_given(tmp_path, capsys):
-    from infuser.data import load_episodes
+    from infuser.sim.data import load_episodes
 
     out = tmp_path / "vbic"
     args = ["collect", "--env", "vbic", "--episodes", "1", "--workers", "1"]
@@ -201,9 +201,9 @@ def test_collect_sets_the_environment_options_it_is_given(tmp_path, capsys):
 
 
 def test_collect_with_a_named_expert_records_its_actions(tmp_path, capsys):
-    from infuser.data import load_episodes
-    from infuser.data.collect import episode_seed
-    from infuser.experts import load_expert
+    from infuser.sim.data import load_episodes
+    from infuser.sim.data.collect import episode_seed
+    from infuser.sim.experts import load_expert
 
     out = tmp_path / "blind"
     args = ["collect", "--env", "vbic", "--episodes", "1", "--workers", "1"]

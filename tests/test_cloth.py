@@ -4,9 +4,9 @@ known, the grasp constraint, the inverse kinematics and the scripted expert."""
 import numpy as np
 import pytest
 
-from infuser import envs
-from infuser.envs.cloth import BLOCK_HALF, CLOTH_COUNT, CLOTH_SPACING
-from infuser.experts.cloth_expert import ClothExpert
+from infuser.sim import envs
+from infuser.sim.envs.cloth import BLOCK_HALF, CLOTH_COUNT, CLOTH_SPACING
+from infuser.sim.experts.cloth_expert import ClothExpert
 
 
 def place_cloth(env, centre_xy, z):
@@ -161,8 +161,8 @@ def test_action_spec_stores_the_gripper_as_0_1_and_gives_it_back_as_logits():
 
 def test_collected_cloth_store_records_the_binary_gripper(tmp_path):
     from infuser.cli import _policy_config, build_parser
-    from infuser.data import collect_to_store, load_episodes
-    from infuser.data.dataset import metadata
+    from infuser.sim.data import collect_to_store, load_episodes
+    from infuser.sim.data.dataset import metadata
 
     out = tmp_path / "cc"
     cfg = envs.default_config("cc")

@@ -3,8 +3,8 @@ import jax
 import numpy as np
 import pytest
 
-from infuser.controller import Controller
-from infuser.policies import flow
+from infuser.core.policies import flow
+from infuser.deploy.controller import Controller
 
 from .helpers import oscillator_policy, tiny_policy, window_inputs
 
@@ -212,8 +212,8 @@ def test_batched_evaluation_matches_the_controller(drop_mode, memory, getkey):
     """The lockstep evaluator and the real-time Controller are independent code
     paths over the same policy; on the same episodes they must act the same (with
     memory too: both chain it over restarts, stale ones included)."""
-    from infuser import envs
-    from infuser.evaluate import policy_rollouts
+    from infuser.sim import envs
+    from infuser.sim.evaluate import policy_rollouts
 
     policy = oscillator_policy("infuser", getkey(), memory=memory)
 
@@ -249,8 +249,8 @@ def test_batched_evaluation_matches_the_controller(drop_mode, memory, getkey):
 
 
 def test_evaluation_refuses_an_environment_at_another_sample_rate(getkey):
-    from infuser import envs
-    from infuser.evaluate import policy_rollouts
+    from infuser.sim import envs
+    from infuser.sim.evaluate import policy_rollouts
 
     policy = oscillator_policy("sb", getkey(), samples_per_step=5)
     with pytest.raises(ValueError, match="trained on 5 .* this environment sends 10"):

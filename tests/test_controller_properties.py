@@ -21,8 +21,8 @@ from hypothesis.stateful import (
     rule,
 )
 
-from infuser.controller import Controller
-from infuser.policies import flow
+from infuser.core.policies import flow
+from infuser.deploy.controller import Controller
 
 from .helpers import tiny_policy
 

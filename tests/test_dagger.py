@@ -8,27 +8,29 @@ import json
 import numpy as np
 import pytest
 
-from infuser import envs
-from infuser.actions import ActionSpec
 from infuser.cli import main
-from infuser.config import EncoderConfig, PolicyConfig
-from infuser.dagger import collect_dagger, dagger_episodes
-from infuser.data import DatasetError, collect_to_store, load_episodes, read_episode
-from infuser.data.collect import expert_episode
-from infuser.data.dataset import (
+from infuser.core.actions import ActionSpec
+from infuser.core.config import EncoderConfig, PolicyConfig
+from infuser.experiment.configs import get_preset
+from infuser.experiment.grid import Grid
+from infuser.experiment.presets import Dagger
+from infuser.lab.dagger import collect_dagger, dagger_episodes
+from infuser.learn.config import TrainConfig
+from infuser.learn.ensemble import load_policy, member
+from infuser.learn.loop import train
+from infuser.learn.runs import CHECKPOINT
+from infuser.sim import envs
+from infuser.sim.data import DatasetError, collect_to_store, load_episodes, read_episode
+from infuser.sim.data.collect import expert_episode
+from infuser.sim.data.dataset import (
     DAGGER,
     complete_indices,
     create_or_open,
     dagger_record,
     metadata,
 )
-from infuser.ensemble import load_policy, member
-from infuser.envs import OscillatorConfig
-from infuser.evaluate import policy_rollouts
-from infuser.experiment import Grid
-from infuser.presets import Dagger, get_preset
-from infuser.runs import CHECKPOINT
-from infuser.train import TrainConfig, train
+from infuser.sim.envs import OscillatorConfig
+from infuser.sim.evaluate import policy_rollouts
 
 ENV = OscillatorConfig(image_size=16, N=5, max_steps=12)
 
@@ -200,7 +202,7 @@ def test_a_grid_adds_the_dagger_episodes_of_its_source_t0(tmp_path):
 def test_a_collection_cut_short_resumes_where_its_dagger_episodes_begin(
     trained, tmp_path, monkeypatch
 ):
-    from infuser import dagger
+    from infuser.lab import dagger
 
     _, ckpt = trained
     data = tmp_path / "ds"

@@ -3,9 +3,14 @@ import shutil
 import numpy as np
 import pytest
 
-from infuser.data import DatasetError, collect_episodes, collect_to_store, load_episodes
-from infuser.data.dataset import complete_indices, create_or_open, read_episode
-from infuser.envs import OscillatorConfig
+from infuser.sim.data import (
+    DatasetError,
+    collect_episodes,
+    collect_to_store,
+    load_episodes,
+)
+from infuser.sim.data.dataset import complete_indices, create_or_open, read_episode
+from infuser.sim.envs import OscillatorConfig
 
 CFG = OscillatorConfig(max_steps=12)
 
@@ -108,8 +113,8 @@ def test_stores_written_before_checksums_still_catch_missing_chunks(
 
 
 def test_dart_executes_noisy_actions_and_records_the_experts_clean_ones():
-    from infuser import envs
-    from infuser.data.collect import expert_episode
+    from infuser.sim import envs
+    from infuser.sim.data.collect import expert_episode
 
     env = envs.make("oscillator", max_steps=30)
     clean, _, _ = expert_episode(env, env.expert, 5)

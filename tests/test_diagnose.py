@@ -7,12 +7,9 @@ import json
 import numpy as np
 import pytest
 
-from infuser import envs
-from infuser.actions import ActionSpec
 from infuser.cli import main
-from infuser.data import collect_to_store
-from infuser.data.collect import episode_seed
-from infuser.diagnose import (
+from infuser.core.actions import ActionSpec
+from infuser.lab.diagnose import (
     IMAGE_SHOWS,
     CeilingConfig,
     bc_loss,
@@ -22,8 +19,11 @@ from infuser.diagnose import (
     rollouts,
     train_ceiling,
 )
-from infuser.envs import OscillatorConfig
-from infuser.experts import make_expert
+from infuser.sim import envs
+from infuser.sim.data import collect_to_store
+from infuser.sim.data.collect import episode_seed
+from infuser.sim.envs import OscillatorConfig
+from infuser.sim.experts import make_expert
 
 ENV = OscillatorConfig(image_size=16, N=5, max_steps=30, T=3)
 

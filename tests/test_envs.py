@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-from infuser import envs
-from infuser.envs.ball_in_cup import _make_renderer
-from infuser.envs.multirate import MultiRateConfig, MultiRateEnv
+from infuser.sim import envs
+from infuser.sim.envs.ball_in_cup import _make_renderer
+from infuser.sim.envs.multirate import MultiRateConfig, MultiRateEnv
 
 NAMES = envs.names()
 
@@ -271,3 +271,21 @@ def test_environments_share_one_renderer_and_still_draw_their_own_state(name):
         own.close()
         np.testing.assert_array_equal(env.render(), want)
     assert np.any(a.render() != b.render())
+
+
+@pytest.mark.parametrize(
+    "name, options",
+    [
+        ("bic", {}),
+        ("bic", {"ball_in_stream": True, "action_in_stream": True}),
+        ("vbic", {}),
+        ("vbic", {"proprio_in_stream": True, "ball_in_stream": True}),
+        ("cc", {}),
+        ("oscillator", {}),
+    ],
+)
+def test_every_channel_is_named_with_its_unit(name, options):
+    env = envs.make(name, render=False, **options)
+    channels = env.channels()
+    assert len(channels) == env.observation_space["x"].shape[1]
+    assert all(group and label.startswith(group) for group, label in channels)

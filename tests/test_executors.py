@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from infuser.executors import make_executor
+from infuser.experiment.executors import make_executor
 
 from .ray_grid import MODELS, TS, grid, results
 

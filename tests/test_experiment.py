@@ -13,13 +13,14 @@ import threading
 import numpy as np
 import pytest
 
-from infuser import runs
-from infuser.actions import ActionSpec
-from infuser.data import collect_episodes
-from infuser.envs import OscillatorConfig
-from infuser.experiment import Grid, parse_models
-from infuser.presets import get_preset, policy_config
+from infuser.core.actions import ActionSpec
+from infuser.experiment.configs import get_preset
+from infuser.experiment.grid import Grid, parse_models
+from infuser.experiment.presets import policy_config
+from infuser.learn import runs
 from infuser.report import build_report
+from infuser.sim.data import collect_episodes
+from infuser.sim.envs import OscillatorConfig
 
 
 @pytest.fixture(scope="module")
@@ -317,7 +318,7 @@ def test_the_batch_64_presets_see_as_many_windows_as_batch_128(
 
 
 def test_final_summary_standard_errors():
-    from infuser.experiment import final_summary
+    from infuser.experiment.grid import final_summary
 
     members = [
         {

@@ -3,10 +3,10 @@ import json
 import numpy as np
 import pytest
 
-from infuser import envs
-from infuser.evaluate import expert_rollouts, summarise
-from infuser.experts import load_expert
-from infuser.experts.mlp_expert import MLPExpert, MLPShape, forward
+from infuser.sim import envs
+from infuser.sim.evaluate import expert_rollouts, summarise
+from infuser.sim.experts import load_expert
+from infuser.sim.experts.mlp_expert import MLPExpert, MLPShape, forward
 
 
 def test_shipped_bic_expert_catches_the_ball():
@@ -53,7 +53,7 @@ def _catches(expert, seed: int) -> bool:
 
 
 def test_hard_starts_are_exactly_the_ones_the_weights_fail_on():
-    from infuser.experts.es import _failing_seeds
+    from infuser.sim.experts.es import _failing_seeds
 
     expert = load_expert("bic")
     # Slightly damaged weights fail on a good share of starts, not on all of them.
@@ -66,7 +66,7 @@ def test_hard_starts_are_exactly_the_ones_the_weights_fail_on():
 
 
 def test_es_warm_start_never_ends_worse_and_saves_loadable_weights(tmp_path):
-    from infuser.experts.es import train_expert
+    from infuser.sim.experts.es import train_expert
 
     start = load_expert("bic")
     expert = train_expert(
@@ -95,7 +95,12 @@ def test_es_warm_start_never_ends_worse_and_saves_loadable_weights(tmp_path):
 
 
 def test_widened_weights_compute_the_same_actions_on_extended_features():
-    from infuser.experts.mlp_expert import EXTRA_FEATURES, base_inputs, features, widen
+    from infuser.sim.experts.mlp_expert import (
+        EXTRA_FEATURES,
+        base_inputs,
+        features,
+        widen,
+    )
 
     base = MLPShape(inputs=base_inputs(True))
     theta = np.random.default_rng(0).normal(0, 0.5, base.size)
@@ -118,7 +123,7 @@ def test_widened_weights_compute_the_same_actions_on_extended_features():
 def test_a_blind_vbic_expert_acts_as_the_privileged_one_at_nominal_parameters():
     """Narrowed weights on the features without mass and length compute what the
     full weights compute with the episode's parameters replaced by nominal ones."""
-    from infuser.experts.mlp_expert import PARAMETER_COLUMNS, drop_inputs
+    from infuser.sim.experts.mlp_expert import PARAMETER_COLUMNS, drop_inputs
 
     full = load_expert("vbic")
     assert full.variable and full.extended
@@ -141,7 +146,7 @@ def test_a_blind_experts_features_hold_nothing_of_the_episodes_parameters():
     """Everything a blind expert reads is the same whatever the ball's mass and the
     string's length: the slack among its extended features is measured against the
     nominal string, as a robot that is not told the length would."""
-    from infuser.experts.mlp_expert import features
+    from infuser.sim.experts.mlp_expert import features
 
     env = envs.make("vbic", render=False)
     _, info = env.reset(seed=3)
@@ -171,13 +176,13 @@ def test_a_blind_experts_features_hold_nothing_of_the_episodes_parameters():
     ],
 )
 def test_an_experts_features_follow_from_its_input_count(env, inputs, flags):
-    from infuser.experts.mlp_expert import feature_flags
+    from infuser.sim.experts.mlp_expert import feature_flags
 
     assert feature_flags(env, inputs) == flags
 
 
 def test_an_impossible_expert_input_count_is_refused():
-    from infuser.experts.mlp_expert import feature_flags
+    from infuser.sim.experts.mlp_expert import feature_flags
 
     with pytest.raises(ValueError, match="No bic expert takes 10 features"):
         feature_flags("bic", 10)
@@ -186,7 +191,7 @@ def test_an_impossible_expert_input_count_is_refused():
 def test_an_expert_told_the_true_parameters_scores_as_the_expert_itself():
     """The substitution loop against `expert_rollouts`, an independent loop: told
     everything, the expert's r_max on every episode is the expert's own."""
-    from infuser.experts.hidden import Substitution, run_substituted
+    from infuser.sim.experts.hidden import Substitution, run_substituted
 
     expert = load_expert("vbic")
     seeds = [20_000_000 + i for i in range(6)]
@@ -198,8 +203,8 @@ def test_an_expert_told_the_true_parameters_scores_as_the_expert_itself():
 
 
 def test_a_substituted_expert_is_told_nominal_or_seen_values():
-    from infuser.experts.hidden import Substitution, told
-    from infuser.experts.mlp_expert import NOMINAL_MASS
+    from infuser.sim.experts.hidden import Substitution, told
+    from infuser.sim.experts.mlp_expert import NOMINAL_MASS
 
     priv = {"ball_mass": 0.05, "string_length": 0.25, "cup_pos": np.zeros(2)}
     both = told(priv, Substitution(mass="nominal", length="nominal"), 0.1)
@@ -210,6 +215,6 @@ def test_a_substituted_expert_is_told_nominal_or_seen_values():
     with pytest.raises(ValueError, match="length is 'true', 'nominal' or 'seen'"):
         Substitution(length="guessed")
     with pytest.raises(ValueError, match="Only an expert that reads mass"):
-        from infuser.experts.hidden import run_substituted
+        from infuser.sim.experts.hidden import run_substituted
 
         run_substituted(load_expert("bic"), Substitution(), [0])

@@ -8,18 +8,19 @@ import time
 import numpy as np
 import pytest
 
-from infuser import atomic, envs
-from infuser import checkpoint as ckpt
-from infuser.actions import ActionSpec
-from infuser.data import collect_to_store
-from infuser.data.dataset import (
+from infuser.core.actions import ActionSpec
+from infuser.learn import atomic
+from infuser.learn import checkpoint as ckpt
+from infuser.sim import envs
+from infuser.sim.data import collect_to_store
+from infuser.sim.data.dataset import (
     complete_indices,
     create_or_open,
     read_episode,
     write_episode,
 )
-from infuser.envs import BallInCupEnv, OscillatorConfig, PhysicsError
-from infuser.evaluate import policy_rollouts, summarise
+from infuser.sim.envs import BallInCupEnv, OscillatorConfig, PhysicsError
+from infuser.sim.evaluate import policy_rollouts, summarise
 
 from .helpers import tiny_policy
 
@@ -160,7 +161,7 @@ def test_dagger_keeps_nothing_of_a_rollout_an_unstable_simulation_ends(
 ):
     import dataclasses
 
-    from infuser import dagger
+    from infuser.lab import dagger
 
     cfg = envs.default_config("bic")
     made = []

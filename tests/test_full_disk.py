@@ -15,10 +15,10 @@ import sys
 import numpy as np
 import pytest
 
-from infuser import checkpoint as ckpt
-from infuser.data import collect_to_store
-from infuser.data.dataset import complete_indices, read_episode
-from infuser.envs import OscillatorConfig
+from infuser.learn import checkpoint as ckpt
+from infuser.sim.data import collect_to_store
+from infuser.sim.data.dataset import complete_indices, read_episode
+from infuser.sim.envs import OscillatorConfig
 
 EPISODES = 8
 

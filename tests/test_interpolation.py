@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from scipy.interpolate import CubicSpline
 
-from infuser.interpolation import interval_path, window_paths
+from infuser.core.interpolation import interval_path, window_paths
 
 
 def test_cubic_matches_scipy_natural_spline():

@@ -17,8 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from infuser import checkpoint as ckpt
-from infuser.data.dataset import complete_indices, read_episode
+from infuser.learn import checkpoint as ckpt
+from infuser.sim.data.dataset import complete_indices, read_episode
 
 ENV = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONUNBUFFERED": "1"}
 INFUSER = [sys.executable, "-m", "infuser.cli"]

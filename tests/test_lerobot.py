@@ -18,11 +18,11 @@ lerobot_dataset = (
     else pytest.importorskip("lerobot.datasets.lerobot_dataset")
 )
 
-from infuser import envs  # noqa: E402
 from infuser.cli import main  # noqa: E402
-from infuser.data import collect_to_store, load_episodes  # noqa: E402
-from infuser.data.dataset import metadata, read_episode  # noqa: E402
-from infuser.data.lerobot import (  # noqa: E402
+from infuser.sim import envs  # noqa: E402
+from infuser.sim.data import collect_to_store, load_episodes  # noqa: E402
+from infuser.sim.data.dataset import metadata, read_episode  # noqa: E402
+from infuser.sim.data.lerobot import (  # noqa: E402
     ImportChoice,
     LeRobotError,
     export_lerobot,

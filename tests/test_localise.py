@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 
 from infuser.cli import main
-from infuser.config import EncoderConfig
-from infuser.data import collect_to_store
-from infuser.envs import OscillatorConfig
-from infuser.localise import LocaliseConfig, localise
+from infuser.core.config import EncoderConfig
+from infuser.lab.localise import LocaliseConfig, localise
+from infuser.sim.data import collect_to_store
+from infuser.sim.envs import OscillatorConfig
 
 
 def _squares(n: int, size: int, seed: int):

@@ -3,8 +3,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from infuser.actions import ActionSpec
-from infuser.loss import linear_interpolant, pointwise_loss, window_loss
+from infuser.core.actions import ActionSpec
+from infuser.core.loss import linear_interpolant, pointwise_loss, window_loss
 
 from .helpers import tiny_policy, window_inputs
 

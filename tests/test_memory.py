@@ -17,23 +17,21 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from infuser import runs
-from infuser.actions import ActionSpec
-from infuser.checkpoint import CheckpointError
-from infuser.controller import Controller
-from infuser.ensemble import make_ensemble, member
-from infuser.loss import window_loss_embedded
-from infuser.normalise import Normaliser
-from infuser.policies import embed, flow, passed_memory
-from infuser.streams import Episode, Stream, make_windows
-from infuser.train import (
-    TrainConfig,
-    _Arrays,
-    chain_loss,
-    ensemble_loss,
-    evaluate_loss,
-    train,
-)
+from infuser.core.actions import ActionSpec
+from infuser.core.loss import window_loss_embedded
+from infuser.core.normalise import Normaliser
+from infuser.core.policies import embed, flow, passed_memory
+from infuser.core.streams import Episode, Stream, make_windows
+from infuser.deploy.controller import Controller
+from infuser.learn import runs
+from infuser.learn.arrays import _Arrays
+from infuser.learn.chain import chain_loss
+from infuser.learn.checkpoint import CheckpointError
+from infuser.learn.config import TrainConfig
+from infuser.learn.ensemble import make_ensemble, member
+from infuser.learn.heldout import evaluate_loss
+from infuser.learn.loop import train
+from infuser.learn.step import ensemble_loss
 
 from .helpers import tiny_config, tiny_policy
 

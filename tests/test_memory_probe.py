@@ -17,9 +17,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from infuser import envs
-from infuser.evaluate import policy_rollouts
-from infuser.memory_probe import interval_memories, probe_r2, success_by_quantile
+from infuser.lab.memory_probe import interval_memories, probe_r2, success_by_quantile
+from infuser.sim import envs
+from infuser.sim.evaluate import policy_rollouts
 
 from .helpers import oscillator_policy
 from .test_memory import _loud

@@ -6,10 +6,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from infuser.config import EncoderConfig
-from infuser.loss import batch_loss, window_loss
-from infuser.nn import ImageEncoder, _conv, pool_images
-from infuser.policies import embed, embed_batch
+from infuser.core.config import EncoderConfig
+from infuser.core.loss import batch_loss, window_loss
+from infuser.core.nn import ImageEncoder, _conv, pool_images
+from infuser.core.policies import embed, embed_batch
 
 from .helpers import tiny_policy, window_inputs
 

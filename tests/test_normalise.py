@@ -5,9 +5,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from infuser.actions import ActionSpec
-from infuser.normalise import Normaliser
-from infuser.streams import Windows
+from infuser.core.actions import ActionSpec
+from infuser.core.normalise import Normaliser
+from infuser.core.streams import Windows
 
 
 def _windows(image: np.ndarray) -> Windows:

@@ -5,12 +5,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from infuser.actions import ActionSpec
-from infuser.ensemble import make_ensemble
-from infuser.interpolation import KINDS
-from infuser.normalise import Normaliser
-from infuser.policies import embed, flow, make_policy, online_start, online_step
-from infuser.policies.infuser import InFuser
+from infuser.core.actions import ActionSpec
+from infuser.core.interpolation import KINDS
+from infuser.core.normalise import Normaliser
+from infuser.core.policies import embed, flow, make_policy, online_start, online_step
+from infuser.core.policies.infuser import InFuser
+from infuser.learn.ensemble import make_ensemble
 
 from .helpers import tiny_config, tiny_policy, window_inputs
 
@@ -147,8 +147,8 @@ def test_single_step_window(getkey):
 
 
 def test_every_model_name_has_one_policy_class_and_one_display_name():
-    from infuser.config import MODEL_NAMES, MODELS
-    from infuser.policies import POLICIES
+    from infuser.core.config import MODEL_NAMES, MODELS
+    from infuser.core.policies import POLICIES
 
     assert tuple(POLICIES) == MODELS == tuple(MODEL_NAMES)
 

@@ -8,10 +8,10 @@ import json
 import jax.numpy as jnp
 import pytest
 
-from infuser import runs
-from infuser.checkpoint import CheckpointError, save
+from infuser.experiment.restore import keep, restore
+from infuser.learn import runs
+from infuser.learn.checkpoint import CheckpointError, save
 from infuser.report import copy_evaluations
-from infuser.restore import keep, restore
 
 GRID = "bic-smoke"
 

@@ -3,7 +3,7 @@ from pathlib import Path
 
 import pytest
 
-from infuser import runs
+from infuser.learn import runs
 
 
 def test_a_torn_last_row_is_left_out_and_repaired(tmp_path):

@@ -6,9 +6,9 @@ import jax
 import jax.numpy as jnp
 import pytest
 
-from infuser.actions import ActionSpec
-from infuser.config import ndp_stable_substeps, policy_preset
-from infuser.solvers import REAL_STABILITY, SOLVERS, make_solver
+from infuser.core.actions import ActionSpec
+from infuser.core.config import ndp_stable_substeps, policy_preset
+from infuser.core.solvers import REAL_STABILITY, SOLVERS, make_solver
 
 
 def _integrate(name, f, y0, t1, steps):

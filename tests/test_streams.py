@@ -3,9 +3,9 @@ import dataclasses
 import numpy as np
 import pytest
 
-from infuser.data import collect_episodes
-from infuser.envs import OscillatorConfig
-from infuser.streams import Episode, Stream, drop_mask, hidden_width, make_windows
+from infuser.core.streams import Episode, Stream, drop_mask, hidden_width, make_windows
+from infuser.sim.data import collect_episodes
+from infuser.sim.envs import OscillatorConfig
 
 
 def episode(K=8, N=3, T0=2, n=2, m=1, seed=0):

@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from infuser.streams import Episode, Stream, make_windows
+from infuser.core.streams import Episode, Stream, make_windows
 
 DT = 0.05
 

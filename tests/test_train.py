@@ -6,16 +6,18 @@ import jax
 import numpy as np
 import pytest
 
-from infuser.actions import ActionSpec
-from infuser.checkpoint import CheckpointError
-from infuser.config import EncoderConfig, PolicyConfig
-from infuser.data import collect_episodes
-from infuser.ensemble import load_policy, make_ensemble, member
-from infuser.envs import OscillatorConfig
-from infuser.normalise import Normaliser
-from infuser.runs import CHECKPOINT
-from infuser.streams import make_windows
-from infuser.train import TrainConfig, evaluate_loss, train
+from infuser.core.actions import ActionSpec
+from infuser.core.config import EncoderConfig, PolicyConfig
+from infuser.core.normalise import Normaliser
+from infuser.core.streams import make_windows
+from infuser.learn.checkpoint import CheckpointError
+from infuser.learn.config import TrainConfig
+from infuser.learn.ensemble import load_policy, make_ensemble, member
+from infuser.learn.heldout import evaluate_loss
+from infuser.learn.loop import train
+from infuser.learn.runs import CHECKPOINT
+from infuser.sim.data import collect_episodes
+from infuser.sim.envs import OscillatorConfig
 
 ENV = OscillatorConfig(image_size=16, N=5, max_steps=40)
 
@@ -127,7 +129,7 @@ def _with_header(data: bytes, edit) -> bytes:
     """The checkpoint `data` with its JSON header replaced by `edit(header)`."""
     import struct
 
-    from infuser.checkpoint import MAGIC
+    from infuser.learn.checkpoint import MAGIC
 
     n = len(MAGIC)
     (hlen,) = struct.unpack("<Q", data[n : n + 8])
@@ -222,7 +224,7 @@ def test_warm_start_and_bad_configs(episodes, tmp_path):
 
 
 def test_final_anneal_by_steps_or_by_time_budget():
-    from infuser.train import ANNEAL_FLOOR, _lr
+    from infuser.learn.schedule import ANNEAL_FLOOR, _lr
 
     top = np.array([1e-3])
     cfg = TrainConfig(T=2, min_lr=1e-3, constant_lr=True, anneal=0.5, max_steps=10)
@@ -245,7 +247,7 @@ def test_final_anneal_by_steps_or_by_time_budget():
 
 
 def test_cyclical_schedule_and_stall_decay():
-    from infuser.train import _lr, _Schedule
+    from infuser.learn.schedule import _lr, _Schedule
 
     cfg = TrainConfig(
         T=2, min_lr=1e-3, lr_ratio=5.0, cycle_epochs=8, stall_epochs=2, stop_epochs=4
@@ -275,7 +277,7 @@ def test_cyclical_schedule_and_stall_decay():
 
 
 def test_held_out_stall_stops_the_run_and_says_why(episodes, tmp_path):
-    from infuser.checkpoint import read
+    from infuser.learn.checkpoint import read
 
     # A rate of ~0 leaves the held-out loss where it is: after its first reading it
     # never improves, so the run stops `stop_epochs` later, whatever max_steps says.
@@ -307,7 +309,7 @@ def test_held_out_stall_stops_the_run_and_says_why(episodes, tmp_path):
 
 
 def test_wall_clock_budget_stops_the_run(episodes, tmp_path):
-    from infuser.checkpoint import read
+    from infuser.learn.checkpoint import read
 
     tc = TrainConfig(T=2, batch_size=8, seeds=1, max_steps=50, max_seconds=1e-9)
     train(tmp_path, config("sb"), tc, episodes, progress=False)

@@ -1,7 +1,8 @@
 """Annotations checked at run time in the suite: jaxtyping's import hook with
 beartype on every `infuser` module (derived from the package, so a new module is
-checked too) but the two that take untrusted input and check it themselves, with
-errors that name what was expected: the online controller and the CLI. beartype
+checked too) but the two packages that take untrusted input and check it
+themselves, with errors that name what was expected: deployment (the online
+controller) and the CLI. beartype
 is told PEP 484's numeric tower, as mypy reads the same annotations: an int passes
 where a float is declared."""
 
@@ -12,7 +13,7 @@ from jaxtyping import install_import_hook
 
 import infuser
 
-UNCHECKED = ("infuser.controller", "infuser.cli")
+UNCHECKED = ("infuser.deploy", "infuser.cli")
 CHECKED = sorted(
     name
     for m in pkgutil.iter_modules(infuser.__path__)

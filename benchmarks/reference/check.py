@@ -13,9 +13,9 @@ import numpy as np
 import torch
 
 from infuser import ActionSpec, make_policy, policy_preset
-from infuser.loss import batch_loss
-from infuser.normalise import Normaliser
-from infuser.policies import flow, online_start, online_step
+from infuser.core.loss import batch_loss
+from infuser.core.normalise import Normaliser
+from infuser.core.policies import flow, online_start, online_step
 
 from .torch_policies import Online, from_infuser, window_loss, window_outputs
 

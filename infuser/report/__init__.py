@@ -13,19 +13,24 @@ import time
 from pathlib import Path
 from typing import Any
 
-from .. import runs
-from ..atomic import write_json_atomic
-from ..config import MODEL_NAMES, MODELS
-from ..data.dataset import metadata
-from ..experiment import machine
-from ..presets import PRESETS, PROTOCOLS
-from ..video import checkpoint_gif
-from .paper import PAPER as PAPER
-from .plots import plot_dropped, plot_learning, plot_loss, plot_throttled
-from .results import LossRows, dropped_results, grid_records, load_json, loss_rows
-from .results import summary_records as summary_records
-from .results import throttled_results as throttled_results
-from .tables import (
+from infuser.core.config import MODEL_NAMES, MODELS
+from infuser.experiment.configs import find_preset
+from infuser.experiment.grid import machine
+from infuser.experiment.presets import PROTOCOLS
+from infuser.learn import runs
+from infuser.learn.atomic import write_json_atomic
+from infuser.report.paper import PAPER as PAPER
+from infuser.report.plots import plot_dropped, plot_learning, plot_loss, plot_throttled
+from infuser.report.results import (
+    LossRows,
+    dropped_results,
+    grid_records,
+    load_json,
+    loss_rows,
+)
+from infuser.report.results import summary_records as summary_records
+from infuser.report.results import throttled_results as throttled_results
+from infuser.report.tables import (
     claim,
     diagnostics,
     dropped_table,
@@ -33,6 +38,8 @@ from .tables import (
     scale_line,
     throttled_tables,
 )
+from infuser.sim.data.dataset import metadata
+from infuser.sim.video import checkpoint_gif
 
 
 def build_report(
@@ -74,8 +81,9 @@ def build_report(
         if not res:
             continue
         lines += [f"## {env}, preset `{preset_name}`", ""]
-        if preset_name in PRESETS:
-            lines += [scale_line(PRESETS[preset_name].for_env(env), env), ""]
+        preset = find_preset(preset_name)
+        if preset is not None:
+            lines += [scale_line(preset.for_env(env), env), ""]
         T0 = PROTOCOLS[env].Ts[0]
         losses = {m: loss_rows(grid, m, T0) for m in MODELS}
         by_env.setdefault(env, {})[preset_name] = (res, losses)
@@ -87,11 +95,9 @@ def build_report(
         loss_fig = out / f"loss_{env}_{preset_name}.png"
         if plot_loss(env, grid, loss_fig):
             lines += [f"![test loss {env}]({loss_fig.name})", ""]
-        if preset_name in PRESETS:
+        if preset is not None:
             learn_fig = out / f"learning_{env}_{preset_name}.png"
-            if plot_learning(
-                env, grid, PRESETS[preset_name].for_env(env).steps_t0, learn_fig
-            ):
+            if plot_learning(env, grid, preset.for_env(env).steps_t0, learn_fig):
                 lines += [f"![r_max along training {env}]({learn_fig.name})", ""]
         diag = diagnostics(env, grid, res, losses)
         if diag:
@@ -182,6 +188,9 @@ def copy_evaluations(grid: Path, dest: Path) -> None:
     """The per-run evaluation JSON (not checkpoints or datasets). `dest` mirrors the
     grid: a run removed from the grid leaves no stale copy behind."""
     shutil.rmtree(dest, ignore_errors=True)
+    if (grid / runs.PRESET).exists():
+        dest.mkdir(parents=True)
+        (dest / runs.PRESET).write_text((grid / runs.PRESET).read_text())
     # Not into data/: a collection in progress there renames its temporary folders.
     for phase in (p for p in grid.iterdir() if p.is_dir() and p.name != "data"):
         for p in phase.rglob("*.json*"):

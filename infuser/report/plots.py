@@ -13,10 +13,10 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from .. import runs  # noqa: E402
-from ..config import DROP_MODES, MODEL_NAMES, MODELS  # noqa: E402
-from ..presets import PROTOCOLS  # noqa: E402
-from .paper import METRICS, PAPER  # noqa: E402
+from infuser.core.config import DROP_MODES, MODEL_NAMES, MODELS  # noqa: E402
+from infuser.experiment.presets import PROTOCOLS  # noqa: E402
+from infuser.learn import runs  # noqa: E402
+from infuser.report.paper import METRICS, PAPER  # noqa: E402
 
 
 def save(fig: Any, title: str, path: Path) -> None:

@@ -10,9 +10,10 @@ from typing import Any
 
 import numpy as np
 
-from .. import runs
-from ..config import DROP_MODES, MODELS
-from ..presets import PRESETS, PROTOCOLS
+from infuser.core.config import DROP_MODES, MODELS
+from infuser.experiment.configs import find_preset
+from infuser.experiment.presets import PROTOCOLS
+from infuser.learn import runs
 
 # Per model, the metrics rows of its T0 run that carry a test loss.
 LossRows = Mapping[str, list[dict[str, Any]]]
@@ -76,7 +77,8 @@ def summary_records(root: Path) -> list[dict[str, Any]]:
 
 
 def grid_records(grid: Path, env: str, preset_name: str, res, drop) -> list[Any]:
-    variant = PRESETS[preset_name].variant(env) if preset_name in PRESETS else "default"
+    preset = find_preset(preset_name)
+    variant = preset.variant(env) if preset is not None else "default"
     base = {"env": env, "variant": variant, "preset": preset_name}
     records = []
     for model, byT in res.items():

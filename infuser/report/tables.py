@@ -9,11 +9,11 @@ from typing import Any
 
 import numpy as np
 
-from .. import runs
-from ..config import DROP_MODES, MODEL_NAMES, MODELS
-from ..presets import PROTOCOLS
-from .paper import METRICS, PAPER
-from .results import LossRows, end_losses
+from infuser.core.config import DROP_MODES, MODEL_NAMES, MODELS
+from infuser.experiment.presets import PROTOCOLS
+from infuser.learn import runs
+from infuser.report.paper import METRICS, PAPER
+from infuser.report.results import LossRows, end_losses
 
 
 def cell(res: dict[str, Any] | None, key: str) -> str:

@@ -1,0 +1,3 @@
+from infuser.cli import main
+
+main()

@@ -1,0 +1,162 @@
+"""`infuser experiment`: the paper's grids, their report, and carrying them
+between machines."""
+
+from __future__ import annotations
+
+import sys
+from typing import Any
+
+from infuser.cli.common import add_preset, console
+from infuser.experiment.configs import get_preset
+from infuser.experiment.executors import EXECUTORS, make_executor
+from infuser.experiment.grid import Grid, check_drop_modes, parse_models
+from infuser.experiment.restore import keep as keep_grid
+from infuser.experiment.restore import restore as restore_grids
+from infuser.learn.checkpoint import CheckpointError
+from infuser.sim import envs
+from infuser.sim.data import DatasetError
+
+
+def _grid(args):
+    try:
+        exp = get_preset(args.preset, args.set)
+        models = parse_models(args.models)
+        grid = Grid(
+            args.root,
+            args.env,
+            exp,
+            seeds=args.seeds,
+            log=console.print,
+            workers=args.workers,
+        )
+        executor = make_executor(args.executor, args.ray_address, args.cpus_per_cell)
+    except (ValueError, DatasetError) as e:
+        raise SystemExit(str(e)) from None
+    return grid, models, executor
+
+
+def cmd_experiment_throttled(args) -> None:
+    grid, models, executor = _grid(args)
+    try:
+        Ts = [int(t) for t in args.T.split(",")] if args.T else list(grid.proto.Ts)
+        # Checked, then collected, then trained: a bad --T costs no collection.
+        grid.throttled(models, Ts, executor)
+    except ValueError as e:
+        raise SystemExit(f"--T {args.T}: {e}") from None
+    console.print(f"throttled grid complete under {grid.dir}")
+
+
+def cmd_experiment_dropped(args) -> None:
+    grid, models, executor = _grid(args)
+    modes = tuple(m.strip() for m in args.modes.split(","))
+    try:
+        check_drop_modes(modes)
+    except ValueError as e:
+        raise SystemExit(f"--modes {args.modes}: {e}") from None
+    grid.dropped(models, modes, executor)
+    console.print(f"dropped grid complete under {grid.dir}")
+
+
+def cmd_experiment_report(args) -> None:
+    # The report's plotting stack loads only for the command that draws.
+    from infuser.report import build_report
+
+    command = "infuser " + " ".join(sys.argv[1:]) if sys.argv[1:] else "report"
+    path = build_report(args.root, args.out, command=command, gifs=args.gifs)
+    console.print(f"wrote {path}")
+
+
+def cmd_experiment_keep(args) -> None:
+    for name in args.grids:
+        try:
+            kept = keep_grid(args.root, args.out, name, memory=not args.without_memory)
+        except (FileNotFoundError, ValueError) as e:
+            raise SystemExit(str(e)) from None
+        console.print(f"{name}: kept {len(kept)} checkpoint(s) under {args.out}")
+        for p in kept:
+            console.print(f"  {p}")
+
+
+def cmd_experiment_restore(args) -> None:
+    try:
+        done = restore_grids(args.source, args.root)
+    except (FileNotFoundError, CheckpointError) as e:
+        raise SystemExit(str(e)) from None
+    console.print(
+        f"restored under {args.root}: {len(done.finished)} finished run(s), "
+        f"{len(done.resumable)} to resume from their checkpoints; "
+        f"{len(done.skipped)} left as they were (already there)"
+    )
+
+
+def _add_experiment(sub: Any) -> None:
+    ex = sub.add_parser(
+        "experiment", help="the paper's Throttled-BC / Dropped-BC grids and report"
+    )
+    es = ex.add_subparsers(dest="experiment_command", required=True)
+    for name, func, text in (
+        ("throttled", cmd_experiment_throttled, "train at T0, fine-tune at each T"),
+        ("dropped", cmd_experiment_dropped, "fine-tune at p_drop 0.1, sweep p_drop"),
+    ):
+        g = es.add_parser(name, help=text)
+        g.add_argument("--env", required=True, choices=envs.names())
+        g.add_argument("--models", default="infuser,sb,masb,ndp")
+        g.add_argument("--seeds", type=int, default=3)
+        add_preset(g)
+        g.add_argument("--root", default="runs/experiments")
+        g.add_argument("--workers", type=int, default=2, help="collection workers")
+        g.add_argument(
+            "--executor",
+            default="local",
+            choices=EXECUTORS,
+            help="where the cells train: here, in order, or as Ray tasks",
+        )
+        g.add_argument(
+            "--ray-address",
+            default=None,
+            help="a running Ray cluster ('auto', 'ray://host:10001'); default: "
+            "start one on this machine",
+        )
+        g.add_argument(
+            "--cpus-per-cell",
+            type=float,
+            default=1.0,
+            help="CPUs Ray reserves for each cell",
+        )
+        if name == "throttled":
+            g.add_argument(
+                "--T", default=None, help="comma-separated (default: the paper's)"
+            )
+        else:
+            g.add_argument("--modes", default="stale,continue")
+        g.set_defaults(func=func)
+    er = es.add_parser("report", help="tables, figures and GIFs from the run dirs")
+    er.add_argument("--root", default="runs/experiments")
+    er.add_argument("--out", default="results/experiments")
+    er.add_argument("--gifs", type=int, default=2, help="rollouts per GIF (0: none)")
+    er.set_defaults(func=cmd_experiment_report)
+    ek = es.add_parser(
+        "keep",
+        help="copy the checkpoints a grid still needs (T0s, unfinished runs) into "
+        "the results, to commit",
+    )
+    ek.add_argument("grids", nargs="+", help="grid directories, e.g. bic-cpu")
+    ek.add_argument("--root", default="runs/experiments")
+    ek.add_argument("--out", default="results/experiments")
+    ek.add_argument(
+        "--without-memory",
+        action="store_true",
+        help="leave unfinished runs' stored memory behind (hundreds of MB for a "
+        "large dataset); a resumed run refills it from its checkpoint's weights",
+    )
+    ek.set_defaults(func=cmd_experiment_keep)
+    rs = es.add_parser(
+        "restore", help="put committed runs and kept checkpoints back under --root"
+    )
+    rs.add_argument("--from", dest="source", default="results/experiments")
+    rs.add_argument("--root", default="runs/experiments")
+    rs.set_defaults(func=cmd_experiment_restore)
+
+
+def add_parser(sub: Any) -> None:
+    _add_experiment(sub)

@@ -1,0 +1,1 @@
+"""Running a trained policy next to a control loop: the online controller."""

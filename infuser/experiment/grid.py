@@ -1,0 +1,580 @@
+"""The paper's protocols as a resumable grid: Throttled-BC and Dropped-BC.
+
+- Throttled-BC: each model trains at T0 on the expert dataset, then fine-tunes,
+  warm-started from its T0 weights, at every larger T on the same episodes re-paired.
+  Every `eval_every` training steps each seed runs `eval_rollouts` closed-loop
+  rollouts; a run's figure is the mean of its last `window` evaluations (the same
+  training steps for every model), then mean and sigma across seeds.
+- Dropped-BC: the T0 models fine-tune at p_drop = 0.1, then each seed is evaluated
+  over `drop_rollouts` rollouts at every p_drop in `drop_grid`, for both drop modes
+  ("stale": the interval restarts when an image was due, as the paper; "continue":
+  the interval runs on until an image arrives).
+
+Layout under `root/{env}-{preset}/`: `data/` (the expert dataset),
+`throttled/{model}/T{T}/` and `dropped/{model}/finetune/` (training run directories,
+each with `evals.jsonl` and, once complete, `result.json`), and
+`dropped/{model}/{mode}_p{p}.json`. A re-run skips whatever has its result file and
+resumes whatever was interrupted (training from its checkpoint, evaluations from
+the last step recorded).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import platform
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+from infuser.core.actions import ActionSpec
+from infuser.core.config import DROP_MODES, MODELS, PolicyConfig
+from infuser.core.streams import Episode
+from infuser.experiment.configs import get_preset
+from infuser.experiment.presets import Dagger, ExperimentPreset, policy_config
+from infuser.experiment.provenance import env_record
+from infuser.lab.dagger import collect_dagger
+from infuser.learn import runs
+from infuser.learn.atomic import write_json_atomic
+from infuser.learn.checkpoint import read as read_checkpoint
+from infuser.learn.config import TrainConfig
+from infuser.learn.loop import train
+from infuser.learn.schedule import stop_reason
+from infuser.sim import envs
+from infuser.sim import seeds as seed_ranges
+from infuser.sim.data import collect_to_store, load_episodes
+from infuser.sim.data.dataset import metadata
+from infuser.sim.evaluate import evaluate_checkpoint, summarise
+
+
+@dataclasses.dataclass(frozen=True)
+class Cell:
+    """One training run of a grid. `after`: the positions, in the grid's list of
+    cells, of the cells whose weights this one warm-starts from."""
+
+    label: str
+    run_dir: Path
+    model: str
+    T: int
+    steps: int
+    lr: float
+    constant_lr: bool
+    init_from: Path | None = None
+    p_drop: float = 0.0
+    track: bool = True
+    after: tuple[int, ...] = ()
+
+
+@dataclasses.dataclass(frozen=True)
+class GridSpec:
+    """What rebuilds a Grid in another process (an executor's worker)."""
+
+    root: Path
+    env: str
+    exp: ExperimentPreset
+    seeds: int
+
+    def grid(self) -> Grid:
+        return Grid(self.root, self.env, self.exp, seeds=self.seeds)
+
+
+# runtime_checkable: the suite's annotation checks test `executor` arguments.
+@runtime_checkable
+class Executor(Protocol):
+    """Runs a grid's cells, each after the cells it warm-starts from."""
+
+    def run(self, spec: GridSpec, cells: list[Cell]) -> list[dict[str, Any]]: ...
+
+
+class Grid:
+    """One environment at one preset: its dataset, policies and run directories.
+
+    Building a Grid does no work. Its expert data are collected by `collect()`,
+    which everything that needs them calls first, after checking its own
+    arguments, so a bad argument is refused before any collection."""
+
+    def __init__(
+        self,
+        root: str | Path,
+        env: str,
+        exp: ExperimentPreset,
+        *,
+        seeds: int = 3,
+        log: Callable[[str], None] = print,
+        workers: int = 2,
+    ):
+        exp = exp.for_env(env)
+        self.proto = exp.env_protocol(env)
+        self.env, self.exp, self.seeds, self.log = env, exp, seeds, log
+        self.root = Path(root)
+        self.dir = runs.grid_dir(root, env, exp.name)
+        self.data = runs.data_dir(self.dir)
+        cfg = exp.env_config(env)
+        T0 = self.proto.Ts[0]
+        self._env_cfg = dataclasses.replace(cfg, T=T0) if cfg.T != T0 else cfg
+        self._workers = workers
+        self._meta: dict[str, Any] | None = None
+        self._episodes: list[Episode] | None = None
+
+    def collect(self) -> dict[str, Any]:
+        """Collect whatever part of the grid's expert data is missing (resumable);
+        the dataset's metadata."""
+        if self._meta is None:
+            self._record_preset()
+            # Another grid process collecting the same data: wait for it, then
+            # find the store complete.
+            with runs.hold(self.data):
+                self._meta = self._collect()
+        return self._meta
+
+    def _record_preset(self) -> None:
+        """Write the resolved preset beside the grid's runs, or check that it is
+        the one they were made with: a preset changed under an old name would
+        mix two recipes in one grid."""
+        path = self.dir / runs.PRESET
+        mine = json.loads(json.dumps(dataclasses.asdict(self.exp)))
+        if path.exists():
+            theirs = json.loads(path.read_text())
+            differ = sorted(
+                k for k in mine.keys() | theirs.keys() if mine.get(k) != theirs.get(k)
+            )
+            if differ:
+                raise ValueError(
+                    f"{self.dir} was made with another preset named {self.exp.name!r}: "
+                    + "; ".join(
+                        f"{k} was {theirs.get(k)!r}, now {mine.get(k)!r}"
+                        for k in differ
+                    )
+                    + ". Name the changed preset anew (a file under configs/ or --set)."
+                )
+            return
+        self.dir.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(path, mine)
+
+    def _collect(self) -> dict[str, Any]:
+        rounds = self.exp.dagger.get(self.env, ())
+        # Checked before any collection, which a missing source would waste.
+        sources = [
+            self._dagger_source(spec, rounds[:k]) for k, spec in enumerate(rounds)
+        ]
+        stats = collect_to_store(
+            self.env,
+            self._env_cfg,
+            self.exp.episodes,
+            self.data,
+            seed=0,
+            workers=self._workers,
+            progress=False,
+            dart=self.exp.dart.get(self.env, 0.0),
+            expert=self.exp.expert.get(self.env),
+        )
+        if stats["new_episodes"]:
+            self.log(
+                f"{self.env}: collected {stats['new_episodes']} expert episodes "
+                f"({stats['steps_per_s']:.0f} control steps/s)"
+            )
+        for spec, source in zip(rounds, sources, strict=True):
+            self._collect_dagger(spec, source)
+        return metadata(self.data)
+
+    def _dagger_source(self, spec: Dagger, before: tuple[Dagger, ...]) -> Path:
+        """The checkpoint that rolls out a round of this grid's DAgger episodes,
+        checked to be a finished T0 on the data the grid holds before that round:
+        the same expert episodes and DAgger rounds `before`."""
+        base = Grid(self.root, self.env, get_preset(spec.source), seeds=self.seeds)
+        same = (
+            base._env_cfg == self._env_cfg
+            and base.exp.episodes == self.exp.episodes
+            and base.exp.dart.get(self.env) == self.exp.dart.get(self.env)
+            and base.exp.expert.get(self.env) == self.exp.expert.get(self.env)
+            and tuple(base.exp.dagger.get(self.env, ())) == before
+        )
+        if not same:
+            raise ValueError(
+                f"Preset {self.exp.name}: DAgger from {spec.source} needs that "
+                "preset's data (environment config, expert episodes, DART noise, "
+                "expert and the DAgger rounds before this one), and they differ."
+            )
+        run = base.t0_dir(spec.model)
+        if not (run / runs.RESULT).exists() or not (run / runs.CHECKPOINT).exists():
+            raise RuntimeError(
+                f"Preset {self.exp.name} adds DAgger episodes rolled out by "
+                f"{spec.model}'s finished T0 at {spec.source} ({run}), which is not "
+                "there: run that grid's T0 first, or `infuser experiment restore` "
+                "its kept checkpoint."
+            )
+        return run / runs.CHECKPOINT
+
+    def _collect_dagger(self, spec: Dagger, checkpoint: Path) -> None:
+        stats = collect_dagger(
+            self.data,
+            checkpoint,
+            spec.episodes,
+            source=f"{spec.source}/{spec.model}/T{self.proto.Ts[0]}",
+            beta=spec.beta,
+        )
+        if stats["new_episodes"]:
+            self.log(
+                f"{self.env}: collected {stats['new_episodes']} DAgger episodes "
+                f"({stats['steps_per_s']:.0f} control steps/s, "
+                f"{stats['failed']} failed)"
+            )
+
+    @property
+    def meta(self) -> dict[str, Any]:
+        return self.collect()
+
+    @property
+    def episodes(self) -> list[Episode]:
+        if self._episodes is None:
+            self.collect()
+            self._episodes = load_episodes(self.data)
+        return self._episodes
+
+    def policy_config(self, model: str) -> PolicyConfig:
+        return policy_config(
+            self.exp,
+            model,
+            self.episodes[0],
+            ActionSpec(**self.meta["action"]),
+            self.hidden,
+        )
+
+    @property
+    def hidden(self) -> tuple[str, ...]:
+        """The hidden parameters the memory's head learns (none without a
+        weight on them)."""
+        return envs.hidden_parameters(self.env) if self.exp.hidden_weight else ()
+
+    def evaluate(
+        self, ckpt: Path, T: int, rollouts: int, p_drop=0.0, drop_mode="stale"
+    ) -> list[dict[str, float]]:
+        """r_max, r_sum and success of each seed over the same rollouts."""
+        seeds = seed_ranges.seeds(seed_ranges.GRID_EVAL, rollouts)
+        cut = envs.success_threshold(self.env)
+        cfg = {**self.meta["env_config"], "T": T, "p_drop": p_drop}
+        per_member = evaluate_checkpoint(
+            ckpt, self.env, cfg, seeds, drop_mode=drop_mode
+        )
+        return [summarise(rolls, cut) for rolls, _ in per_member]
+
+    # -- one training run with evaluations along the way ------------------------
+
+    def _tracked_run(self, cell: Cell, *, wait: bool) -> dict[str, Any]:
+        result_path = cell.run_dir / runs.RESULT
+        if result_path.exists():
+            return json.loads(result_path.read_text())
+        if cell.init_from is not None and not cell.init_from.exists():
+            raise RuntimeError(
+                f"{cell.run_dir} warm-starts from {cell.init_from}, missing."
+            )
+        with runs.hold(cell.run_dir, wait=wait):
+            # Finished by the process this one waited for.
+            if result_path.exists():
+                return json.loads(result_path.read_text())
+            return self._train_and_evaluate(cell)
+
+    def _train_and_evaluate(self, cell: Cell) -> dict[str, Any]:
+        run_dir, model, T, steps = cell.run_dir, cell.model, cell.T, cell.steps
+        init_from, p_drop, track = cell.init_from, cell.p_drop, cell.track
+        result_path = run_dir / runs.RESULT
+        run_dir.mkdir(parents=True, exist_ok=True)
+        e = self.exp
+        tc = TrainConfig(
+            T=T,
+            batch_size=self.proto.batch_size,
+            min_lr=cell.lr,
+            constant_lr=cell.constant_lr,
+            max_steps=steps,
+            eval_every=min(e.eval_every, e.held_out_every),
+            # Often enough that a run cut off (a session's end) loses minutes,
+            # not an evaluation interval; resuming is exact, so results match.
+            checkpoint_every=min(e.eval_every, 1000),
+            seeds=self.seeds,
+            p_drop=p_drop,
+            stop_on=e.stop_on,
+            stall_epochs=e.stall_epochs,
+            stop_epochs=e.stop_epochs,
+            max_seconds=e.budget(finetune=init_from is not None),
+            anneal=e.anneal,
+            total_steps=steps,
+            stored_memory=e.stored_memory,
+            chain=e.chain,
+            hidden=self.hidden,
+            hidden_weight=e.hidden_weight if self.hidden else 0.0,
+        )
+        pc = self.policy_config(model)
+        evals = runs.read_jsonl(run_dir / runs.EVALS, repair=True)
+        done_steps = {r["step"] for r in evals}
+        targets = list(range(e.eval_every, steps + 1, e.eval_every)) if track else []
+        if not targets or targets[-1] != steps:
+            targets.append(steps)
+        t0 = time.perf_counter()
+        for target in targets:
+            if target in done_steps:
+                continue
+            train(
+                run_dir,
+                pc,
+                dataclasses.replace(tc, max_steps=target),
+                self.episodes,
+                resume=True,
+                init_from=init_from,
+                progress=False,
+                env=env_record(self.env, self.meta["env_config"]),
+            )
+            header, _ = read_checkpoint(run_dir / runs.CHECKPOINT)
+            stop = stop_reason(header)
+            if stop is not None:
+                target = int(header["step"])
+            if track and target not in done_steps:
+                self._record_evaluation(run_dir, T, target, evals)
+            if stop is not None:
+                break
+        header, _ = read_checkpoint(run_dir / runs.CHECKPOINT)
+        result: dict[str, Any] = {
+            "model": model,
+            "T": T,
+            "steps": steps,
+            "steps_run": int(header["step"]),
+            "stop": stop_reason(header),
+            "p_drop": p_drop,
+            # Wall time of the invocation that finished the run.
+            "seconds": time.perf_counter() - t0,
+        }
+        if track:
+            evals = sorted(evals, key=lambda r: r["step"])
+            window = evals[-e.window :]
+            per_seed = {
+                k: [
+                    float(np.mean([r["members"][i][f"{k}_mean"] for r in window]))
+                    for i in range(self.seeds)
+                ]
+                for k in ("r_max", "r_sum")
+            }
+            result.update(
+                window_steps=[r["step"] for r in window],
+                per_seed=per_seed,
+                **{
+                    f"{k}_{s}": float(getattr(np, s)(v))
+                    for k, v in per_seed.items()
+                    for s in ("mean", "std")
+                },
+            )
+            if e.final_rollouts:
+                members = self.evaluate(run_dir / runs.CHECKPOINT, T, e.final_rollouts)
+                result["final"] = final_summary(members)
+        write_json_atomic(result_path, result)
+        return result
+
+    def _record_evaluation(
+        self, run_dir: Path, T: int, step: int, evals: list[dict[str, Any]]
+    ) -> None:
+        members = self.evaluate(run_dir / runs.CHECKPOINT, T, self.exp.eval_rollouts)
+        row = {"step": step, "members": members}
+        runs.append_jsonl(run_dir / runs.EVALS, row)
+        evals.append(row)
+        self.log(
+            f"  {run_dir.relative_to(self.dir)} step {step}: r_max "
+            + " ".join(f"{m['r_max_mean']:.3f}" for m in members)
+            + "  r_sum "
+            + " ".join(f"{m['r_sum_mean']:.2f}" for m in members)
+        )
+
+    # -- the protocols ---------------------------------------------------------
+
+    def t0_dir(self, model: str) -> Path:
+        return runs.throttled(self.dir, model, self.proto.Ts[0])
+
+    def throttled_cells(self, models: list[str], Ts: list[int]) -> list[Cell]:
+        """Every model at T0, then at each larger T warm-started from its T0."""
+        T0 = self.proto.Ts[0]
+        if not Ts or min(Ts) < T0:
+            raise ValueError(f"T must be >= T0 = {T0} for {self.env}, got {Ts}.")
+        _check_models(models)
+        cells = [self._t0_cell(model) for model in models]
+        for T in sorted(set(Ts) - {T0}):
+            for i, model in enumerate(models):
+                cells.append(
+                    Cell(
+                        f"{self.env} throttled {model} T={T}",
+                        runs.throttled(self.dir, model, T),
+                        model,
+                        T,
+                        self.exp.steps_finetune,
+                        self.proto.lr_finetune,
+                        False,
+                        self.t0_dir(model) / runs.CHECKPOINT,
+                        after=(i,),
+                    )
+                )
+        return cells
+
+    def dropped_cells(self, models: list[str]) -> list[Cell]:
+        """Every model at T0, then its fine-tune at p_drop 0.1."""
+        _check_models(models)
+        cells = [self._t0_cell(model) for model in models]
+        for i, model in enumerate(models):
+            cells.append(
+                Cell(
+                    f"{self.env} dropped {model}: fine-tune at p_drop 0.1",
+                    runs.dropped_finetune(self.dir, model),
+                    model,
+                    self.proto.Ts[0],
+                    self.exp.steps_finetune,
+                    self.proto.lr_finetune,
+                    False,
+                    self.t0_dir(model) / runs.CHECKPOINT,
+                    p_drop=0.1,
+                    track=False,
+                    after=(i,),
+                )
+            )
+        return cells
+
+    def _t0_cell(self, model: str) -> Cell:
+        T0 = self.proto.Ts[0]
+        return Cell(
+            f"{self.env} throttled {model} T={T0}",
+            self.t0_dir(model),
+            model,
+            T0,
+            self.exp.steps_t0,
+            self.proto.lr_t0,
+            self.proto.constant_lr_t0,
+        )
+
+    def run_cell(self, cell: Cell, *, wait: bool = True) -> dict[str, Any]:
+        """One cell's training run with its evaluations (skipped when its result is
+        written, resumed when it was interrupted); its result. A cell another
+        process is training is waited for, or without `wait` refused (`runs.Busy`)."""
+        self.log(cell.label)
+        return self._tracked_run(cell, wait=wait)
+
+    def run(self, cells: list[Cell], executor: Executor | None = None) -> None:
+        """The cells here, or on `executor` (infuser.executors), which starts a
+        cell once the cells it warm-starts from are done.
+
+        Here they run in order, but for a cell that another grid process is
+        training: this process goes on to the next cell it can start, and waits
+        for the busy one only when no other is left. Two processes on one grid
+        (say, one per model) thus share its cells without running one twice."""
+        self.collect()
+        if executor is not None:
+            executor.run(self.spec(), cells)
+            return
+        pending = list(range(len(cells)))
+        while pending:
+            # The first pending cell's warm starts are done (they come before it).
+            ready = [i for i in pending if not set(cells[i].after) & set(pending)]
+            for i in ready:
+                try:
+                    self.run_cell(cells[i], wait=False)
+                except runs.Busy:
+                    self.log(f"  {cells[i].label}: another process is training it")
+                    continue
+                pending.remove(i)
+                break
+            else:
+                self.log(f"  waiting for {cells[ready[0]].label}")
+                self.run_cell(cells[ready[0]])
+                pending.remove(ready[0])
+
+    def spec(self) -> GridSpec:
+        """What rebuilds this grid in another process."""
+        return GridSpec(self.root, self.env, self.exp, self.seeds)
+
+    def throttled(
+        self, models: list[str], Ts: list[int], executor: Executor | None = None
+    ) -> None:
+        self.run(self.throttled_cells(models, Ts), executor)
+
+    def dropped(
+        self,
+        models: list[str],
+        modes: tuple[str, ...] = DROP_MODES,
+        executor: Executor | None = None,
+    ) -> None:
+        check_drop_modes(modes)
+        self.run(self.dropped_cells(models), executor)
+        T0 = self.proto.Ts[0]
+        for model in models:
+            ft = runs.dropped_finetune(self.dir, model)
+            for mode in modes:
+                for p in self.exp.drop_grid:
+                    path = runs.dropped_result(self.dir, model, mode, p)
+                    if path.exists():
+                        continue
+                    # With no drops the modes are one computation (same policy,
+                    # seeds and images): reuse another mode's numbers.
+                    done = (
+                        [q for q in path.parent.glob("*_p0.0.json") if q != path]
+                        if p == 0.0
+                        else []
+                    )
+                    if done:
+                        members = json.loads(done[0].read_text())["members"]
+                    else:
+                        members = self.evaluate(
+                            ft / runs.CHECKPOINT, T0, self.exp.drop_rollouts, p, mode
+                        )
+                    write_json_atomic(
+                        path,
+                        {"model": model, "mode": mode, "p_drop": p, "members": members},
+                    )
+                    self.log(
+                        f"  {model} {mode} p_drop {p:.1f}: r_max "
+                        + " ".join(f"{m['r_max_mean']:.3f}" for m in members)
+                    )
+
+
+def final_summary(members: list[dict[str, float]]) -> dict[str, Any]:
+    """Per seed: r_max and r_sum over its rollouts with their standard errors;
+    across seeds: the mean, sigma, and the standard error of the mean (from the
+    seeds' own standard errors)."""
+    out: dict[str, Any] = {
+        "rollouts_per_seed": int(members[0]["rollouts"]),
+        "success": [m["success"] for m in members],
+    }
+    for k in ("r_max", "r_sum"):
+        means = np.array([m[f"{k}_mean"] for m in members])
+        se = np.array([m[f"{k}_std"] / np.sqrt(m["rollouts"]) for m in members])
+        out[f"{k}_per_seed"] = means.tolist()
+        out[f"{k}_se_per_seed"] = se.tolist()
+        out[f"{k}_mean"] = float(means.mean())
+        out[f"{k}_std"] = float(means.std())
+        out[f"{k}_se"] = float(np.sqrt(np.sum(se**2)) / len(se))
+    return out
+
+
+def parse_models(text: str) -> list[str]:
+    models = [m.strip() for m in text.split(",") if m.strip()]
+    _check_models(models)
+    return models
+
+
+def check_drop_modes(modes: Sequence[str]) -> None:
+    bad = [m for m in modes if m not in DROP_MODES]
+    if bad or not modes:
+        raise ValueError(
+            f"Unknown drop modes {bad or list(modes)}; expected one or both of "
+            f"{', '.join(DROP_MODES)}."
+        )
+
+
+def _check_models(models: list[str]) -> None:
+    bad = [m for m in models if m not in MODELS]
+    if bad or not models:
+        raise ValueError(f"Unknown models {bad}; expected some of {', '.join(MODELS)}.")
+
+
+def machine() -> str:
+    return f"{platform.machine()}, {platform.system()}, {_cores()} cores"
+
+
+def _cores() -> int:
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1

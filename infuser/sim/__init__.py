@@ -1,0 +1,2 @@
+"""The simulated tasks: environments, their privileged experts, datasets of
+expert demonstrations, and closed-loop evaluation of a checkpoint."""
