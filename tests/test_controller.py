@@ -255,3 +255,47 @@ def test_evaluation_refuses_an_environment_at_another_sample_rate(getkey):
     policy = oscillator_policy("sb", getkey(), samples_per_step=5)
     with pytest.raises(ValueError, match="trained on 5 .* this environment sends 10"):
         policy_rollouts(lambda: envs.make("oscillator"), policy, [0])
+
+
+def _drive(ctrl, images, x, N, steps, arrive):
+    """A control loop whose k-th image (taken at step 2k) reaches the controller
+    at step arrive(k), through `embed` and `embedded_image` as a server would."""
+    out, due = [], {}
+    for k, img in enumerate(images):
+        due.setdefault(arrive(k), []).append((2 * k * DT, img))
+    ctrl.sensor(0.0, x[0])
+    for j in range(steps):
+        if j:
+            for i in range((j - 1) * N + 1, j * N + 1):
+                ctrl.sensor(i * DT / N, x[i])
+        for t_img, img in due.get(j, []):
+            ctrl.embedded_image(t_img, ctrl.embed(img))
+        out.append((ctrl.raw_action(j * DT), ctrl.image_t))
+    return out
+
+
+@pytest.mark.parametrize("drop_mode", ["continue", "stale"])
+@pytest.mark.parametrize("memory", [0, 4])
+def test_a_late_image_starts_at_its_stamp_and_catches_up(drop_mode, memory, getkey):
+    policy = tiny_policy("infuser", getkey(), memory=memory)
+    N, steps = policy.config.samples_per_step, 9
+    _, _, x = window_inputs(policy.config, steps + 1, getkey())
+    images = [
+        np.asarray(window_inputs(policy.config, 2, getkey())[0]) for _ in range(5)
+    ]
+    x = np.asarray(x)
+
+    def run(arrive):
+        ctrl = Controller(policy, control_dt=DT, image_period=2, drop_mode=drop_mode)
+        return _drive(ctrl, images, x, N, steps, arrive)
+
+    in_time = run(lambda k: 2 * k)
+    late = run(lambda k: 2 * k + (1 if k else 0))  # every image but the first late
+    for j in range(steps):
+        if j % 2 == 1 or j == 0:
+            # The step after each image's stamp: caught up, the same action.
+            np.testing.assert_allclose(late[j][0], in_time[j][0], rtol=1e-5, atol=1e-5)
+            assert late[j][1] == in_time[j][1]
+        else:
+            # At the stamp itself the image has not come: the interval in progress.
+            assert late[j][1] == in_time[j - 2][1]

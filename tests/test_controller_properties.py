@@ -2,10 +2,11 @@
 messages (hypothesis stateful testing).
 
 The reference is independent of the online code: it segments the stream into
-intervals by the documented rules (a delivered image restarts the interval at the
-first action at or after its stamp; a due image that has not come restarts it on
-the old image in "stale" mode and does not in "continue" mode), then runs the
-batched `flow` of the same policy over each interval's samples.
+intervals by the documented rules (a delivered image restarts the interval at its
+stamp: at the action of that time, or, stamped at an action already answered,
+there, caught up; a due image that has not come restarts
+it on the old image in "stale" mode and does not in "continue" mode), then runs
+the batched `flow` of the same policy over each interval's samples.
 """
 
 import equinox as eqx
@@ -47,6 +48,8 @@ def _snapshot(ctrl: Controller) -> dict:
             continue
         if k == "_carry":
             v = None if v is None else [np.asarray(a) for a in jax.tree.leaves(v)]
+        elif k == "_acted":
+            v = [[a, *(np.asarray(c) for c in jax.tree.leaves(s))] for a, s in v]
         elif isinstance(v, list):
             v = [np.asarray(a) for a in v]
         out[k] = v
@@ -116,7 +119,9 @@ class ControllerMachine(RuleBasedStateMachine):
         j = self.actions
         t = j * DT
         if self.pending is not None and self.pending[0] <= t + 1e-9:
-            self.interval, self.pending = (j, self.pending[1]), None
+            stamp = round(self.pending[0] / DT)
+            late = self.interval is not None and stamp <= j - 1
+            self.interval, self.pending = (stamp if late else j, self.pending[1]), None
         elif self.drop_mode == "stale" and j - self.interval[0] >= PERIOD:
             self.interval = (j, self.interval[1])
         start, image = self.interval

@@ -15,8 +15,9 @@ import pytest
 
 from infuser.core.actions import ActionSpec
 from infuser.experiment.configs import get_preset
-from infuser.experiment.grid import Grid, parse_models
+from infuser.experiment.grid import Grid
 from infuser.experiment.presets import policy_config
+from infuser.experiment.summary import parse_models
 from infuser.learn import runs
 from infuser.report import build_report
 from infuser.sim.data import collect_episodes
@@ -318,7 +319,7 @@ def test_the_batch_64_presets_see_as_many_windows_as_batch_128(
 
 
 def test_final_summary_standard_errors():
-    from infuser.experiment.grid import final_summary
+    from infuser.experiment.summary import final_summary
 
     members = [
         {

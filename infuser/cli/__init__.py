@@ -15,12 +15,25 @@ from infuser.cli import (
     eval,
     experiment,
     expert,
+    robot,
+    serve,
     train,
 )
 from infuser.cli.common import console
 
 # In the order `infuser --help` lists them.
-COMMANDS = (train, collect, data, eval, expert, experiment, diagnose, demo)
+COMMANDS = (
+    train,
+    collect,
+    data,
+    eval,
+    expert,
+    experiment,
+    diagnose,
+    serve,
+    robot,
+    demo,
+)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -8,6 +8,7 @@ from typing import Any
 from rich.console import Console
 
 from infuser.experiment import provenance
+from infuser.sim import envs
 
 console = Console()
 
@@ -20,6 +21,22 @@ def add_option(p: Any, which: str = "") -> None:
         metavar="NAME=VALUE",
         help=f"an environment config field (repeatable), {which}e.g. "
         "proprio_in_stream=true for vbic",
+    )
+
+
+def add_checkpoint(p: Any) -> None:
+    """--checkpoint, and the --env and --option that checkpoint_env reads."""
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument(
+        "--env",
+        default=None,
+        choices=envs.names(),
+        help="default: the environment the checkpoint's data came from",
+    )
+    add_option(
+        p,
+        "beyond the checkpoint's own (those shaping its streams must stay as its "
+        "data had them), ",
     )
 
 

@@ -1,4 +1,6 @@
-"""`infuser diagnose`: what limits a task, measured."""
+"""`infuser diagnose`: what limits a task, measured. One command group over 400
+lines: four subcommands (ceiling, localise, hidden, memory), each of whose bodies
+prints and writes its figure in full."""
 
 from __future__ import annotations
 
@@ -8,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from infuser.cli.common import add_option, checkpoint_env, console
+from infuser.cli.common import add_checkpoint, checkpoint_env, console
 from infuser.core.actions import ActionSpec
 from infuser.lab.diagnose import (
     IMAGE_SHOWS,
@@ -397,15 +399,8 @@ def _add_diagnose(sub: Any) -> None:
         "emptied at every image, and how much of the episode's hidden parameters "
         "a linear probe reads from it",
     )
-    dm.add_argument("--checkpoint", required=True)
-    dm.add_argument(
-        "--env",
-        default=None,
-        choices=envs.names(),
-        help="default: the environment the checkpoint's data came from",
-    )
+    add_checkpoint(dm)
     dm.add_argument("--T", type=int, default=2)
-    add_option(dm, "beyond the checkpoint's own, ")
     dm.add_argument("--rollouts", type=int, default=100, help="per member")
     dm.add_argument(
         "--members", type=int, nargs="+", default=None, help="default: every member"

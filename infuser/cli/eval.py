@@ -7,7 +7,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from infuser.cli.common import add_option, checkpoint_env, console
+from infuser.cli.common import add_checkpoint, checkpoint_env, console
 from infuser.core.config import DROP_MODES
 from infuser.learn.atomic import write_json_atomic
 from infuser.learn.checkpoint import CheckpointError
@@ -32,7 +32,12 @@ def cmd_eval(args) -> dict[str, Any]:
     def make_env():
         return envs.make(env, **dataclasses.asdict(env_cfg))
 
-    seeds = seed_ranges.seeds(seed_ranges.CLI_EVAL + args.seed * 100_000, args.rollouts)
+    first = (
+        seed_ranges.GRID_EVAL
+        if args.grid_seeds
+        else seed_ranges.CLI_EVAL + args.seed * 100_000
+    )
+    seeds = seed_ranges.seeds(first, args.rollouts)
     cut = envs.success_threshold(env)
     result: dict[str, Any] = {
         "env": env,
@@ -90,18 +95,18 @@ def cmd_eval(args) -> dict[str, Any]:
 
 def _add_eval(sub: Any) -> None:
     e = sub.add_parser("eval", help="closed-loop rollouts of a checkpoint")
-    e.add_argument("--checkpoint", required=True)
-    e.add_argument(
-        "--env",
-        default=None,
-        choices=envs.names(),
-        help="default: the environment the checkpoint's data came from",
-    )
+    add_checkpoint(e)
     e.add_argument("--T", type=int, default=2)
     e.add_argument("--p-drop", type=float, default=0.0)
     e.add_argument("--drop-mode", default="stale", choices=DROP_MODES)
     e.add_argument("--rollouts", type=int, default=20)
     e.add_argument("--seed", type=int, default=0)
+    e.add_argument(
+        "--grid-seeds",
+        action="store_true",
+        help="the experiment grid's evaluation episodes instead, to check a "
+        "grid's figure",
+    )
     e.add_argument("--out", default=None)
     e.add_argument(
         "--video",
@@ -109,11 +114,6 @@ def _add_eval(sub: Any) -> None:
         default=0,
         metavar="K",
         help="write a GIF of the first K rollouts",
-    )
-    add_option(
-        e,
-        "beyond the checkpoint's own (those shaping its streams must stay "
-        "as its data had them), ",
     )
     e.set_defaults(func=cmd_eval)
 

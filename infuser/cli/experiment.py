@@ -3,15 +3,18 @@ between machines."""
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 from typing import Any
 
 from infuser.cli.common import add_preset, console
-from infuser.experiment.configs import get_preset
+from infuser.experiment.configs import get_preset, preset_names, summary
 from infuser.experiment.executors import EXECUTORS, make_executor
-from infuser.experiment.grid import Grid, check_drop_modes, parse_models
+from infuser.experiment.grid import Grid
 from infuser.experiment.restore import keep as keep_grid
 from infuser.experiment.restore import restore as restore_grids
+from infuser.experiment.summary import check_drop_modes, parse_models
+from infuser.learn import runs
 from infuser.learn.checkpoint import CheckpointError
 from infuser.sim import envs
 from infuser.sim.data import DatasetError
@@ -89,6 +92,25 @@ def cmd_experiment_restore(args) -> None:
     )
 
 
+def cmd_experiment_presets(args) -> None:
+    """Every preset with its first line of explanation; with --preset, that one
+    resolved for --env, field by field, and the grid directory it runs in."""
+    if args.preset is None:
+        for name in preset_names():
+            console.print(f"[bold]{name}[/bold]\n    {summary(name)}", highlight=False)
+        return
+    exp = get_preset(args.preset, args.set).for_env(args.env)
+    console.print(
+        f"{args.preset} -> {exp.name}, for {args.env}", highlight=False, soft_wrap=True
+    )
+    grid = runs.grid_dir(args.root, args.env, exp.name)
+    console.print(f"grid directory: {grid}", highlight=False, soft_wrap=True)
+    for k, v in dataclasses.asdict(exp).items():
+        console.print(f"  {k} = {v!r}", highlight=False, soft_wrap=True)
+    console.print(f"  environment: {exp.env_config(args.env)}", highlight=False)
+    console.print(f"  protocol: {exp.env_protocol(args.env)}", highlight=False)
+
+
 def _add_experiment(sub: Any) -> None:
     ex = sub.add_parser(
         "experiment", help="the paper's Throttled-BC / Dropped-BC grids and report"
@@ -130,6 +152,14 @@ def _add_experiment(sub: Any) -> None:
         else:
             g.add_argument("--modes", default="stale,continue")
         g.set_defaults(func=func)
+    ep = es.add_parser(
+        "presets", help="list the presets, or show one resolved (--preset)"
+    )
+    ep.add_argument("--preset", default=None, metavar="NAME|FILE")
+    ep.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE")
+    ep.add_argument("--env", default="bic", choices=envs.names())
+    ep.add_argument("--root", default="runs/experiments")
+    ep.set_defaults(func=cmd_experiment_presets)
     er = es.add_parser("report", help="tables, figures and GIFs from the run dirs")
     er.add_argument("--root", default="runs/experiments")
     er.add_argument("--out", default="results/experiments")

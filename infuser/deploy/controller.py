@@ -3,13 +3,14 @@
     ctrl = Controller(policy, control_dt=0.02, image_period=2)
     ctrl.image(t, pixels); ctrl.sensor(t, values); ...; u = ctrl.action(t)
 
-`action(t)` uses only messages stamped at or before t. A new image restarts the
-control interval at the next action (tau = 0 there). When an image is due (every
-`image_period` control steps) and has not come, "stale" restarts the interval on the
-last image as if it were new (the paper's policy), and "continue" keeps integrating
-the latent from where it is, as a throttled interval would. With a policy trained
-with memory (`PolicyConfig.memory`), every restart after the first also takes what
-the interval before passes on; `reset` forgets it.
+`action(t)` uses only messages stamped at or before t. A new image starts the
+control interval at its own stamp (tau = 0 there): at the action of the same time,
+or, taken before the action that first sees it, caught up (below). When an image is
+due (every `image_period` control steps) and has not come, "stale" restarts the
+interval on the last image as if it were new (the paper's policy), and "continue"
+keeps integrating the latent from where it is, as a throttled interval would. With a
+policy trained with memory (`PolicyConfig.memory`), every restart after the first
+also takes what the interval before passes on; `reset` forgets it.
 
 Late sensor samples. On a real loop a sample can arrive after an action later than
 its stamp (sensor latency). Such a sample cannot change the path already integrated,
@@ -19,6 +20,16 @@ the next action when no newer sample has come, and x0 of the next interval. A la
 sample older than one already seen is superseded and only counted
 (`superseded_samples`). A sample stamped after the last action but not after the
 previous sample is out of order within the open interval and is refused.
+
+Late images. An image's stamp is when it was taken, and it may arrive (or its
+embedding be ready, `embed` then `embedded_image`, which a server runs off the
+action path) after that stamp, even after actions later than it. Until then actions
+come from the interval in progress. At the next action after it arrives, the new
+interval starts at the image's own stamp, from the sample held then and the memory
+the interval had at that action, and catches up over the samples received since,
+stepping to each action time already answered, as if it had come in time. An image
+older than the kept history (`history` samples) is refused. `image_t` says which
+image the latest action's interval started from.
 
 Every message is checked before it touches any state, so a refused message changes
 nothing: timestamps must be finite, pixels and values finite, shapes the policy's.
@@ -75,6 +86,36 @@ def _check_values(kind: str, t: float, a: np.ndarray) -> None:
         raise ValueError(_NAN.format(kind=kind, t=t))
 
 
+class Programs:
+    """A policy's compiled online steps. The weights are closed over, so they
+    are compiled in as constants and a call passes only the latent and the new
+    samples: a fraction of the dispatch cost of passing the whole module."""
+
+    def __init__(self, policy: AbstractPolicy):
+        self.policy = policy
+        self.start = jax.jit(lambda image, x0: online_start(policy, image, x0))
+        # A later interval begins with the memory the one before passes on (the
+        # hybrid reset with memory; nothing without PolicyConfig.memory).
+        self.next_image = jax.jit(
+            lambda carry, image, x0: online_restart(
+                policy, embed(policy, image), x0, online_memory(policy, carry)
+            )
+        )
+        self.restart = jax.jit(
+            lambda carry, x0: online_restart(
+                policy, carry.z_s, x0, online_memory(policy, carry)
+            )
+        )
+        self.step = jax.jit(lambda carry, tau, x: online_step(policy, carry, tau, x))
+        self.embed = jax.jit(lambda image: embed(policy, image))
+        self.start_embedded = jax.jit(lambda z_s, x0: online_restart(policy, z_s, x0))
+        self.next_embedded = jax.jit(
+            lambda carry, z_s, x0: online_restart(
+                policy, z_s, x0, online_memory(policy, carry)
+            )
+        )
+
+
 class Controller:
     def __init__(
         self,
@@ -83,6 +124,8 @@ class Controller:
         control_dt: float,
         image_period: int,
         drop_mode: DropMode = "stale",
+        history: int = 100_000,
+        programs: Programs | None = None,
     ):
         if drop_mode not in DROP_MODES:
             raise ValueError(
@@ -94,26 +137,17 @@ class Controller:
                 f"{control_dt} and {image_period}."
             )
         self.policy = policy
-        # The weights are closed over, so they are compiled in as constants and a
-        # call passes only the latent and the new samples: a fraction of the
-        # dispatch cost of passing the whole module.
-        self._start = jax.jit(lambda image, x0: online_start(policy, image, x0))
-        # A later interval begins with the memory the one before passes on (the
-        # hybrid reset with memory; nothing without PolicyConfig.memory).
-        self._next_image = jax.jit(
-            lambda carry, image, x0: online_restart(
-                policy, embed(policy, image), x0, online_memory(policy, carry)
-            )
-        )
-        self._restart = jax.jit(
-            lambda carry, x0: online_restart(
-                policy, carry.z_s, x0, online_memory(policy, carry)
-            )
-        )
-        self._step = jax.jit(lambda carry, tau, x: online_step(policy, carry, tau, x))
+        # Compiled once per policy: controllers sharing `programs` (a server's
+        # sessions) never compile again.
+        self.programs = programs if programs is not None else Programs(policy)
+        p = self.programs
+        self._start, self._next_image, self._restart = p.start, p.next_image, p.restart
+        self._step, self._embed = p.step, p.embed
+        self._start_embedded, self._next_embedded = p.start_embedded, p.next_embedded
         self.control_dt = float(control_dt)
         self.image_period = int(image_period)
         self.drop_mode: DropMode = drop_mode
+        self.history = int(history)
         # Timestamps closer than this count as the same instant (float round-off).
         self._eps = 1e-6 * self.control_dt
         self.reset()
@@ -122,7 +156,14 @@ class Controller:
         """Forget every message and latent (start of a new episode)."""
         self._carry: OnlineState | None = None
         self._pending: np.ndarray | None = None
+        self._pending_z: jax.Array | None = None
         self._last_image_t = -np.inf
+        self.image_t = -np.inf  # the stamp of the image the interval started from
+        # Since the current image's stamp: every accepted sample, and every action
+        # time with the carry after it, for a late image to catch up over.
+        self._seen_t: list[float] = []
+        self._seen_x: list[np.ndarray] = []
+        self._acted: list[tuple[float, OnlineState]] = []
         self._last_sensor_t = -np.inf
         self._last_action_t = -np.inf
         self._last_x: np.ndarray | None = None
@@ -139,12 +180,48 @@ class Controller:
         if pixels.shape != shape:
             raise ValueError(_SHAPE.format(kind="image", want=shape, got=pixels.shape))
         _check_values("image", t, pixels)
+        self._check_image_stamp(t)
+        self._last_image_t = t
+        self._pending, self._pending_z = pixels, None
+
+    def check_image(self, t: float, pixels) -> np.ndarray:
+        """The image as `embed` takes it, or the error `image` would raise; reads
+        the state, changes nothing."""
+        t = _stamp("image", t)
+        shape = tuple(self.policy.config.image_shape)
+        pixels = np.asarray(pixels)
+        if pixels.shape != shape:
+            raise ValueError(_SHAPE.format(kind="image", want=shape, got=pixels.shape))
+        _check_values("image", t, pixels)
+        self._check_image_stamp(t)
+        return pixels
+
+    def embed(self, pixels: np.ndarray) -> jax.Array:
+        """The image's embedding z_s, for `embedded_image`: the costly part of an
+        image, which a server runs beside the action path. Reads no state; the
+        pixels are checked by `check_image` first."""
+        return self._embed(jnp.asarray(pixels))
+
+    def embedded_image(self, t: float, z_s: jax.Array) -> None:
+        """An image stamped t (when it was taken), already through `embed`."""
+        t = _stamp("image", t)
+        self._check_image_stamp(t)
+        self._last_image_t = t
+        self._pending, self._pending_z = None, z_s
+
+    def _check_image_stamp(self, t: float) -> None:
         if not t > self._last_image_t:
             raise ValueError(
                 _ORDER.format(kind="image", t=t, what="image", prev=self._last_image_t)
             )
-        self._last_image_t = t
-        self._pending = pixels
+        if t < self._last_action_t - self._eps and (
+            not self._acted or t < self._acted[0][0] - self._eps
+        ):
+            raise ValueError(
+                f"image message at t={t}: older than the kept history (actions "
+                f"answered since t={self._acted[0][0] if self._acted else None}); "
+                "it was rejected."
+            )
 
     def sensor(self, t: float, values) -> None:
         t = _stamp("sensor", t)
@@ -173,6 +250,10 @@ class Controller:
         self._last_sensor_t = t
         self._buffer_t.append(t)
         self._buffer_x.append(values)
+        self._seen_t.append(t)
+        self._seen_x.append(values)
+        if len(self._seen_t) > self.history:
+            del self._seen_t[0], self._seen_x[0]
 
     def _latest_x(self) -> np.ndarray:
         if self._buffer_x:
@@ -180,26 +261,72 @@ class Controller:
         assert self._last_x is not None
         return self._last_x
 
-    def _begin(self, t: float, pixels: np.ndarray | None) -> np.ndarray:
-        x0 = jnp.asarray(self._latest_x())
-        if pixels is None:
-            assert self._carry is not None
-            self._carry, raw = self._restart(self._carry, x0)
-        elif self._carry is None:
-            self._carry, raw = self._start(jnp.asarray(pixels), x0)
+    def _begin(
+        self,
+        t: float,
+        pixels: np.ndarray | None,
+        z_s: jax.Array | None = None,
+        x0: np.ndarray | None = None,
+        carry: OnlineState | None = None,
+    ) -> np.ndarray:
+        """A new interval at t: on `pixels`, on an embedded image `z_s`, or (both
+        None) on the last image again; from sample `x0` (default: the latest) and
+        the memory of `carry` (default: the current interval's)."""
+        x = jnp.asarray(self._latest_x() if x0 is None else x0)
+        carry = self._carry if carry is None else carry
+        if pixels is None and z_s is None:
+            assert carry is not None
+            self._carry, raw = self._restart(carry, x)
+        elif z_s is not None:
+            self._carry, raw = (
+                self._start_embedded(z_s, x)
+                if carry is None
+                else self._next_embedded(carry, z_s, x)
+            )
+        elif carry is None:
+            self._carry, raw = self._start(jnp.asarray(pixels), x)
         else:
-            self._carry, raw = self._next_image(self._carry, jnp.asarray(pixels), x0)
+            self._carry, raw = self._next_image(carry, jnp.asarray(pixels), x)
         self._interval_t0 = t
         return np.asarray(raw)
 
-    def _advance(self, t: float) -> np.ndarray:
+    def _catch_up(self, t_img: float, z_s: jax.Array | None, pixels) -> None:
+        """Start the interval at a late image's stamp and step it to every action
+        time answered since, over the samples received (see the module docstring).
+        The memory is the one passed on at the last action before the stamp, as
+        an image in time would have taken it."""
+        eps = self._eps
+        before = [(a, c) for a, c in self._acted if a < t_img - eps]
+        later = [a for a, _ in self._acted if a > t_img + eps]
+        samples = list(zip(self._seen_t, self._seen_x, strict=True))
+        held = [x for u, x in samples if u <= t_img + eps]
+        x0 = held[-1] if held else self._latest_x()
+        self._begin(t_img, pixels, z_s, x0=x0, carry=before[-1][1] if before else None)
         assert self._carry is not None
-        ts = list(self._buffer_t)
-        xs = list(self._buffer_x)
+        acted = [*before, (t_img, self._carry)]
+        prev = t_img
+        for a in later:
+            xs = [(u, x) for u, x in samples if prev + eps < u <= a + eps]
+            if xs:
+                x0 = xs[-1][1]
+            self._step_over([u for u, _ in xs], [x for _, x in xs], a, x0)
+            acted.append((a, self._carry))
+            prev = a
+        self._acted = acted
+
+    def _advance(self, t: float) -> np.ndarray:
+        return self._step_over(
+            list(self._buffer_t), list(self._buffer_x), t, self._latest_x()
+        )
+
+    def _step_over(
+        self, ts: list[float], xs: list[np.ndarray], t: float, fallback: np.ndarray
+    ) -> np.ndarray:
+        assert self._carry is not None
         if not ts or ts[-1] < t - self._eps:
             # Zero-order hold up to now: the last value is the best causal estimate.
             ts.append(t)
-            xs.append(self._latest_x())
+            xs.append(fallback)
         tau = (np.asarray(ts, np.float64) - self._interval_t0) / self.control_dt
         self._carry, raw = self._step(
             self._carry,
@@ -217,7 +344,8 @@ class Controller:
                     kind="action", t=t, what="action", prev=self._last_action_t
                 )
             )
-        if self._carry is None and self._pending is None:
+        pending = self._pending is not None or self._pending_z is not None
+        if self._carry is None and not pending:
             raise ValueError(
                 "action() before any image: the policy needs one to start."
             )
@@ -237,9 +365,24 @@ class Controller:
         due = self._carry is not None and (t - self._interval_t0) >= (
             self.image_period * self.control_dt - self._eps
         )
-        if self._pending is not None and self._last_image_t <= t + self._eps:
-            raw = self._begin(t, self._pending)
-            self._pending = None
+        t_img = self._last_image_t
+        if pending and self._carry is not None and t_img < t - self._eps:
+            # Taken before this action: start at its stamp, catch up, go on.
+            self._catch_up(t_img, self._pending_z, self._pending)
+            self._pending = self._pending_z = None
+            self._start_history(t_img)
+            after = [
+                (u, x)
+                for u, x in zip(self._buffer_t, self._buffer_x, strict=True)
+                if u > t_img + self._eps
+            ]
+            raw = self._step_over(
+                [u for u, _ in after], [x for _, x in after], t, self._latest_x()
+            )
+        elif pending and self._last_image_t <= t + self._eps:
+            raw = self._begin(t, self._pending, self._pending_z)
+            self._pending = self._pending_z = None
+            self._start_history(t)
         elif due and self.drop_mode == "stale":
             raw = self._begin(t, None)
         else:
@@ -248,7 +391,22 @@ class Controller:
         self._buffer_t.clear()
         self._buffer_x.clear()
         self._last_action_t = t
+        assert self._carry is not None
+        self._acted.append((t, self._carry))
+        if len(self._acted) > self.history:
+            del self._acted[0]
         return raw
+
+    def _start_history(self, t_img: float) -> None:
+        """Keep only what a later image could need: from this image's stamp on."""
+        self.image_t = t_img
+        keep = [i for i, u in enumerate(self._seen_t) if u >= t_img - self._eps]
+        first = keep[0] if keep else len(self._seen_t)
+        # The sample held at the stamp stays: it is a later image's x0 if that
+        # image is taken before any newer sample.
+        first = max(first - 1, 0)
+        del self._seen_t[:first], self._seen_x[:first]
+        self._acted = [(a, c) for a, c in self._acted if a >= t_img - self._eps]
 
     def action(self, t: float) -> np.ndarray:
         """u(t) in the environment's units (binary dimensions as 0/1)."""

@@ -45,6 +45,29 @@ def preset_names() -> list[str]:
     return [*CODE_PRESETS, *(n for n in files if n not in CODE_PRESETS)]
 
 
+def summary(name: str) -> str:
+    """A preset's first sentence of explanation: its file's opening comment's,
+    or the code preset's role."""
+    if name in CODE_PRESETS:
+        return _CODE_ROLES[name]
+    words = []
+    for line in (CONFIGS / f"{name}.toml").read_text().splitlines():
+        if not line.startswith("#"):
+            break
+        words.append(line.lstrip("#").strip())
+    text = " ".join(words)
+    end = re.search(r"\.(\s|$)", text)
+    return text[: end.start() + 1] if end else text
+
+
+_CODE_ROLES = {
+    "paper": "The published widths and lengths, for a GPU.",
+    "cpu": "Sized for a 2-core machine: 200 episodes, 1000 T0 steps.",
+    "cpu-converged": "Each run to its held-out stall or budget; final evaluations.",
+    "smoke": "For the tests: a grid in seconds.",
+}
+
+
 def get_preset(ref: str, overrides: Sequence[str] = ()) -> ExperimentPreset:
     """The preset named `ref` (in code or `configs/NAME.toml`), or read from the
     file `ref` (a path ending in .toml), with each `--set` override applied."""

@@ -16,28 +16,29 @@ each with `evals.jsonl` and, once complete, `result.json`), and
 `dropped/{model}/{mode}_p{p}.json`. A re-run skips whatever has its result file and
 resumes whatever was interrupted (training from its checkpoint, evaluations from
 the last step recorded).
+
+One job, a little over 400 lines: a grid's cells, how each trains and is
+evaluated, and the order they run in (its data: `collection`).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
-import os
-import platform
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
 from infuser.core.actions import ActionSpec
-from infuser.core.config import DROP_MODES, MODELS, PolicyConfig
+from infuser.core.config import DROP_MODES, PolicyConfig
 from infuser.core.streams import Episode
-from infuser.experiment.configs import get_preset
-from infuser.experiment.presets import Dagger, ExperimentPreset, policy_config
+from infuser.experiment.collection import GridData
+from infuser.experiment.presets import ExperimentPreset, policy_config
 from infuser.experiment.provenance import env_record
-from infuser.lab.dagger import collect_dagger
+from infuser.experiment.summary import _check_models, check_drop_modes, final_summary
 from infuser.learn import runs
 from infuser.learn.atomic import write_json_atomic
 from infuser.learn.checkpoint import read as read_checkpoint
@@ -46,8 +47,7 @@ from infuser.learn.loop import train
 from infuser.learn.schedule import stop_reason
 from infuser.sim import envs
 from infuser.sim import seeds as seed_ranges
-from infuser.sim.data import collect_to_store, load_episodes
-from infuser.sim.data.dataset import metadata
+from infuser.sim.data import load_episodes
 from infuser.sim.evaluate import evaluate_checkpoint, summarise
 
 
@@ -90,7 +90,7 @@ class Executor(Protocol):
     def run(self, spec: GridSpec, cells: list[Cell]) -> list[dict[str, Any]]: ...
 
 
-class Grid:
+class Grid(GridData):
     """One environment at one preset: its dataset, policies and run directories.
 
     Building a Grid does no work. Its expert data are collected by `collect()`,
@@ -120,109 +120,8 @@ class Grid:
         self._meta: dict[str, Any] | None = None
         self._episodes: list[Episode] | None = None
 
-    def collect(self) -> dict[str, Any]:
-        """Collect whatever part of the grid's expert data is missing (resumable);
-        the dataset's metadata."""
-        if self._meta is None:
-            self._record_preset()
-            # Another grid process collecting the same data: wait for it, then
-            # find the store complete.
-            with runs.hold(self.data):
-                self._meta = self._collect()
-        return self._meta
-
-    def _record_preset(self) -> None:
-        """Write the resolved preset beside the grid's runs, or check that it is
-        the one they were made with: a preset changed under an old name would
-        mix two recipes in one grid."""
-        path = self.dir / runs.PRESET
-        mine = json.loads(json.dumps(dataclasses.asdict(self.exp)))
-        if path.exists():
-            theirs = json.loads(path.read_text())
-            differ = sorted(
-                k for k in mine.keys() | theirs.keys() if mine.get(k) != theirs.get(k)
-            )
-            if differ:
-                raise ValueError(
-                    f"{self.dir} was made with another preset named {self.exp.name!r}: "
-                    + "; ".join(
-                        f"{k} was {theirs.get(k)!r}, now {mine.get(k)!r}"
-                        for k in differ
-                    )
-                    + ". Name the changed preset anew (a file under configs/ or --set)."
-                )
-            return
-        self.dir.mkdir(parents=True, exist_ok=True)
-        write_json_atomic(path, mine)
-
-    def _collect(self) -> dict[str, Any]:
-        rounds = self.exp.dagger.get(self.env, ())
-        # Checked before any collection, which a missing source would waste.
-        sources = [
-            self._dagger_source(spec, rounds[:k]) for k, spec in enumerate(rounds)
-        ]
-        stats = collect_to_store(
-            self.env,
-            self._env_cfg,
-            self.exp.episodes,
-            self.data,
-            seed=0,
-            workers=self._workers,
-            progress=False,
-            dart=self.exp.dart.get(self.env, 0.0),
-            expert=self.exp.expert.get(self.env),
-        )
-        if stats["new_episodes"]:
-            self.log(
-                f"{self.env}: collected {stats['new_episodes']} expert episodes "
-                f"({stats['steps_per_s']:.0f} control steps/s)"
-            )
-        for spec, source in zip(rounds, sources, strict=True):
-            self._collect_dagger(spec, source)
-        return metadata(self.data)
-
-    def _dagger_source(self, spec: Dagger, before: tuple[Dagger, ...]) -> Path:
-        """The checkpoint that rolls out a round of this grid's DAgger episodes,
-        checked to be a finished T0 on the data the grid holds before that round:
-        the same expert episodes and DAgger rounds `before`."""
-        base = Grid(self.root, self.env, get_preset(spec.source), seeds=self.seeds)
-        same = (
-            base._env_cfg == self._env_cfg
-            and base.exp.episodes == self.exp.episodes
-            and base.exp.dart.get(self.env) == self.exp.dart.get(self.env)
-            and base.exp.expert.get(self.env) == self.exp.expert.get(self.env)
-            and tuple(base.exp.dagger.get(self.env, ())) == before
-        )
-        if not same:
-            raise ValueError(
-                f"Preset {self.exp.name}: DAgger from {spec.source} needs that "
-                "preset's data (environment config, expert episodes, DART noise, "
-                "expert and the DAgger rounds before this one), and they differ."
-            )
-        run = base.t0_dir(spec.model)
-        if not (run / runs.RESULT).exists() or not (run / runs.CHECKPOINT).exists():
-            raise RuntimeError(
-                f"Preset {self.exp.name} adds DAgger episodes rolled out by "
-                f"{spec.model}'s finished T0 at {spec.source} ({run}), which is not "
-                "there: run that grid's T0 first, or `infuser experiment restore` "
-                "its kept checkpoint."
-            )
-        return run / runs.CHECKPOINT
-
-    def _collect_dagger(self, spec: Dagger, checkpoint: Path) -> None:
-        stats = collect_dagger(
-            self.data,
-            checkpoint,
-            spec.episodes,
-            source=f"{spec.source}/{spec.model}/T{self.proto.Ts[0]}",
-            beta=spec.beta,
-        )
-        if stats["new_episodes"]:
-            self.log(
-                f"{self.env}: collected {stats['new_episodes']} DAgger episodes "
-                f"({stats['steps_per_s']:.0f} control steps/s, "
-                f"{stats['failed']} failed)"
-            )
+    def at_preset(self, exp: ExperimentPreset) -> Grid:
+        return Grid(self.root, self.env, exp, seeds=self.seeds, log=self.log)
 
     @property
     def meta(self) -> dict[str, Any]:
@@ -387,9 +286,6 @@ class Grid:
 
     # -- the protocols ---------------------------------------------------------
 
-    def t0_dir(self, model: str) -> Path:
-        return runs.throttled(self.dir, model, self.proto.Ts[0])
-
     def throttled_cells(self, models: list[str], Ts: list[int]) -> list[Cell]:
         """Every model at T0, then at each larger T warm-started from its T0."""
         T0 = self.proto.Ts[0]
@@ -530,51 +426,3 @@ class Grid:
                         f"  {model} {mode} p_drop {p:.1f}: r_max "
                         + " ".join(f"{m['r_max_mean']:.3f}" for m in members)
                     )
-
-
-def final_summary(members: list[dict[str, float]]) -> dict[str, Any]:
-    """Per seed: r_max and r_sum over its rollouts with their standard errors;
-    across seeds: the mean, sigma, and the standard error of the mean (from the
-    seeds' own standard errors)."""
-    out: dict[str, Any] = {
-        "rollouts_per_seed": int(members[0]["rollouts"]),
-        "success": [m["success"] for m in members],
-    }
-    for k in ("r_max", "r_sum"):
-        means = np.array([m[f"{k}_mean"] for m in members])
-        se = np.array([m[f"{k}_std"] / np.sqrt(m["rollouts"]) for m in members])
-        out[f"{k}_per_seed"] = means.tolist()
-        out[f"{k}_se_per_seed"] = se.tolist()
-        out[f"{k}_mean"] = float(means.mean())
-        out[f"{k}_std"] = float(means.std())
-        out[f"{k}_se"] = float(np.sqrt(np.sum(se**2)) / len(se))
-    return out
-
-
-def parse_models(text: str) -> list[str]:
-    models = [m.strip() for m in text.split(",") if m.strip()]
-    _check_models(models)
-    return models
-
-
-def check_drop_modes(modes: Sequence[str]) -> None:
-    bad = [m for m in modes if m not in DROP_MODES]
-    if bad or not modes:
-        raise ValueError(
-            f"Unknown drop modes {bad or list(modes)}; expected one or both of "
-            f"{', '.join(DROP_MODES)}."
-        )
-
-
-def _check_models(models: list[str]) -> None:
-    bad = [m for m in models if m not in MODELS]
-    if bad or not models:
-        raise ValueError(f"Unknown models {bad}; expected some of {', '.join(MODELS)}.")
-
-
-def machine() -> str:
-    return f"{platform.machine()}, {platform.system()}, {_cores()} cores"
-
-
-def _cores() -> int:
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1

@@ -1,4 +1,6 @@
-"""The perception ceiling of a task: behaviour cloning with perfect perception.
+"""The perception ceiling of a task: behaviour cloning with perfect perception
+(one job, a little over 400 lines: the ceiling's data, network, training and
+rollouts).
 
 An MLP is trained by behaviour cloning on what the image shows, read exactly from
 the simulator's privileged state at the time of the last image (Ball-in-Cup: the cup

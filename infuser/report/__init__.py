@@ -15,8 +15,8 @@ from typing import Any
 
 from infuser.core.config import MODEL_NAMES, MODELS
 from infuser.experiment.configs import find_preset
-from infuser.experiment.grid import machine
 from infuser.experiment.presets import PROTOCOLS
+from infuser.experiment.summary import machine
 from infuser.learn import runs
 from infuser.learn.atomic import write_json_atomic
 from infuser.report.paper import PAPER as PAPER

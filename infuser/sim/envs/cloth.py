@@ -28,6 +28,9 @@
 - Images: RGB from a fixed camera facing the arm across the table, every T control
   steps (T0 = 10), dropped with probability p_drop. Privileged state lives in
   `info`, never in the observation.
+
+One environment, over 400 lines: its scene, the arm's inverse kinematics, the
+grasp and the covered-fraction reward are one task, read together.
 """
 
 from __future__ import annotations

@@ -1,0 +1,305 @@
+"""The policy server (`infuser serve`): one `Controller` per connection, over
+websockets with msgpack messages (`protocol`), never pickle.
+
+An image's embedding runs in a worker thread, off the action path: an action
+asked for before it is ready comes from the interval in progress, and the next
+one after it starts the new interval at the image's capture stamp, caught up
+over the samples already received (`Controller.embedded_image`). An action
+message with `"sync": true` waits instead for every image stamped at or before
+it: lock-step driving, where the actions must be the evaluator's.
+
+Limits: the server binds to 127.0.0.1 unless told otherwise, and anywhere else
+only with a token (`Authorization: Bearer TOKEN`, compared in constant time);
+messages over `max_message` bytes get an error, more than `max_connections` at
+once are refused at the handshake, and a connection idle for `idle_timeout`
+seconds is closed.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures
+import dataclasses
+import hashlib
+import hmac
+import http
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from websockets.asyncio.server import ServerConnection, serve
+from websockets.exceptions import ConnectionClosed
+
+from infuser.deploy.controller import Controller, Programs
+from infuser.deploy.protocol import ProtocolError, check_request, pack, unpack
+from infuser.experiment.provenance import checkpoint_env
+from infuser.learn.ensemble import load_policy, member
+
+LOOPBACK = ("127.0.0.1", "localhost", "::1")
+
+
+@dataclasses.dataclass(frozen=True)
+class ServeConfig:
+    host: str = "127.0.0.1"
+    port: int = 8765
+    token: str | None = None
+    max_message: int = 1 << 20
+    max_connections: int = 8
+    idle_timeout: float = 60.0
+    member: int = 0
+    T: int | None = None  # control steps between images; default: the data's
+    drop_mode: str = "continue"
+
+    def __post_init__(self) -> None:
+        if self.host not in LOOPBACK and not self.token:
+            raise ValueError(
+                f"Serving on {self.host} reaches beyond this machine: give a --token "
+                "(a shared secret the clients send) or bind to 127.0.0.1."
+            )
+        if (
+            self.max_message < 1024
+            or self.max_connections < 1
+            or self.idle_timeout <= 0
+        ):
+            raise ValueError(
+                "max_message must be >= 1024 bytes, max_connections >= 1 and "
+                f"idle_timeout > 0; got {self.max_message}, {self.max_connections}, "
+                f"{self.idle_timeout}."
+            )
+
+
+def describe(checkpoint: str | Path, header: dict[str, Any], cfg: ServeConfig) -> dict:
+    """The hello message's policy: its streams, rates, action spec and T."""
+    env, env_cfg = checkpoint_env(checkpoint, header)
+    p = header["policy"]
+    dt = float(env_cfg.control_dt)
+    T = cfg.T or int(env_cfg.T)
+    digest = hashlib.sha256(Path(checkpoint).read_bytes()).hexdigest()
+    return {
+        "env": env,
+        "env_config": dataclasses.asdict(env_cfg),
+        "model": p["model"],
+        "image_shape": list(p["image_shape"]),
+        "sensor_dim": p["sensor_dim"],
+        "samples_per_step": p["samples_per_step"],
+        "action": dict(p["action"]),
+        "control_dt": dt,
+        "T": T,
+        "rates_hz": {
+            "sensor": p["samples_per_step"] / dt,
+            "action": 1.0 / dt,
+            "image": 1.0 / (T * dt),
+        },
+        "drop_mode": cfg.drop_mode,
+        "member": cfg.member,
+        "checkpoint_sha256": digest,
+    }
+
+
+class PolicyServer:
+    def __init__(self, checkpoint: str | Path, cfg: ServeConfig = ServeConfig()):
+        ensemble, header = load_policy(checkpoint)
+        if not 0 <= cfg.member < header["ensemble"]:
+            raise ValueError(
+                f"--member {cfg.member}: the checkpoint holds members 0 to "
+                f"{header['ensemble'] - 1}."
+            )
+        self.cfg = cfg
+        self.policy = member(ensemble, cfg.member)
+        self.info = describe(checkpoint, header, cfg)
+        self.connections = 0
+        # One thread: images embed in order, and beside the loop that answers
+        # actions.
+        self._embedder = concurrent.futures.ThreadPoolExecutor(1)
+        self._programs: Programs | None = None
+
+    def controller(self) -> Controller:
+        ctrl = Controller(
+            self.policy,
+            control_dt=self.info["control_dt"],
+            image_period=self.info["T"],
+            drop_mode=self.cfg.drop_mode,  # type: ignore[arg-type]
+            programs=self._programs,
+        )
+        self._programs = ctrl.programs
+        return ctrl
+
+    def warm_up(self) -> None:
+        """Compile every path once, before the first client waits on it."""
+        c = self.controller()
+        img = np.zeros(self.info["image_shape"], np.uint8)
+        x = np.zeros(self.info["sensor_dim"], np.float32)
+        dt = self.info["control_dt"]
+        c.sensor(0.0, x)
+        c.image(0.0, img)
+        c.action(0.0)
+        c.embedded_image(dt, c.embed(img))
+        c.sensor(2 * dt, x)
+        c.action(2 * dt)
+        c.embedded_image(1.5 * dt, c.embed(img))
+        c.action(3 * dt)
+
+    # -- the connection ----------------------------------------------------------
+
+    def _check_request(self, connection: ServerConnection, request: Any) -> Any:
+        if self.cfg.token is not None:
+            got = request.headers.get("Authorization", "")
+            want = f"Bearer {self.cfg.token}"
+            if not hmac.compare_digest(got.encode(), want.encode()):
+                return connection.respond(
+                    http.HTTPStatus.UNAUTHORIZED, "a valid token is required\n"
+                )
+        if self.connections >= self.cfg.max_connections:
+            return connection.respond(
+                http.HTTPStatus.SERVICE_UNAVAILABLE,
+                f"at most {self.cfg.max_connections} connections\n",
+            )
+        return None
+
+    async def handle(self, ws: ServerConnection) -> None:
+        self.connections += 1
+        session = _Session(self, asyncio.get_running_loop())
+        try:
+            await ws.send(pack({"type": "hello", "policy": self.info}))
+            while True:
+                try:
+                    raw = await asyncio.wait_for(ws.recv(), self.cfg.idle_timeout)
+                except TimeoutError:
+                    await ws.close(1000, "idle")
+                    return
+                reply = await session.answer(raw)
+                await ws.send(pack(reply))
+                if reply.get("closing"):
+                    await ws.close(1000, "closed by the client")
+                    return
+        except ConnectionClosed:
+            return
+        finally:
+            # Its controller and pending images go with the session.
+            session.epoch += 1
+            self.connections -= 1
+
+    async def serve_forever(self, ready: Any = None) -> None:
+        async with serve(
+            self.handle,
+            self.cfg.host,
+            self.cfg.port,
+            process_request=self._check_request,
+            # Frames up to twice the limit are read and answered with an error
+            # naming the size; larger ones close the connection.
+            max_size=2 * self.cfg.max_message,
+            compression=None,
+        ) as server:
+            if ready is not None:
+                ready(server)
+            await server.serve_forever()
+
+
+def _field(message: dict[str, Any], text: str) -> str:
+    kind = message.get("type")
+    if any(w in text for w in ("timestamp", "not after", "older than", "before")):
+        return "t"
+    return {"sensor": "x", "image": "pixels"}.get(str(kind), "t")
+
+
+class _Session:
+    """One connection's controller and the images still embedding."""
+
+    def __init__(self, server: PolicyServer, loop: asyncio.AbstractEventLoop):
+        self.server, self.loop = server, loop
+        self.ctrl = server.controller()
+        self.embedding: list[tuple[float, asyncio.Future[Any]]] = []
+        self.last_image_t = -np.inf
+        self.epoch = 0
+        self.dropped_images = 0
+
+    async def answer(self, raw: Any) -> dict[str, Any]:
+        mid, message = None, {}
+        try:
+            limit = self.server.cfg.max_message
+            if len(raw) > limit:
+                raise ProtocolError(
+                    "message", f"{len(raw)} bytes, over the limit of {limit}"
+                )
+            message = check_request(unpack(raw))
+            mid = message.get("id")
+            reply = await self._dispatch(message)
+        except ProtocolError as e:
+            reply = {"type": "error", "field": e.field, "message": e.message}
+        except ValueError as e:
+            # The controller's own checks, which name what they refused.
+            reply = {
+                "type": "error",
+                "field": _field(message, str(e)),
+                "message": str(e),
+            }
+        if mid is not None:
+            reply["id"] = mid
+        return reply
+
+    async def _dispatch(self, m: dict[str, Any]) -> dict[str, Any]:
+        kind = m["type"]
+        if kind == "sensor":
+            self._sensor(m["t"], m["x"])
+            return {"type": "ok"}
+        if kind == "image":
+            self._image(float(m["t"]), m["pixels"])
+            return {"type": "ok"}
+        if kind == "action":
+            t = float(m["t"])
+            if m.get("sync"):
+                for stamp, fut in list(self.embedding):
+                    if stamp <= t:
+                        await fut
+            u = self.ctrl.action(t)
+            return {"type": "action", "t": t, "u": u, "image_t": self.ctrl.image_t}
+        if kind == "reset":
+            self.epoch += 1
+            self.embedding.clear()
+            self.ctrl.reset()
+            self.last_image_t = -np.inf
+            return {"type": "ok"}
+        return {"type": "ok", "closing": True}
+
+    def _sensor(self, t: Any, x: np.ndarray) -> None:
+        n = self.ctrl.policy.config.sensor_dim
+        if isinstance(t, np.ndarray):
+            # A batch is checked whole first, so that none of it or all is taken.
+            if x.shape != (len(t), n):
+                raise ProtocolError("x", f"expected shape {(len(t), n)}, got {x.shape}")
+            if not (np.all(np.isfinite(t)) and np.all(np.diff(t) > 0)):
+                raise ProtocolError(
+                    "t", "a batch's stamps must be finite and increasing"
+                )
+            if np.issubdtype(x.dtype, np.floating) and not np.all(np.isfinite(x)):
+                raise ProtocolError("x", "NaN or inf values; the batch was rejected")
+            for ti, xi in zip(t.tolist(), x, strict=True):
+                self.ctrl.sensor(ti, xi)
+        else:
+            self.ctrl.sensor(t, x)
+
+    def _image(self, t: float, pixels: np.ndarray) -> None:
+        if not t > self.last_image_t:
+            raise ProtocolError(
+                "t",
+                f"image at t={t} is not after the previous image at "
+                f"t={self.last_image_t}; timestamps must be strictly increasing",
+            )
+        pixels = self.ctrl.check_image(t, pixels)
+        self.last_image_t = t
+        epoch = self.epoch
+        fut = self.loop.run_in_executor(self.server._embedder, self.ctrl.embed, pixels)
+        entry = (t, fut)
+        self.embedding.append(entry)
+
+        def done(f: asyncio.Future[Any]) -> None:
+            if entry in self.embedding:
+                self.embedding.remove(entry)
+            if self.epoch == epoch and not f.cancelled() and f.exception() is None:
+                try:
+                    self.ctrl.embedded_image(t, f.result())
+                except ValueError:
+                    # Checked on arrival; only a reset in between can refuse it.
+                    self.dropped_images += 1
+
+        fut.add_done_callback(done)
