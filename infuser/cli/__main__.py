@@ -1,3 +1,5 @@
+import sys
+
 from infuser.cli import main
 
-main()
+sys.exit(main())
