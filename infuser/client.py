@@ -7,9 +7,10 @@ JAX, so it runs in a robot's own control process.
         client.image(t, pixels)        # stamped when it was taken
         a = client.action(t)           # a.u, a.image_t, a.safe, a.latency_s
 
-Sensors and images are sent without waiting; their replies are read with the
-next action's, and an error among them is kept in `errors` (and raised by
-`flush`). While the server cannot be reached, `action` returns the safe action
+Sensors and images are sent without waiting (the server answers them only to
+refuse them); an error the server sent is read with the next reply and kept in
+`errors`, and `flush` waits for the server to have taken everything sent and
+raises the first. While the server cannot be reached, `action` returns the safe action
 (`safe="hold"`: the last action received; `"zero"`: zeros) with `a.safe` set and
 the reason in `a.note`, and tries to reconnect at most every `retry_s`. A
 reconnected server holds a fresh controller: the client says so (`a.note`) and
@@ -67,7 +68,7 @@ class PolicyClient:
         self.errors: list[ServerError] = []
         self.policy: dict[str, Any] | None = None
         self._ws: ClientConnection | None = None
-        self._outstanding = 0  # replies not read yet
+        self._id = 0  # of the last message that asked for a reply
         self._next_try = 0.0
         self._fresh = False  # connected to a server whose episode we never reset
         self._last_u: np.ndarray | None = None
@@ -98,7 +99,6 @@ class PolicyClient:
             self._next_try = time.monotonic() + self.retry_s
             return False
         self.policy = hello["policy"]
-        self._outstanding = 0
         self._fresh = True
         return True
 
@@ -116,29 +116,26 @@ class PolicyClient:
         except (ConnectionClosed, OSError):
             self._lost()
             return False
-        self._outstanding += 1
         return True
 
     def _lost(self) -> None:
         self._ws = None
         self._next_try = time.monotonic() + self.retry_s
 
-    def _read(self) -> dict[str, Any] | None:
-        assert self._ws is not None
-        try:
-            reply = unpack(self._ws.recv(timeout=self.timeout_s))
-        except (ConnectionClosed, OSError, TimeoutError):
-            self._lost()
-            return None
-        self._outstanding -= 1
-        return reply
-
-    def _drain(self) -> None:
-        """Read the replies to everything sent before the last message."""
-        while self._ws is not None and self._outstanding > 1:
-            reply = self._read()
-            if reply is not None and reply["type"] == "error":
+    def _reply(self, mid: int) -> dict[str, Any] | None:
+        """The reply to message `mid`; errors about earlier messages on the way
+        are kept in `errors`. None if the connection went."""
+        while self._ws is not None:
+            try:
+                reply = unpack(self._ws.recv(timeout=self.timeout_s))
+            except (ConnectionClosed, OSError, TimeoutError):
+                self._lost()
+                return None
+            if reply.get("id") == mid:
+                return reply
+            if reply["type"] == "error":
                 self.errors.append(ServerError(reply))
+        return None
 
     # -- messages ----------------------------------------------------------------
 
@@ -159,10 +156,12 @@ class PolicyClient:
             return self._safe(t, "server unreachable")
         if self._fresh and self._last_u is not None:
             return self._safe(t, "reconnected: reset() to start a new episode")
-        if not self._send({"type": "action", "t": float(t), "sync": sync}):
+        self._id += 1
+        if not self._send(
+            {"type": "action", "t": float(t), "sync": sync, "id": self._id}
+        ):
             return self._safe(t, "connection lost")
-        self._drain()
-        reply = self._read()
+        reply = self._reply(self._id)
         if reply is None:
             return self._safe(t, "connection lost")
         if reply["type"] == "error":
@@ -188,17 +187,18 @@ class PolicyClient:
 
     def reset(self) -> None:
         """A new episode: the server's controller forgets everything."""
-        if self._send({"type": "reset"}):
-            self._fresh = False
+        self._id += 1
+        if self._send({"type": "reset", "id": self._id}):
+            if self._reply(self._id) is not None:
+                self._fresh = False
             self.flush()
 
     def flush(self) -> None:
-        """Wait for every reply; raise the first error the server sent since the
-        last flush."""
-        while self._ws is not None and self._outstanding > 0:
-            reply = self._read()
-            if reply is not None and reply["type"] == "error":
-                self.errors.append(ServerError(reply))
+        """Wait until the server has taken everything sent; raise the first error
+        it sent since the last flush."""
+        self._id += 1
+        if self._send({"type": "sync", "id": self._id}):
+            self._reply(self._id)
         errors, self.errors = self.errors, []
         if errors:
             raise errors[0]

@@ -80,7 +80,7 @@ def test_lock_step_actions_are_the_evaluators(server):
     from infuser.sim import seeds as S
     from infuser.sim.evaluate import evaluate_checkpoint
 
-    with PolicyClient(server) as client:
+    with PolicyClient(server, timeout_s=30) as client:
         got = [_episode(client, s) for s in S.seeds(S.CLI_EVAL, 2)]
         cfg = client.policy["env_config"]
     [(_, frames)] = evaluate_checkpoint(
@@ -92,7 +92,7 @@ def test_lock_step_actions_are_the_evaluators(server):
 
 
 def test_the_first_reply_describes_the_policy(server):
-    with PolicyClient(server) as client:
+    with PolicyClient(server, timeout_s=30) as client:
         p = client.policy
     assert p["env"] == "bic" and p["T"] == 2 and p["sensor_dim"] == 4
     assert p["rates_hz"] == {"sensor": 500.0, "action": 50.0, "image": 25.0}
@@ -108,6 +108,10 @@ def _raw(server):
 
 
 def _ask(ws, message):
+    """Send, and read the reply: a dict message carries an id, so even one the
+    server takes is answered."""
+    if isinstance(message, dict):
+        message = {**message, "id": 7}
     ws.send(message if isinstance(message, bytes | str) else pack(message))
     return unpack(ws.recv(timeout=30))
 
@@ -187,7 +191,7 @@ def test_a_bad_message_is_answered_by_field_and_changes_nothing(server, message,
 def test_eight_clients_each_hold_their_own_state(server):
     from infuser.sim import seeds as S
 
-    clients = [PolicyClient(server) for _ in range(8)]
+    clients = [PolicyClient(server, timeout_s=30) for _ in range(8)]
     seeds = S.seeds(S.CLI_EVAL, 8)
     # Interleaved: every client's step k before any client's k + 1.
     from infuser.sim import envs
@@ -208,7 +212,7 @@ def test_eight_clients_each_hold_their_own_state(server):
             obs[i] = e.step(e.action_spec.for_env(u))[0]
     for c in clients:
         c.close()
-    with PolicyClient(server) as alone:
+    with PolicyClient(server, timeout_s=30) as alone:
         for i, s in enumerate(seeds[:3]):
             np.testing.assert_allclose(
                 np.stack(got[i]), _episode(alone, s, 12), atol=1e-6
@@ -237,13 +241,13 @@ def test_a_killed_client_frees_its_connection(tmp_path):
         )
         assert child.stdout.readline().strip() == b"ready"
         with pytest.raises(ConnectionRefusedError, match="HTTP 503"):
-            PolicyClient(url)
+            PolicyClient(url, timeout_s=30)
         os.kill(child.pid, signal.SIGKILL)
         child.wait()
         deadline = time.monotonic() + 30
         while True:
             try:
-                with PolicyClient(url) as c:
+                with PolicyClient(url, timeout_s=30) as c:
                     assert c.policy is not None
                 break
             except ConnectionRefusedError:
@@ -291,10 +295,10 @@ def test_a_token_is_required_when_set(tmp_path):
     url = f"ws://127.0.0.1:{port}"
     try:
         with pytest.raises(ConnectionRefusedError, match="HTTP 401"):
-            PolicyClient(url)
+            PolicyClient(url, timeout_s=30)
         with pytest.raises(ConnectionRefusedError, match="HTTP 401"):
-            PolicyClient(url, token="guess")
-        with PolicyClient(url, token="s3cret") as c:
+            PolicyClient(url, token="guess", timeout_s=30)
+        with PolicyClient(url, token="s3cret", timeout_s=30) as c:
             assert c.policy["env"] == "bic"
     finally:
         _stop(proc)
@@ -334,7 +338,7 @@ def test_an_idle_connection_is_closed(tmp_path):
 
 
 def test_the_client_reports_a_refused_action(server):
-    with PolicyClient(server) as client:
+    with PolicyClient(server, timeout_s=30) as client:
         client.reset()
         client.sensor(0.0, np.zeros(4))
         with pytest.raises(ServerError, match="before any image") as e:

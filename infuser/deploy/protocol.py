@@ -9,12 +9,15 @@ Client to server, each a map with `type`:
     {"type": "image",  "t": float, "pixels": array[h, w, 3]}   with its capture stamp
     {"type": "action", "t": float}                             an action for stamp t
     {"type": "reset"}                                          a new episode
+    {"type": "sync"}                                           nothing: an ack
     {"type": "close"}
 
-and optionally `"id"`, echoed in the reply. The server answers every message:
+and optionally `"id"`, echoed in the reply. The server answers an action, any
+message it refuses, and any other message that carries an id (so a stream of
+samples costs no replies):
 
     {"type": "hello", "policy": {...}}          first, once, on connecting
-    {"type": "ok", "id": ...}                   a sensor, image or reset taken
+    {"type": "ok", "id": ...}                   taken (a message with an id)
     {"type": "action", "id": ..., "t": float, "u": array[m], "image_t": float}
     {"type": "error", "id": ..., "field": str, "message": str}
 
@@ -30,7 +33,7 @@ from typing import Any
 import msgpack
 import numpy as np
 
-MESSAGE_TYPES = ("sensor", "image", "action", "reset", "close")
+MESSAGE_TYPES = ("sensor", "image", "action", "reset", "sync", "close")
 # Numeric dtypes only: an object array cannot be built from bytes, so a peer can
 # never make the other side run code.
 _DTYPES = {
@@ -130,7 +133,7 @@ def check_request(message: dict[str, Any]) -> dict[str, Any]:
         )
     if "id" in message and not isinstance(message["id"], int | str):
         raise ProtocolError("id", f"expected an int or a string, got {message['id']!r}")
-    if kind in ("reset", "close"):
+    if kind in ("reset", "sync", "close"):
         return message
     t = message.get("t")
     if kind == "sensor":

@@ -168,6 +168,8 @@ class PolicyServer:
                     await ws.close(1000, "idle")
                     return
                 reply = await session.answer(raw)
+                if reply is None:
+                    continue
                 await ws.send(pack(reply))
                 if reply.get("closing"):
                     await ws.close(1000, "closed by the client")
@@ -213,7 +215,8 @@ class _Session:
         self.epoch = 0
         self.dropped_images = 0
 
-    async def answer(self, raw: Any) -> dict[str, Any]:
+    async def answer(self, raw: Any) -> dict[str, Any] | None:
+        """The reply to a message, or None for one taken that needs none."""
         mid, message = None, {}
         try:
             limit = self.server.cfg.max_message
@@ -235,6 +238,8 @@ class _Session:
             }
         if mid is not None:
             reply["id"] = mid
+        elif reply["type"] == "ok" and not reply.get("closing"):
+            return None
         return reply
 
     async def _dispatch(self, m: dict[str, Any]) -> dict[str, Any]:
@@ -258,6 +263,8 @@ class _Session:
             self.embedding.clear()
             self.ctrl.reset()
             self.last_image_t = -np.inf
+            return {"type": "ok"}
+        if kind == "sync":
             return {"type": "ok"}
         return {"type": "ok", "closing": True}
 
