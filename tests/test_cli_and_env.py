@@ -21,6 +21,7 @@ def test_registry_lists_names():
     assert {"bic", "vbic", "oscillator"} <= set(envs.names())
 
 
+@pytest.mark.slow
 def test_cli_train_and_eval(tmp_path, capsys):
     run = tmp_path / "run"
     code = main(
@@ -92,6 +93,7 @@ def test_cli_train_and_eval(tmp_path, capsys):
         main(["eval", "--checkpoint", str(tmp_path / "junk.ckpt")])
 
 
+@pytest.mark.slow
 def test_demo_runs_end_to_end(tmp_path, capsys):
     out = tmp_path / "demo"
     code = main(
@@ -190,13 +192,12 @@ def test_collect_sets_the_environment_options_it_is_given(tmp_path, capsys):
         ("proprio_in_stream=yes", "takes true or false"),
         ("max_steps=ten", "takes int values"),
     ]:
-        with pytest.raises(SystemExit, match=says):
-            main([*args, "--out", str(tmp_path / "x"), "--option", bad])
-    with pytest.raises(SystemExit, match="BiC's stream is already"):
-        main(
-            ["collect", "--env", "bic", "--out", str(tmp_path / "y")]
-            + ["--option", "proprio_in_stream=true"]
-        )
+        capsys.readouterr()
+        assert main([*args, "--out", str(tmp_path / "x"), "--option", bad]) == 2
+        assert says in " ".join(capsys.readouterr().out.split())
+    bic = ["collect", "--env", "bic", "--out", str(tmp_path / "y")]
+    assert main([*bic, "--option", "proprio_in_stream=true"]) == 2
+    assert "BiC's stream is already" in " ".join(capsys.readouterr().out.split())
     assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
 
 

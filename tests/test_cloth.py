@@ -128,6 +128,7 @@ def test_sensor_every_keeps_every_kth_sample_of_the_full_rate_stream():
         envs.make("cc", render=False, sensor_every=3)
 
 
+@pytest.mark.slow
 def test_scripted_expert_covers_the_block():
     env = envs.make("cc", render=False)
     expert = ClothExpert()
@@ -160,7 +161,8 @@ def test_action_spec_stores_the_gripper_as_0_1_and_gives_it_back_as_logits():
 
 
 def test_collected_cloth_store_records_the_binary_gripper(tmp_path):
-    from infuser.cli import _policy_config, build_parser
+    from infuser.cli import build_parser
+    from infuser.cli.train import _policy_config
     from infuser.sim.data import collect_to_store, load_episodes
     from infuser.sim.data.dataset import metadata
 

@@ -32,6 +32,9 @@ from infuser.sim.data.dataset import (
 from infuser.sim.envs import OscillatorConfig
 from infuser.sim.evaluate import policy_rollouts
 
+# The slow tier (make test-slow): minutes of training or real processes.
+pytestmark = pytest.mark.slow
+
 ENV = OscillatorConfig(image_size=16, N=5, max_steps=12)
 
 

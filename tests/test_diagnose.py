@@ -25,6 +25,9 @@ from infuser.sim.data.collect import episode_seed
 from infuser.sim.envs import OscillatorConfig
 from infuser.sim.experts import make_expert
 
+# The slow tier (make test-slow): minutes of training or real processes.
+pytestmark = pytest.mark.slow
+
 ENV = OscillatorConfig(image_size=16, N=5, max_steps=30, T=3)
 
 

@@ -13,6 +13,9 @@ from infuser.experiment.executors import make_executor
 
 from .ray_grid import MODELS, TS, grid, results
 
+# The slow tier (make test-slow): minutes of training or real processes.
+pytestmark = pytest.mark.slow
+
 pytest.importorskip("ray")
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -23,6 +23,9 @@ from infuser.report import build_report
 from infuser.sim.data import collect_episodes
 from infuser.sim.envs import OscillatorConfig
 
+# The slow tier (make test-slow): minutes of training or real processes.
+pytestmark = pytest.mark.slow
+
 
 @pytest.fixture(scope="module")
 def grid(tmp_path_factory):

@@ -24,6 +24,9 @@ from infuser.sim.evaluate import policy_rollouts, summarise
 
 from .helpers import tiny_policy
 
+# The slow tier (make test-slow): minutes of training or real processes.
+pytestmark = pytest.mark.slow
+
 
 class _Blows(BallInCupEnv):
     """Ball-in-Cup whose cup is flung at an impossible speed at step 3: MuJoCo
@@ -47,6 +50,7 @@ def _bic_policy(key):
     )
 
 
+@pytest.mark.slow
 def test_an_unstable_simulation_fails_its_rollout_and_the_rest_go_on(getkey):
     cfg = envs.default_config("bic")
     env = _Blows(cfg)

@@ -20,6 +20,9 @@ from infuser.sim.data import collect_to_store
 from infuser.sim.data.dataset import complete_indices, read_episode
 from infuser.sim.envs import OscillatorConfig
 
+# The slow tier (make test-slow): minutes of training or real processes.
+pytestmark = pytest.mark.slow
+
 EPISODES = 8
 
 

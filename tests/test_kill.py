@@ -16,9 +16,13 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from infuser.learn import checkpoint as ckpt
 from infuser.sim.data.dataset import complete_indices, read_episode
+
+# The slow tier (make test-slow): minutes of training or real processes.
+pytestmark = pytest.mark.slow
 
 ENV = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONUNBUFFERED": "1"}
 INFUSER = [sys.executable, "-m", "infuser.cli"]

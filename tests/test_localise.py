@@ -12,6 +12,9 @@ from infuser.lab.localise import LocaliseConfig, localise
 from infuser.sim.data import collect_to_store
 from infuser.sim.envs import OscillatorConfig
 
+# The slow tier (make test-slow): minutes of training or real processes.
+pytestmark = pytest.mark.slow
+
 
 def _squares(n: int, size: int, seed: int):
     """Images of a 4-pixel bright square at a random place; its centre, in pixels."""

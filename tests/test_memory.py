@@ -35,6 +35,9 @@ from infuser.learn.step import ensemble_loss
 
 from .helpers import tiny_config, tiny_policy
 
+# The slow tier (make test-slow): minutes of training or real processes.
+pytestmark = pytest.mark.slow
+
 DT = 0.02
 MODELS = ("infuser", "sb", "masb", "ndp")
 

@@ -24,6 +24,9 @@ from infuser.sim.evaluate import policy_rollouts
 from .helpers import oscillator_policy
 from .test_memory import _loud
 
+# The slow tier (make test-slow): minutes of training or real processes.
+pytestmark = pytest.mark.slow
+
 
 @settings(max_examples=20, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), m=st.integers(2, 12), p=st.integers(1, 3))

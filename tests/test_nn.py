@@ -60,6 +60,7 @@ def test_batched_encoder_matches_per_image_convolutions(stem_stride, getkey):
     np.testing.assert_allclose(enc(images[1]), want[1], rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_batched_encoder_gradients_match(getkey):
     enc = ImageEncoder(3, EncoderConfig(width=4, embed=5), key=getkey())
     images = jax.random.normal(getkey(), (3, 8, 8, 3))
@@ -105,6 +106,7 @@ def test_strided_convolution_matches_equinox(kernel, stride, padding, size, getk
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
 
 
+@pytest.mark.slow
 def test_batch_loss_is_the_mean_of_window_losses(getkey):
     policy = tiny_policy("infuser", getkey())
     cfg = policy.config

@@ -153,6 +153,7 @@ def test_every_model_name_has_one_policy_class_and_one_display_name():
     assert tuple(POLICIES) == MODELS == tuple(MODEL_NAMES)
 
 
+@pytest.mark.slow
 def test_a_compiled_ensemble_has_the_weights_of_one_built_op_by_op():
     # make_ensemble compiles its initialisation as one program; earlier runs built
     # theirs op by op, and a seed must keep giving the weights it gave them. One

@@ -58,3 +58,17 @@ def test_the_schema_names_the_field_it_refuses(message, field):
     with pytest.raises(ProtocolError) as e:
         check_request(message)
     assert e.value.field == field
+
+
+def test_the_client_needs_no_jax():
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, infuser.client; "
+        "bad = [m for m in ('jax', 'equinox', 'diffrax', 'mujoco') "
+        "if m in sys.modules]; "
+        "assert not bad, bad"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr

@@ -23,6 +23,7 @@ def test_no_submodule_shares_a_name_with_a_public_name():
     assert not subpackages & set(infuser.__all__)
 
 
+@pytest.mark.slow  # a fresh import of the package per name: two minutes
 @pytest.mark.parametrize("first", infuser.__all__)
 def test_each_public_name_is_its_object_after_any_other_is_touched_first(first):
     saved = dict(sys.modules)

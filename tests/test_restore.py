@@ -13,6 +13,9 @@ from infuser.learn import runs
 from infuser.learn.checkpoint import CheckpointError, save
 from infuser.report import copy_evaluations
 
+# The slow tier (make test-slow): minutes of training or real processes.
+pytestmark = pytest.mark.slow
+
 GRID = "bic-smoke"
 
 

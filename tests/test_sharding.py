@@ -17,6 +17,9 @@ import textwrap
 import numpy as np
 import pytest
 
+# The slow tier (make test-slow): minutes of training or real processes.
+pytestmark = pytest.mark.slow
+
 ONE_PROCESS = """
 import sys
 import jax

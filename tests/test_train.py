@@ -38,6 +38,7 @@ def config(model: str) -> PolicyConfig:
     )
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("model", ["infuser", "sb", "masb", "ndp"])
 def test_training_overfits_the_synthetic_task(model, episodes, tmp_path):
     pc = config(model)
@@ -66,6 +67,7 @@ def _leaves(tree):
 @pytest.mark.parametrize(
     "memory", ["none", "chains"], ids=["no memory", "chains of stored memory"]
 )
+@pytest.mark.slow
 def test_resume_gives_the_same_weights(memory, episodes, tmp_path):
     pc = config("infuser")
     extra = {}
@@ -180,6 +182,7 @@ def _rename(old: str, new: str):
         (_set("train", None), "'train'"),
     ],
 )
+@pytest.mark.slow
 def test_a_malformed_header_is_refused_naming_the_field(
     episodes, tmp_path_factory, edit, names
 ):
@@ -193,6 +196,7 @@ def test_a_malformed_header_is_refused_naming_the_field(
         load_policy(bad)
 
 
+@pytest.mark.slow
 def test_warm_start_and_bad_configs(episodes, tmp_path):
     pc = config("sb")
     tc = TrainConfig(T=2, batch_size=16, seeds=2, max_steps=2, test_fraction=0.0)
@@ -276,6 +280,7 @@ def test_cyclical_schedule_and_stall_decay():
     assert s.stopped[0]
 
 
+@pytest.mark.slow
 def test_held_out_stall_stops_the_run_and_says_why(episodes, tmp_path):
     from infuser.learn.checkpoint import read
 
@@ -308,6 +313,7 @@ def test_held_out_stall_stops_the_run_and_says_why(episodes, tmp_path):
     assert read(tmp_path / CHECKPOINT)[0]["step"] == header["step"]
 
 
+@pytest.mark.slow
 def test_wall_clock_budget_stops_the_run(episodes, tmp_path):
     from infuser.learn.checkpoint import read
 

@@ -173,6 +173,17 @@ class Controller:
         self.late_samples = 0
         self.superseded_samples = 0
 
+    @property
+    def eps(self) -> float:
+        """Stamps closer than this are the same instant."""
+        return self._eps
+
+    @property
+    def started(self) -> bool:
+        """Whether an interval is in progress (an action has been answered since
+        the last reset)."""
+        return self._carry is not None
+
     def image(self, t: float, pixels) -> None:
         t = _stamp("image", t)
         shape = tuple(self.policy.config.image_shape)

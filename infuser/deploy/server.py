@@ -6,7 +6,8 @@ asked for before it is ready comes from the interval in progress, and the next
 one after it starts the new interval at the image's capture stamp, caught up
 over the samples already received (`Controller.embedded_image`). An action
 message with `"sync": true` waits instead for every image stamped at or before
-it: lock-step driving, where the actions must be the evaluator's.
+it: lock-step driving, where the actions must be the evaluator's. An episode's
+first action always waits for its first image: it has nothing else to act from.
 
 Limits: the server binds to 127.0.0.1 unless told otherwise, and anywhere else
 only with a token (`Authorization: Bearer TOKEN`, compared in constant time);
@@ -125,19 +126,23 @@ class PolicyServer:
         return ctrl
 
     def warm_up(self) -> None:
-        """Compile every path once, before the first client waits on it."""
+        """Compile every path once, before the first client waits on it: a step
+        over a control step's samples, an image in time, and one caught up."""
         c = self.controller()
         img = np.zeros(self.info["image_shape"], np.uint8)
         x = np.zeros(self.info["sensor_dim"], np.float32)
-        dt = self.info["control_dt"]
+        dt, N = self.info["control_dt"], self.info["samples_per_step"]
         c.sensor(0.0, x)
         c.image(0.0, img)
         c.action(0.0)
-        c.embedded_image(dt, c.embed(img))
-        c.sensor(2 * dt, x)
-        c.action(2 * dt)
-        c.embedded_image(1.5 * dt, c.embed(img))
-        c.action(3 * dt)
+        for k in range(1, 5):
+            for i in range(1, N + 1):
+                c.sensor((k - 1 + i / N) * dt, x)
+            if k == 2:
+                c.embedded_image(k * dt, c.embed(img))
+            if k == 4:
+                c.embedded_image(3 * dt, c.embed(img))
+            c.action(k * dt)
 
     # -- the connection ----------------------------------------------------------
 
@@ -252,9 +257,11 @@ class _Session:
             return {"type": "ok"}
         if kind == "action":
             t = float(m["t"])
-            if m.get("sync"):
+            # An episode's first action has no interval to act from: it waits for
+            # the first image, as does every action in lock step.
+            if m.get("sync") or not self.ctrl.started:
                 for stamp, fut in list(self.embedding):
-                    if stamp <= t:
+                    if stamp <= t + self.ctrl.eps:
                         await fut
             u = self.ctrl.action(t)
             return {"type": "action", "t": t, "u": u, "image_t": self.ctrl.image_t}
