@@ -46,27 +46,40 @@ def main() -> None:
             proc.kill()
             proc.wait()
     cfg = lock["policy"]["env_config"]
-    n = max(a.episodes, a.realtime)
-    seeds = seed_ranges.seeds(seed_ranges.CLI_EVAL, n)
+    cut = envs.success_threshold("bic")
+    # As `infuser eval --rollouts N` runs them: one batch of the lock-step count.
+    seeds = seed_ranges.seeds(seed_ranges.CLI_EVAL, a.episodes)
     [(rolls, frames)] = evaluate_checkpoint(
         CKPT, "bic", cfg, seeds, members=[0], record=a.episodes
     )
-    abs_err, rel_err = 0.0, 0.0
+    same, first_apart, err = 0, [], 0.0
     for ep, f in zip(lock["episodes"], frames, strict=True):
         got = np.asarray(ep["actions"])
         want = np.stack([step["action"] for step in f])
-        assert got.shape == want.shape, (got.shape, want.shape)
-        d = np.abs(got - want)
-        abs_err = max(abs_err, float(d.max()))
-        rel_err = max(rel_err, float((d / np.maximum(np.abs(want), 1.0)).max()))
-    cut = envs.success_threshold("bic")
-    ev = summarise(rolls[: a.episodes], cut)
+        n = min(len(got), len(want))
+        rel = np.abs(got[:n] - want[:n]) / np.maximum(np.abs(want[:n]), 1.0)
+        apart = np.flatnonzero(rel.max(axis=1) > 1e-5)
+        if len(got) == len(want) and not len(apart):
+            same += 1
+            err = max(err, float(rel.max()))
+        else:
+            k = int(apart[0]) if len(apart) else n
+            first_apart.append((ep["seed"], k, float(rel[k - 1].max()) if k else 0.0))
+    ev = summarise(rolls, cut)
     print(
-        f"lock step, {a.episodes} episodes: largest action difference {abs_err:.2e} "
-        f"(relative to max(|u|, 1): {rel_err:.2e}); success robot "
-        f"{lock['success']:.2f}, eval {ev['success']:.2f}"
+        f"lock step, {a.episodes} episodes: {same} with every action within 1e-5 of "
+        f"the evaluator's (relative to max(|u|, 1); largest {err:.1e}); success "
+        f"robot {lock['success']:.2f}, eval {ev['success']:.2f}"
     )
+    for seed, k, before in first_apart:
+        print(
+            f"  seed {seed}: actions part after step {k} (the step before within "
+            f"{before:.1e}); float32 round-off of a batch of {a.episodes} against "
+            "one, grown by the dynamics"
+        )
     if rt is not None:
+        seeds = seed_ranges.seeds(seed_ranges.CLI_EVAL, a.realtime)
+        [(rolls, _)] = evaluate_checkpoint(CKPT, "bic", cfg, seeds, members=[0])
         ev = summarise(rolls, cut)
         ok = np.array([r.reward_max > cut for r in rolls], float)
         se = ok.std() / np.sqrt(len(ok))

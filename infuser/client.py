@@ -1,5 +1,5 @@
-"""The robot-side client of `infuser serve`: numpy, msgpack and websockets, no
-JAX, so it runs in a robot's own control process.
+"""The robot-side client of `infuser serve`: numpy, msgpack and websockets, no JAX, so
+it runs in a robot's own control process.
 
     with PolicyClient("ws://127.0.0.1:8765", safe="hold") as client:
         client.reset()
@@ -7,19 +7,21 @@ JAX, so it runs in a robot's own control process.
         client.image(t, pixels)        # stamped when it was taken
         a = client.action(t)           # a.u, a.image_t, a.safe, a.latency_s
 
-Sensors and images are sent without waiting (the server answers them only to
-refuse them); an error the server sent is read with the next reply and kept in
-`errors`, and `flush` waits for the server to have taken everything sent and
-raises the first. While the server cannot be reached, `action` returns the safe action
-(`safe="hold"`: the last action received; `"zero"`: zeros) with `a.safe` set and
-the reason in `a.note`, and tries to reconnect at most every `retry_s`. A
-reconnected server holds a fresh controller: the client says so (`a.note`) and
-keeps returning the safe action until `reset()` starts a new episode.
+Sensors and images are sent without waiting (the server answers them only to refuse
+them); an error the server sent is read with the next reply and kept in `errors`,
+and `flush` waits for the server to have taken everything sent and raises the first.
+While the server cannot be reached, or has not answered an action within
+`timeout_s`, `action` returns the safe action (`safe="hold"`: the last action
+received; `"zero"`: zeros) with `a.safe` set and the reason in `a.note`; it tries to
+reconnect at most every `retry_s`, and skips a reply that comes too late. A
+reconnected server holds a fresh controller: the client says so (`a.note`) and keeps
+returning the safe action until `reset()` starts a new episode.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import socket
 import time
 from typing import Any
 
@@ -88,6 +90,9 @@ class PolicyClient:
                 # A connection held across calls, not a context's.
                 legacy=True,
             )
+            # Small messages go out at once: Nagle's algorithm would hold an
+            # action request behind the samples' unacknowledged bytes.
+            self._ws.socket.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             hello = unpack(self._ws.recv(timeout=self.timeout_s))
         except InvalidStatus as e:
             raise ConnectionRefusedError(
@@ -125,10 +130,15 @@ class PolicyClient:
     def _reply(self, mid: int) -> dict[str, Any] | None:
         """The reply to message `mid`; errors about earlier messages on the way
         are kept in `errors`. None if the connection went."""
+        deadline = time.monotonic() + self.timeout_s
         while self._ws is not None:
             try:
-                reply = unpack(self._ws.recv(timeout=self.timeout_s))
-            except (ConnectionClosed, OSError, TimeoutError):
+                left = max(deadline - time.monotonic(), 0.0)
+                reply = unpack(self._ws.recv(timeout=left))
+            except TimeoutError:
+                # Late, not gone: the reply will be skipped when it comes.
+                return None
+            except (ConnectionClosed, OSError):
                 self._lost()
                 return None
             if reply.get("id") == mid:
@@ -163,7 +173,8 @@ class PolicyClient:
             return self._safe(t, "connection lost")
         reply = self._reply(self._id)
         if reply is None:
-            return self._safe(t, "connection lost")
+            why = "connection lost" if self._ws is None else "no reply in time"
+            return self._safe(t, why)
         if reply["type"] == "error":
             raise ServerError(reply)
         self._last_u = np.asarray(reply["u"])

@@ -24,6 +24,7 @@ import dataclasses
 import hashlib
 import hmac
 import http
+import socket
 from pathlib import Path
 from typing import Any
 
@@ -163,6 +164,9 @@ class PolicyServer:
 
     async def handle(self, ws: ServerConnection) -> None:
         self.connections += 1
+        sock = ws.transport.get_extra_info("socket")
+        if sock is not None:  # replies go out at once (no Nagle delay)
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         session = _Session(self, asyncio.get_running_loop())
         try:
             await ws.send(pack({"type": "hello", "policy": self.info}))
@@ -183,7 +187,7 @@ class PolicyServer:
             return
         finally:
             # Its controller and pending images go with the session.
-            session.epoch += 1
+            session.embedding.clear()
             self.connections -= 1
 
     async def serve_forever(self, ready: Any = None) -> None:
@@ -217,7 +221,6 @@ class _Session:
         self.ctrl = server.controller()
         self.embedding: list[tuple[float, asyncio.Future[Any]]] = []
         self.last_image_t = -np.inf
-        self.epoch = 0
         self.dropped_images = 0
 
     async def answer(self, raw: Any) -> dict[str, Any] | None:
@@ -262,11 +265,11 @@ class _Session:
             if m.get("sync") or not self.ctrl.started:
                 for stamp, fut in list(self.embedding):
                     if stamp <= t + self.ctrl.eps:
-                        await fut
+                        await asyncio.wait([fut])
+            self._apply_ready()
             u = self.ctrl.action(t)
             return {"type": "action", "t": t, "u": u, "image_t": self.ctrl.image_t}
         if kind == "reset":
-            self.epoch += 1
             self.embedding.clear()
             self.ctrl.reset()
             self.last_image_t = -np.inf
@@ -301,19 +304,18 @@ class _Session:
             )
         pixels = self.ctrl.check_image(t, pixels)
         self.last_image_t = t
-        epoch = self.epoch
         fut = self.loop.run_in_executor(self.server._embedder, self.ctrl.embed, pixels)
-        entry = (t, fut)
-        self.embedding.append(entry)
+        self.embedding.append((t, fut))
 
-        def done(f: asyncio.Future[Any]) -> None:
-            if entry in self.embedding:
-                self.embedding.remove(entry)
-            if self.epoch == epoch and not f.cancelled() and f.exception() is None:
-                try:
-                    self.ctrl.embedded_image(t, f.result())
-                except ValueError:
-                    # Checked on arrival; only a reset in between can refuse it.
-                    self.dropped_images += 1
-
-        fut.add_done_callback(done)
+    def _apply_ready(self) -> None:
+        """Hand the controller every embedding that is ready, in stamp order."""
+        while self.embedding and self.embedding[0][1].done():
+            t, fut = self.embedding.pop(0)
+            if fut.cancelled() or fut.exception() is not None:
+                self.dropped_images += 1
+                continue
+            try:
+                self.ctrl.embedded_image(t, fut.result())
+            except ValueError:
+                # Checked on arrival; only what came since can make it too old.
+                self.dropped_images += 1
