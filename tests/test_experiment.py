@@ -446,7 +446,7 @@ def test_bad_grid_arguments_are_refused_before_any_collection(tmp_path):
 _HOLDER = """
 import sys, time
 from pathlib import Path
-from infuser import runs
+from infuser.learn import runs
 with runs.hold(Path(sys.argv[1])):
     print("held", flush=True)
     time.sleep(600)

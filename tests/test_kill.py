@@ -165,7 +165,7 @@ def test_train_resumed_after_sigkill_ends_bit_identical(tmp_path):
 _WRITER = r"""
 import sys
 import numpy as np
-from infuser import checkpoint as ckpt
+from infuser.learn import checkpoint as ckpt
 path, k = sys.argv[1], int(sys.argv[2])
 while True:
     # Big enough that a write takes a while; each version is recognisable.

@@ -29,7 +29,7 @@ assert jax.device_count() == 4, jax.devices()
 # Each process sees one CPU device of its own; the run's mesh spans both.
 TWO_PROCESSES = """
 import sys
-from infuser.sharding import initialize
+from infuser.learn.sharding import initialize
 out, port, pid = sys.argv[2], sys.argv[3], int(sys.argv[4])
 initialize(f"127.0.0.1:{port}", 2, pid)
 import jax
@@ -40,11 +40,11 @@ TRAIN = textwrap.dedent(
     """
     import json
     import numpy as np
-    from infuser.actions import ActionSpec
-    from infuser.config import EncoderConfig, PolicyConfig
-    from infuser.data import collect_episodes
-    from infuser.envs import OscillatorConfig
-    from infuser.train import TrainConfig, train
+    from infuser.core.actions import ActionSpec
+    from infuser.core.config import EncoderConfig, PolicyConfig
+    from infuser.sim.data import collect_episodes
+    from infuser.sim.envs import OscillatorConfig
+    from infuser import TrainConfig, train
 
     env = OscillatorConfig(image_size=8, N=3, max_steps=12)
     eps = collect_episodes("oscillator", env, 4)
