@@ -9,6 +9,7 @@ from rich.console import Console
 
 from infuser.experiment import provenance
 from infuser.sim import envs
+from infuser.sim import seeds as seed_ranges
 
 console = Console()
 
@@ -69,3 +70,14 @@ def add_preset(p: Any) -> None:
         help="change a field of the preset (repeatable; dots reach into mappings: "
         "per_env.cc.solver=rk4; none clears a field)",
     )
+
+
+def eval_seeds(args, n: int) -> list[int]:
+    """The episodes `eval` and `robot` run: the CLI's range (+ 100000 per
+    --seed), or with --grid-seeds the experiment grid's, to check its figures."""
+    first = (
+        seed_ranges.GRID_EVAL
+        if args.grid_seeds
+        else seed_ranges.CLI_EVAL + args.seed * 100_000
+    )
+    return seed_ranges.seeds(first, n)

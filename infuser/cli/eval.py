@@ -7,13 +7,12 @@ import time
 from pathlib import Path
 from typing import Any
 
-from infuser.cli.common import add_checkpoint, checkpoint_env, console
+from infuser.cli.common import add_checkpoint, checkpoint_env, console, eval_seeds
 from infuser.core.config import DROP_MODES
 from infuser.learn.atomic import write_json_atomic
 from infuser.learn.checkpoint import CheckpointError
 from infuser.learn.ensemble import load_policy
 from infuser.sim import envs
-from infuser.sim import seeds as seed_ranges
 from infuser.sim.evaluate import (
     evaluate_checkpoint,
     expert_rollouts,
@@ -32,12 +31,7 @@ def cmd_eval(args) -> dict[str, Any]:
     def make_env():
         return envs.make(env, **dataclasses.asdict(env_cfg))
 
-    first = (
-        seed_ranges.GRID_EVAL
-        if args.grid_seeds
-        else seed_ranges.CLI_EVAL + args.seed * 100_000
-    )
-    seeds = seed_ranges.seeds(first, args.rollouts)
+    seeds = eval_seeds(args, args.rollouts)
     cut = envs.success_threshold(env)
     result: dict[str, Any] = {
         "env": env,

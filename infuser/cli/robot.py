@@ -9,10 +9,9 @@ from typing import Any
 
 import numpy as np
 
-from infuser.cli.common import add_option, console
+from infuser.cli.common import add_option, console, eval_seeds
 from infuser.learn.atomic import write_json_atomic
 from infuser.sim import envs
-from infuser.sim import seeds as seed_ranges
 from infuser.sim.envs.options import with_options
 
 
@@ -40,12 +39,7 @@ def cmd_robot(args) -> dict[str, Any]:
     def make_env():
         return envs.make(env_name, **dataclasses.asdict(cfg))
 
-    first = (
-        seed_ranges.GRID_EVAL
-        if args.grid_seeds
-        else seed_ranges.CLI_EVAL + args.seed * 100_000
-    )
-    seeds = seed_ranges.seeds(first, args.episodes)
+    seeds = eval_seeds(args, args.episodes)
     episodes = []
     with client:
         for i, s in enumerate(seeds):

@@ -33,6 +33,7 @@ image the latest action's interval started from.
 
 Every message is checked before it touches any state, so a refused message changes
 nothing: timestamps must be finite, pixels and values finite, shapes the policy's.
+One job, a little over 400 lines: the online runtime's rules read together.
 """
 
 from __future__ import annotations
@@ -185,14 +186,8 @@ class Controller:
         return self._carry is not None
 
     def image(self, t: float, pixels) -> None:
-        t = _stamp("image", t)
-        shape = tuple(self.policy.config.image_shape)
-        pixels = np.asarray(pixels)
-        if pixels.shape != shape:
-            raise ValueError(_SHAPE.format(kind="image", want=shape, got=pixels.shape))
-        _check_values("image", t, pixels)
-        self._check_image_stamp(t)
-        self._last_image_t = t
+        pixels = self.check_image(t, pixels)
+        self._last_image_t = float(t)
         self._pending, self._pending_z = pixels, None
 
     def check_image(self, t: float, pixels) -> np.ndarray:
