@@ -232,9 +232,12 @@ class _Session:
                 raise ProtocolError(
                     "message", f"{len(raw)} bytes, over the limit of {limit}"
                 )
-            message = check_request(unpack(raw))
-            mid = message.get("id")
-            reply = await self._dispatch(message)
+            message = unpack(raw)
+            # Echoed even when the rest of the message is refused, so that the
+            # client can tell which of its messages the error is about.
+            if isinstance(message.get("id"), int | str):
+                mid = message["id"]
+            reply = await self._dispatch(check_request(message))
         except ProtocolError as e:
             reply = {"type": "error", "field": e.field, "message": e.message}
         except ValueError as e:
