@@ -244,6 +244,8 @@ def test_a_killed_client_frees_its_connection(tmp_path):
             PolicyClient(url, timeout_s=30)
         os.kill(child.pid, signal.SIGKILL)
         child.wait()
+        child.stdin.close()
+        child.stdout.close()
         deadline = time.monotonic() + 30
         while True:
             try:
