@@ -28,8 +28,9 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import jax  # noqa: E402
 
+from infuser.experiment.cells import Cell
 from infuser.experiment.configs import get_preset
-from infuser.experiment.grid import Cell, Grid
+from infuser.experiment.grid import Grid
 from infuser.learn import runs
 
 

@@ -33,7 +33,6 @@ image the latest action's interval started from.
 
 Every message is checked before it touches any state, so a refused message changes
 nothing: timestamps must be finite, pixels and values finite, shapes the policy's.
-One job, a little over 400 lines: the online runtime's rules read together.
 """
 
 from __future__ import annotations
@@ -46,12 +45,8 @@ from infuser.core.config import DROP_MODES, DropMode
 from infuser.core.policies import (
     AbstractPolicy,
     OnlineState,
-    embed,
-    online_memory,
-    online_restart,
-    online_start,
-    online_step,
 )
+from infuser.deploy.programs import Programs
 
 _ORDER = (
     "{kind} message at t={t} is not after the previous {what} at t={prev}; "
@@ -85,36 +80,6 @@ def _check_values(kind: str, t: float, a: np.ndarray) -> None:
         )
     if np.issubdtype(a.dtype, np.floating) and not np.all(np.isfinite(a)):
         raise ValueError(_NAN.format(kind=kind, t=t))
-
-
-class Programs:
-    """A policy's compiled online steps. The weights are closed over, so they
-    are compiled in as constants and a call passes only the latent and the new
-    samples: a fraction of the dispatch cost of passing the whole module."""
-
-    def __init__(self, policy: AbstractPolicy):
-        self.policy = policy
-        self.start = jax.jit(lambda image, x0: online_start(policy, image, x0))
-        # A later interval begins with the memory the one before passes on (the
-        # hybrid reset with memory; nothing without PolicyConfig.memory).
-        self.next_image = jax.jit(
-            lambda carry, image, x0: online_restart(
-                policy, embed(policy, image), x0, online_memory(policy, carry)
-            )
-        )
-        self.restart = jax.jit(
-            lambda carry, x0: online_restart(
-                policy, carry.z_s, x0, online_memory(policy, carry)
-            )
-        )
-        self.step = jax.jit(lambda carry, tau, x: online_step(policy, carry, tau, x))
-        self.embed = jax.jit(lambda image: embed(policy, image))
-        self.start_embedded = jax.jit(lambda z_s, x0: online_restart(policy, z_s, x0))
-        self.next_embedded = jax.jit(
-            lambda carry, z_s, x0: online_restart(
-                policy, z_s, x0, online_memory(policy, carry)
-            )
-        )
 
 
 class Controller:

@@ -14,7 +14,8 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
-from infuser.experiment.grid import Cell, GridSpec
+from infuser.experiment.cells import Cell
+from infuser.experiment.grid import GridSpec
 
 EXECUTORS = ("local", "ray")
 

@@ -35,6 +35,7 @@ import numpy as np
 from infuser.core.actions import ActionSpec
 from infuser.core.config import DROP_MODES, PolicyConfig
 from infuser.core.streams import Episode
+from infuser.experiment.cells import Cell
 from infuser.experiment.collection import GridData
 from infuser.experiment.presets import ExperimentPreset, policy_config
 from infuser.experiment.provenance import env_record
@@ -49,24 +50,6 @@ from infuser.sim import envs
 from infuser.sim import seeds as seed_ranges
 from infuser.sim.data import load_episodes
 from infuser.sim.evaluate import evaluate_checkpoint, summarise
-
-
-@dataclasses.dataclass(frozen=True)
-class Cell:
-    """One training run of a grid. `after`: the positions, in the grid's list of
-    cells, of the cells whose weights this one warm-starts from."""
-
-    label: str
-    run_dir: Path
-    model: str
-    T: int
-    steps: int
-    lr: float
-    constant_lr: bool
-    init_from: Path | None = None
-    p_drop: float = 0.0
-    track: bool = True
-    after: tuple[int, ...] = ()
 
 
 @dataclasses.dataclass(frozen=True)
