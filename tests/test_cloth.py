@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from infuser.sim import envs
-from infuser.sim.envs.cloth import BLOCK_HALF, CLOTH_COUNT, CLOTH_SPACING
+from infuser.sim.envs.cloth_scene import BLOCK_HALF, CLOTH_COUNT, CLOTH_SPACING
 from infuser.sim.experts.cloth_expert import ClothExpert
 
 

@@ -9,6 +9,7 @@ import pytest
 
 from infuser.cli import main
 from infuser.core.actions import ActionSpec
+from infuser.lab.ceiling_rollouts import rollouts
 from infuser.lab.diagnose import (
     IMAGE_SHOWS,
     CeilingConfig,
@@ -16,7 +17,6 @@ from infuser.lab.diagnose import (
     dataset_arrays,
     episodes,
     features,
-    rollouts,
     train_ceiling,
 )
 from infuser.sim import envs

@@ -17,20 +17,17 @@ each with `evals.jsonl` and, once complete, `result.json`), and
 resumes whatever was interrupted (training from its checkpoint, evaluations from
 the last step recorded).
 
-One job, a little over 400 lines: a grid's cells, how each trains and is
-evaluated, and the order they run in (its data: `collection`).
+A grid's data are `collection`'s, how one cell trains and is evaluated is
+`training`'s; here are the cells of each protocol and the order they run in.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
-import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
-
-import numpy as np
 
 from infuser.core.actions import ActionSpec
 from infuser.core.config import DROP_MODES, PolicyConfig
@@ -38,14 +35,10 @@ from infuser.core.streams import Episode
 from infuser.experiment.cells import Cell
 from infuser.experiment.collection import GridData
 from infuser.experiment.presets import ExperimentPreset, policy_config
-from infuser.experiment.provenance import env_record
-from infuser.experiment.summary import _check_models, check_drop_modes, final_summary
+from infuser.experiment.summary import _check_models, check_drop_modes
+from infuser.experiment.training import run_cell
 from infuser.learn import runs
 from infuser.learn.atomic import write_json_atomic
-from infuser.learn.checkpoint import read as read_checkpoint
-from infuser.learn.config import TrainConfig
-from infuser.learn.loop import train
-from infuser.learn.schedule import stop_reason
 from infuser.sim import envs
 from infuser.sim import seeds as seed_ranges
 from infuser.sim.data import load_episodes
@@ -144,129 +137,6 @@ class Grid(GridData):
         )
         return [summarise(rolls, cut) for rolls, _ in per_member]
 
-    # -- one training run with evaluations along the way ------------------------
-
-    def _tracked_run(self, cell: Cell, *, wait: bool) -> dict[str, Any]:
-        result_path = cell.run_dir / runs.RESULT
-        if result_path.exists():
-            return json.loads(result_path.read_text())
-        if cell.init_from is not None and not cell.init_from.exists():
-            raise RuntimeError(
-                f"{cell.run_dir} warm-starts from {cell.init_from}, missing."
-            )
-        with runs.hold(cell.run_dir, wait=wait):
-            # Finished by the process this one waited for.
-            if result_path.exists():
-                return json.loads(result_path.read_text())
-            return self._train_and_evaluate(cell)
-
-    def _train_and_evaluate(self, cell: Cell) -> dict[str, Any]:
-        run_dir, model, T, steps = cell.run_dir, cell.model, cell.T, cell.steps
-        init_from, p_drop, track = cell.init_from, cell.p_drop, cell.track
-        result_path = run_dir / runs.RESULT
-        run_dir.mkdir(parents=True, exist_ok=True)
-        e = self.exp
-        tc = TrainConfig(
-            T=T,
-            batch_size=self.proto.batch_size,
-            min_lr=cell.lr,
-            constant_lr=cell.constant_lr,
-            max_steps=steps,
-            eval_every=min(e.eval_every, e.held_out_every),
-            # Often enough that a run cut off (a session's end) loses minutes,
-            # not an evaluation interval; resuming is exact, so results match.
-            checkpoint_every=min(e.eval_every, 1000),
-            seeds=self.seeds,
-            p_drop=p_drop,
-            stop_on=e.stop_on,
-            stall_epochs=e.stall_epochs,
-            stop_epochs=e.stop_epochs,
-            max_seconds=e.budget(finetune=init_from is not None),
-            anneal=e.anneal,
-            total_steps=steps,
-            stored_memory=e.stored_memory,
-            chain=e.chain,
-            hidden=self.hidden,
-            hidden_weight=e.hidden_weight if self.hidden else 0.0,
-        )
-        pc = self.policy_config(model)
-        evals = runs.read_jsonl(run_dir / runs.EVALS, repair=True)
-        done_steps = {r["step"] for r in evals}
-        targets = list(range(e.eval_every, steps + 1, e.eval_every)) if track else []
-        if not targets or targets[-1] != steps:
-            targets.append(steps)
-        t0 = time.perf_counter()
-        for target in targets:
-            if target in done_steps:
-                continue
-            train(
-                run_dir,
-                pc,
-                dataclasses.replace(tc, max_steps=target),
-                self.episodes,
-                resume=True,
-                init_from=init_from,
-                progress=False,
-                env=env_record(self.env, self.meta["env_config"]),
-            )
-            header, _ = read_checkpoint(run_dir / runs.CHECKPOINT)
-            stop = stop_reason(header)
-            if stop is not None:
-                target = int(header["step"])
-            if track and target not in done_steps:
-                self._record_evaluation(run_dir, T, target, evals)
-            if stop is not None:
-                break
-        header, _ = read_checkpoint(run_dir / runs.CHECKPOINT)
-        result: dict[str, Any] = {
-            "model": model,
-            "T": T,
-            "steps": steps,
-            "steps_run": int(header["step"]),
-            "stop": stop_reason(header),
-            "p_drop": p_drop,
-            # Wall time of the invocation that finished the run.
-            "seconds": time.perf_counter() - t0,
-        }
-        if track:
-            evals = sorted(evals, key=lambda r: r["step"])
-            window = evals[-e.window :]
-            per_seed = {
-                k: [
-                    float(np.mean([r["members"][i][f"{k}_mean"] for r in window]))
-                    for i in range(self.seeds)
-                ]
-                for k in ("r_max", "r_sum")
-            }
-            result.update(
-                window_steps=[r["step"] for r in window],
-                per_seed=per_seed,
-                **{
-                    f"{k}_{s}": float(getattr(np, s)(v))
-                    for k, v in per_seed.items()
-                    for s in ("mean", "std")
-                },
-            )
-            if e.final_rollouts:
-                members = self.evaluate(run_dir / runs.CHECKPOINT, T, e.final_rollouts)
-                result["final"] = final_summary(members)
-        write_json_atomic(result_path, result)
-        return result
-
-    def _record_evaluation(
-        self, run_dir: Path, T: int, step: int, evals: list[dict[str, Any]]
-    ) -> None:
-        members = self.evaluate(run_dir / runs.CHECKPOINT, T, self.exp.eval_rollouts)
-        row = {"step": step, "members": members}
-        runs.append_jsonl(run_dir / runs.EVALS, row)
-        evals.append(row)
-        self.log(
-            f"  {run_dir.relative_to(self.dir)} step {step}: r_max "
-            + " ".join(f"{m['r_max_mean']:.3f}" for m in members)
-            + "  r_sum "
-            + " ".join(f"{m['r_sum_mean']:.2f}" for m in members)
-        )
-
     # -- the protocols ---------------------------------------------------------
 
     def throttled_cells(self, models: list[str], Ts: list[int]) -> list[Cell]:
@@ -332,7 +202,7 @@ class Grid(GridData):
         written, resumed when it was interrupted); its result. A cell another
         process is training is waited for, or without `wait` refused (`runs.Busy`)."""
         self.log(cell.label)
-        return self._tracked_run(cell, wait=wait)
+        return run_cell(self, cell, wait=wait)
 
     def run(self, cells: list[Cell], executor: Executor | None = None) -> None:
         """The cells here, or on `executor` (infuser.executors), which starts a

@@ -1,6 +1,5 @@
 """The perception ceiling of a task: behaviour cloning with perfect perception
-(one job, a little over 400 lines: the ceiling's data, network, training and
-rollouts).
+(its closed-loop rollouts: `ceiling_rollouts`).
 
 An MLP is trained by behaviour cloning on what the image shows, read exactly from
 the simulator's privileged state at the time of the last image (Ball-in-Cup: the cup
@@ -22,7 +21,6 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable, Iterator, Sequence
-from typing import Any
 
 import equinox as eqx
 import jax
@@ -35,7 +33,6 @@ from infuser.core.actions import ActionSpec
 from infuser.core.loss import pointwise_loss
 from infuser.core.normalise import Normaliser
 from infuser.core.streams import Episode
-from infuser.sim import envs
 from infuser.sim.data.dataset import complete_indices, read_episode
 
 # Privileged keys of what each environment's image shows.
@@ -66,7 +63,7 @@ class CeilingConfig:
     truncate: int = 0
 
 
-def _shown(env: str) -> tuple[str, ...]:
+def shown_keys(env: str) -> tuple[str, ...]:
     try:
         return IMAGE_SHOWS[env]
     except KeyError:
@@ -81,7 +78,7 @@ def shown_episodes(
 ) -> Iterator[tuple[int, Episode, dict[str, np.ndarray]]]:
     """Each complete episode of the dataset with its privileged arrays, checked
     to hold what the environment's image shows."""
-    keys = _shown(env)
+    keys = shown_keys(env)
     for i in complete_indices(path):
         ep, extras = read_episode(path, i)
         priv = extras["privileged"]
@@ -118,7 +115,7 @@ def dataset_arrays(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(inputs, stored actions, episode number) for every control step of every
     episode; `previous`: with the image before the last (see `features`)."""
-    keys = _shown(env)
+    keys = shown_keys(env)
     xs, us, es = [], [], []
     for i, ep, priv in shown_episodes(path, env):
         K, N = ep.num_steps, ep.samples_per_step
@@ -155,7 +152,7 @@ class _Net(eqx.Module):
         return self.mlp(self.norm.x(f))
 
 
-class _RecurrentNet(eqx.Module):
+class RecurrentCeiling(eqx.Module):
     """The MLP of `_Net` on the inputs and a GRU's state, which has taken in every
     input of the episode so far."""
 
@@ -182,7 +179,7 @@ class _RecurrentNet(eqx.Module):
         return jax.lax.scan(one, h, f)[1]
 
 
-Ceiling = _Net | _RecurrentNet
+Ceiling = _Net | RecurrentCeiling
 
 
 def episodes(
@@ -208,7 +205,7 @@ def _loss(net: _Net, f, u, spec: ActionSpec):
     return jnp.mean(jax.vmap(lambda r, t: pointwise_loss(r, t, spec))(raw, target))
 
 
-def _episode_loss(net: _RecurrentNet, f, u, mask, spec: ActionSpec):
+def _episode_loss(net: RecurrentCeiling, f, u, mask, spec: ActionSpec):
     """Mean loss over the real steps of [E, K] padded episodes: segments that
     start from zero state."""
     h0 = jnp.zeros((f.shape[0], net.cell.hidden_size), f.dtype)
@@ -236,7 +233,7 @@ def train_ceiling(
     if H:
         if episode is None:
             raise ValueError("The recurrent ceiling needs each row's episode.")
-        net = _RecurrentNet(eqx.nn.GRUCell(f.shape[1], H, key=k_cell), mlp, norm)
+        net = RecurrentCeiling(eqx.nn.GRUCell(f.shape[1], H, key=k_cell), mlp, norm)
         data: tuple[np.ndarray, ...] = episodes(f, u, episode)
         if cfg.truncate:
             return _train_truncated(net, data, opt, spec, cfg, seed)
@@ -258,7 +255,7 @@ def train_ceiling(
     return net
 
 
-def _segment_loss(net: _RecurrentNet, h0, f, u, mask, spec: ActionSpec):
+def _segment_loss(net: RecurrentCeiling, h0, f, u, mask, spec: ActionSpec):
     """Mean loss over the real steps of [B, L] segments run from states `h0`
     (constants: stored state), and the state after each step [B, L, H]."""
 
@@ -270,13 +267,13 @@ def _segment_loss(net: _RecurrentNet, h0, f, u, mask, spec: ActionSpec):
 
 
 def _train_truncated(
-    net: _RecurrentNet,
+    net: RecurrentCeiling,
     data: tuple[np.ndarray, ...],
     opt: optax.GradientTransformation,
     spec: ActionSpec,
     cfg: CeilingConfig,
     seed: int,
-) -> _RecurrentNet:
+) -> RecurrentCeiling:
     F, U, mask = data
     E, K = mask.shape
     L, H = cfg.truncate, cfg.recurrent
@@ -329,83 +326,9 @@ def bc_loss(
     """The behaviour-cloning loss of `net` on (inputs, stored actions): beside the
     closed-loop score, a low loss with a low score says the net imitates the data
     by a shortcut that fails once its own actions make the inputs."""
-    if isinstance(net, _RecurrentNet):
+    if isinstance(net, RecurrentCeiling):
         if episode is None:
             raise ValueError("The recurrent ceiling's loss needs each row's episode.")
         F, U, mask = (jnp.asarray(a) for a in episodes(f, u, episode))
         return float(_jitted_episode_loss(net, F, U, mask, spec))
     return float(_jitted_loss(net, jnp.asarray(f), jnp.asarray(u), spec))
-
-
-@eqx.filter_jit
-def _forward(net: Ceiling, h: jax.Array, f: jax.Array) -> tuple[jax.Array, jax.Array]:
-    if isinstance(net, _RecurrentNet):
-        return jax.vmap(net.step)(h, f)
-    return h, jax.vmap(net)(f)
-
-
-def _act(
-    net: Ceiling, h: jax.Array, f: np.ndarray, spec: ActionSpec
-) -> tuple[jax.Array, np.ndarray]:
-    """The next memory [B, H] and stored-form actions (binary dims as 0/1) for a
-    batch of inputs."""
-    h, raw = _forward(net, h, jnp.asarray(f))
-    return h, net.norm.action(raw, spec)
-
-
-def rollouts(
-    net: Ceiling,
-    env: str,
-    env_config: dict[str, Any],
-    seeds: Sequence[int],
-    *,
-    previous: bool = False,
-) -> tuple[np.ndarray, np.ndarray]:
-    """r_max and r_sum of closed-loop rollouts, the environments in lockstep;
-    `previous` as the net was trained (`dataset_arrays`)."""
-    keys = _shown(env)
-    cfg = dict(env_config)
-    if "render" in cfg:
-        cfg["render"] = False  # the MLP never looks at the image
-    es = [envs.make(env, **cfg) for _ in seeds]
-    spec = es[0].action_spec
-    first = [e.reset(seed=int(s)) for e, s in zip(es, seeds, strict=True)]
-    obs = [o for o, _ in first]
-    shown = [[np.asarray(i["privileged"][k]) for k in keys] for _, i in first]
-    before = [list(sh) for sh in shown]
-    has_before = np.zeros(len(es), bool)
-    since = np.zeros(len(es))
-    alive = np.ones(len(es), bool)
-    rewards: list[list[float]] = [[] for _ in es]
-    H = net.cell.hidden_size if isinstance(net, _RecurrentNet) else 0
-    h = jnp.zeros((len(es), H))
-    while alive.any():
-        # Every environment's inputs, finished ones too, so the batch keeps one
-        # shape and the network compiles once.
-        f = features(
-            [np.stack([sh[j] for sh in shown]) for j in range(len(keys))],
-            np.stack([o["x"] for o in obs]),
-            since,
-            [np.stack([sh[j] for sh in before]) for j in range(len(keys))]
-            if previous
-            else None,
-            has_before,
-        )
-        h, acts = _act(net, h, f, spec)
-        acts = spec.for_env(acts)
-        for b in np.flatnonzero(alive):
-            a = acts[b]
-            obs[b], r, term, trunc, info = es[b].step(a)
-            rewards[b].append(float(r))
-            since[b] += 1
-            if obs[b]["image_new"]:
-                before[b], has_before[b] = shown[b], True
-                shown[b] = [np.asarray(info["privileged"][k]) for k in keys]
-                since[b] = 0
-            if term or trunc:
-                alive[b] = False
-    for e in es:
-        e.close()
-    r_max = np.array([max(r) for r in rewards])
-    r_sum = np.array([sum(r) for r in rewards])
-    return r_max, r_sum

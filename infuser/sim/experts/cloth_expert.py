@@ -11,7 +11,8 @@ from typing import Any
 
 import numpy as np
 
-from infuser.sim.envs.cloth import BLOCK_HALF, STEP_LENGTH
+from infuser.sim.envs.cloth import STEP_LENGTH
+from infuser.sim.envs.cloth_scene import BLOCK_HALF
 
 OPEN = np.array([1.0, -1.0])
 CLOSE = np.array([-1.0, 1.0])
