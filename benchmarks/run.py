@@ -51,7 +51,7 @@ from infuser.learn.step import _optimiser, _train_step  # noqa: E402
 from infuser.sim.data import collect_episodes  # noqa: E402
 from infuser.sim.envs import OscillatorConfig  # noqa: E402
 
-MODELS = ("infuser", "sb", "masb", "ndp")
+MODELS = ("infuser", "sb", "masb", "ndp", "act")
 REFERENCE = ("infuser", "sb", "ndp")
 PENALTY = 1e-4
 

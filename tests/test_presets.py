@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 
+from infuser.experiment.collection import field_defaults
 from infuser.experiment.configs import CONFIGS, get_preset, preset_names
 from tests.dump_presets import resolved
 
@@ -22,7 +23,12 @@ def _json(x):
 
 @pytest.mark.parametrize("name", sorted(BEFORE))
 def test_every_old_name_resolves_to_the_same_config(name):
-    assert _json(resolved(name)) == BEFORE[name]
+    # Fields added since daea5ec (ACT's) count at their defaults.
+    before = {
+        env: {**r, "preset": {**field_defaults(), **r["preset"]}}
+        for env, r in BEFORE[name].items()
+    }
+    assert _json(resolved(name)) == before
 
 
 def test_the_code_holds_a_handful_and_every_variant_is_a_commented_file():

@@ -147,3 +147,28 @@ def test_windows_refuse_hidden_state_the_episodes_do_not_hold():
     )
     with pytest.raises(ValueError, match="has 5 rows; expected one at reset"):
         make_windows([short], 4, hidden=("goal",))
+
+
+def test_windows_ahead_are_the_next_actions_then_nan():
+    ep = episode(K=9)
+    w = make_windows([ep], 2, ahead=3)
+    u = np.asarray(ep.actions.values, np.float32).reshape(9, -1)
+    assert w.ahead is not None and w.ahead.shape == (4, 3, u.shape[1])
+    np.testing.assert_array_equal(w.ahead[0], u[2:5])
+    # The last window covers steps 6-7: only step 8 is left after it.
+    np.testing.assert_array_equal(w.ahead[-1][:1], u[8:9])
+    assert np.isnan(w.ahead[-1][1:]).all()
+    np.testing.assert_array_equal(w.take(np.array([0])).ahead, w.ahead[:1])
+
+
+def test_delayed_windows_run_from_the_stamp_and_score_from_arrival():
+    ep = episode(K=9)
+    w = make_windows([ep], 2, delay=3)
+    u = np.asarray(ep.actions.values, np.float32).reshape(9, -1)
+    # Starts every T = 2 steps, each 5 steps long: 0, 2, 4.
+    assert w.u.shape == (3, 5, u.shape[1]) and w.tau.shape[1] == 4 * 3 + 1
+    assert np.isnan(w.u[:, :3]).all()
+    np.testing.assert_array_equal(w.u[1, 3:], u[5:7])
+    np.testing.assert_allclose(w.tau[0, -1], 4.0)
+    with pytest.raises(ValueError, match="delay must be >= 0"):
+        make_windows([ep], 2, delay=-1)

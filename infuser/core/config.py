@@ -12,9 +12,17 @@ from infuser.core.actions import ActionSpec
 from infuser.core.interpolation import KINDS
 from infuser.core.solvers import REAL_STABILITY, SOLVERS
 
-# The four policies: each name's class is in policies.POLICIES, its display name here.
-MODEL_NAMES = {"infuser": "InFuser", "sb": "SB", "masb": "MA-SB", "ndp": "NDP"}
+# The policies: each name's class is in policies.POLICIES, its display name here.
+# The paper's four are the HCT policies; ACT is today's action-chunking baseline.
+MODEL_NAMES = {
+    "infuser": "InFuser",
+    "sb": "SB",
+    "masb": "MA-SB",
+    "ndp": "NDP",
+    "act": "ACT",
+}
 MODELS = tuple(MODEL_NAMES)
+PAPER_MODELS = ("infuser", "sb", "masb", "ndp")
 MEMORY_CELLS = ("map", "gru")
 # What happens when a due image does not come: "stale" restarts the interval on the
 # last image (the paper's policy), "continue" keeps integrating the latent.
@@ -50,6 +58,44 @@ class NDPConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class ACTConfig:
+    """ACT (Zhao et al. 2023) at a CPU's size. LeRobot's defaults, for scale:
+    chunk 100, width 512, 8 heads, feed-forward 3200, 4 encoder layers, 1 decoder
+    layer, 4 CVAE-encoder layers, latent 32, KL weight 10; the paper's ensemble
+    coefficient is 0.01. At these widths and BiC's `cpu-converged-b64` encoder
+    ACT has 96,100 parameters against InFuser's 56,596 (1.7x; the encoder is
+    45,040 of each), so the comparison is of architectures, not sizes."""
+
+    chunk: int = 16  # k: actions per query, at the control rate
+    width: int = 32
+    heads: int = 4
+    feedforward: int = 64
+    encoder_layers: int = 2
+    decoder_layers: int = 1
+    vae_layers: int = 2
+    latent: int = 16
+    kl_weight: float = 10.0
+    # Temporal ensembling: each step's action is the average of every chunk that
+    # covers it, weighted exp(-m i) with i = 0 the oldest. None: plain chunks,
+    # each executed whole before the next is taken.
+    ensemble: float | None = 0.01
+
+    def __post_init__(self) -> None:
+        sizes = (self.chunk, self.width, self.heads, self.feedforward, self.latent)
+        if min(sizes) < 1 or min(self.encoder_layers, self.decoder_layers) < 1:
+            raise ValueError(f"ACTConfig sizes must be >= 1, got {self}.")
+        if self.vae_layers < 1 or self.width % self.heads:
+            raise ValueError(
+                f"ACTConfig needs vae_layers >= 1 and width divisible by heads, "
+                f"got {self}."
+            )
+        if self.kl_weight < 0 or (self.ensemble is not None and self.ensemble < 0):
+            raise ValueError(
+                f"ACTConfig kl_weight and ensemble must be >= 0, got {self}."
+            )
+
+
+@dataclasses.dataclass(frozen=True)
 class PolicyConfig:
     model: str
     image_shape: tuple[int, int, int]
@@ -66,6 +112,7 @@ class PolicyConfig:
     solver: str = "rk4"
     substeps: int = 1
     ndp: NDPConfig = NDPConfig()
+    act: ACTConfig = ACTConfig()
     # The hybrid reset with memory: at an image arrival the new interval's context
     # is the image embedding and a `memory`-wide summary of the previous interval's
     # final latent, so z_o(0) = F_o(z_s, x(0), z_prev). 0 is the paper's reset,
@@ -80,6 +127,12 @@ class PolicyConfig:
     # linear head learns to read from the memory each interval passes on: a
     # training signal only, as the policy acts on the memory, never on the head.
     hidden: int = 0
+
+    @property
+    def actions_ahead(self) -> int:
+        """How many expert actions past its window each training window needs:
+        ACT's chunk of the window's last query runs k - 1 steps beyond it."""
+        return self.act.chunk - 1 if self.model == "act" else 0
 
     @property
     def context_dim(self) -> int:
@@ -102,6 +155,11 @@ class PolicyConfig:
             )
         if self.model not in MODELS:
             raise ValueError(f"Unknown model {self.model!r}; expected one of {MODELS}.")
+        if self.model == "act" and self.memory:
+            raise ValueError(
+                "ACT carries its pending chunks from step to step itself; it takes "
+                f"no PolicyConfig.memory, got {self.memory}."
+            )
         if self.interpolation not in KINDS:
             raise ValueError(
                 f"Unknown interpolation {self.interpolation!r}; "
@@ -128,6 +186,8 @@ class PolicyConfig:
         d["action"] = ActionSpec(**d["action"])
         d["encoder"] = EncoderConfig(**d["encoder"])
         d["ndp"] = NDPConfig(**d["ndp"])
+        # Checkpoints from before ACT have no "act" field.
+        d["act"] = ACTConfig(**d.get("act", {}))
         if "depth" in d:  # its name before equinox's `depth` (layers - 1) clashed
             d["layers"] = d.pop("depth")
         return cls(**d)

@@ -16,6 +16,7 @@ from jaxtyping import Array, Float, Scalar
 from infuser.core.actions import ActionSpec
 from infuser.core.policies import (
     AbstractPolicy,
+    StepPolicy,
     embed,
     embed_batch,
     flow_passing_memory,
@@ -64,10 +65,12 @@ def window_loss_embedded(
     x: Float[Array, "K n"],
     u: Float[Array, "T m"],
     memory: Float[Array, " mem"] | None = None,
+    key: Array | None = None,
 ) -> Scalar:
     """`window_loss` from the window image's embedding (and, for a policy with
-    memory, what the interval before passed on)."""
-    return window_loss_and_memory(policy, z_s, tau, x, u, memory)[0]
+    memory, what the interval before passed on). `key`: the randomness of a
+    policy whose loss samples (ACT's CVAE); the others take none."""
+    return window_loss_and_memory(policy, z_s, tau, x, u, memory, key)[0]
 
 
 def window_loss_and_memory(
@@ -77,14 +80,26 @@ def window_loss_and_memory(
     x: Float[Array, "K n"],
     u: Float[Array, "T m"],
     memory: Float[Array, " mem"] | None = None,
+    key: Array | None = None,
 ) -> tuple[Scalar, Float[Array, " mem"]]:
-    """`window_loss_embedded` and the memory the window passes on, from one solve."""
+    """`window_loss_embedded` and the memory the window passes on, from one solve.
+    A `StepPolicy` brings its own loss and passes nothing on in training."""
+    if isinstance(policy, StepPolicy):
+        loss = policy.window_loss(z_s, tau, x, u, key)
+        return loss, jnp.zeros((0,), z_s.dtype)
     spec = policy.config.action
-    target = policy.norm.u(u)
+    # NaN rows have no target (Delayed-BC's, before the image arrives): a piece
+    # of the interpolant counts where both its ends are real. The integral is
+    # then averaged over the real rows, as over all T without NaN.
+    real = jnp.all(jnp.isfinite(u), axis=1)
+    target = policy.norm.u(jnp.where(real[:, None], u, 0.0))
     T = u.shape[0]
 
     def integrand(raw, t):
-        return pointwise_loss(raw, linear_interpolant(target, t), spec)
+        k = jnp.clip(jnp.floor(t), 0, max(T - 2, 0)).astype(jnp.int32)
+        counts = real[k] & real[jnp.minimum(k + 1, T - 1)]
+        loss = pointwise_loss(raw, linear_interpolant(target, t), spec)
+        return jnp.where(counts, loss, 0.0)
 
     outs, integral, passed = flow_passing_memory(
         policy, z_s, tau, x, integrand=integrand, memory=memory
@@ -92,7 +107,7 @@ def window_loss_and_memory(
     if T == 1:
         # The integral over [0, 0] is empty; its limit as an average is l at tau=0.
         return pointwise_loss(outs[0], target[0], spec), passed
-    return integral / T, passed
+    return integral / jnp.sum(real), passed
 
 
 def batch_loss(
@@ -120,11 +135,14 @@ def batch_loss_embedded(
     *,
     penalty_weight: float | Array,
     memory: Float[Array, "B mem"] | None = None,
+    key: Array | None = None,
 ) -> Scalar:
-    """`batch_loss` from the images' embeddings."""
+    """`batch_loss` from the images' embeddings; `key` split over the windows."""
+    B = u.shape[0]
     if memory is None:
-        memory = jnp.zeros((u.shape[0], policy.config.memory), z_s.dtype)
-    losses = eqx.filter_vmap(window_loss_embedded, in_axes=(None, 0, 0, 0, 0, 0))(
-        policy, z_s, tau, x, u, memory
+        memory = jnp.zeros((B, policy.config.memory), z_s.dtype)
+    keys = None if key is None else jax.random.split(key, B)
+    losses = eqx.filter_vmap(window_loss_embedded, in_axes=(None, 0, 0, 0, 0, 0, 0))(
+        policy, z_s, tau, x, u, memory, keys
     )
     return jnp.mean(losses) + penalty_weight * policy.penalty()

@@ -95,6 +95,8 @@ class Normaliser(eqx.Module):
         """From flat samples: inputs x [M, n], stored actions u [M, m] and pixels
         [P, C] in [0, 1]; without pixels the image scaling is the identity."""
         u = u[:, : action.continuous]
+        # Rows with no target (NaN: Delayed-BC's, before the image arrives).
+        u = u[np.isfinite(u).all(axis=1)]
         if pixels is None:
             image_mean, image_std = jnp.zeros(1), jnp.ones(1)
         else:

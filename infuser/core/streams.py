@@ -174,6 +174,9 @@ class Windows:
     # The episode's hidden parameters at each window's start (make_windows'
     # `hidden`), flattened in order. None: not asked for.
     hidden: Float[np.ndarray, "B p"] | None = None
+    # The expert's actions after each window (make_windows' `ahead`), NaN past
+    # its episode's end: the targets of a chunk that runs beyond the window.
+    ahead: Float[np.ndarray, "B a m"] | None = None
 
     def __post_init__(self) -> None:
         # Where training's inputs are checked: the policy's compiled programs do
@@ -219,6 +222,7 @@ class Windows:
             u=self.u[idx],
             prev=prev,
             hidden=None if self.hidden is None else self.hidden[idx],
+            ahead=None if self.ahead is None else self.ahead[idx],
         )
 
 
@@ -251,6 +255,8 @@ def make_windows(
     p_drop: float = 0.0,
     rng: np.random.Generator | None = None,
     hidden: Sequence[str] = (),
+    ahead: int = 0,
+    delay: int = 0,
 ) -> Windows:
     """Cut episodes into non-overlapping windows of T control steps.
 
@@ -260,10 +266,18 @@ def make_windows(
     image is dropped with that probability (never an episode's first), and the
     window reuses the last delivered one as if it were new, as the paper does.
     `hidden` names privileged arrays of the episodes (`Episode.privileged`) whose
-    values at each window's start become `Windows.hidden`.
+    values at each window's start become `Windows.hidden`; with `ahead`, the
+    expert's next `ahead` actions after each window become `Windows.ahead`.
+
+    With `delay` d (Delayed-BC: each image reaches the policy d control steps
+    after it was taken), a window runs T + d steps from its image's stamp, and
+    its first d actions are NaN: the interval in progress acts until the image
+    arrives, so this interval's own actions count only from then on.
     """
     if not isinstance(T, int | np.integer) or T < 1:
         raise ValueError(_T_BAD.format(T=T))
+    if ahead < 0 or delay < 0:
+        raise ValueError(f"ahead and delay must be >= 0, got {ahead} and {delay}.")
     if p_drop and rng is None:
         raise ValueError("p_drop > 0 needs an explicit `rng` so drops are repeatable.")
     ns = sorted({ep.samples_per_step for ep in episodes})
@@ -271,9 +285,11 @@ def make_windows(
         raise ValueError(_N_MIX.format(ns=ns))
     images, ages, taus, xs, prev, hid = [], [], [], [], [], []
     us: list[np.ndarray] = []
+    later: list[np.ndarray] = []
     for e, ep in enumerate(episodes):
         N = ep.samples_per_step
-        starts = np.arange(0, ep.num_steps - T + 1, T)
+        L = T + delay  # control steps a window runs from its image
+        starts = np.arange(0, ep.num_steps - L + 1, T)
         if starts.size == 0:
             continue
         if hidden:
@@ -294,17 +310,24 @@ def make_windows(
                 last_delivered = int(avail[-1])
             if last_delivered is None:
                 raise ValueError(_NO_FIRST_IMAGE.format(e=e))
-            lo, hi = s * N, (s + T - 1) * N + 1
+            lo, hi = s * N, (s + L - 1) * N + 1
             t0 = t_all[lo]
             images.append(ep.images.values[last_delivered])
             ages.append(s - img_steps[last_delivered])
             taus.append((t_all[lo:hi] - t0) / ep.control_dt)
             xs.append(x_all[lo:hi])
             prev.append(len(us) - 1 if w else -1)
-            us.append(u_all[s : s + T])
+            u = u_all[s : s + L].copy()
+            u[:delay] = np.nan
+            us.append(u)
+            if ahead:
+                rows = np.full((ahead, u_all.shape[1]), np.nan, np.float32)
+                after = u_all[s + L : s + L + ahead]
+                rows[: len(after)] = after
+                later.append(rows)
     if not us:
         k = min((ep.num_steps for ep in episodes), default=0)
-        raise ValueError(_NO_WINDOWS.format(T=T, k=k))
+        raise ValueError(_NO_WINDOWS.format(T=T + delay, k=k))
     return Windows(
         image=np.stack(images),
         image_age=np.asarray(ages, np.int64),
@@ -313,6 +336,7 @@ def make_windows(
         u=np.stack(us).astype(np.float32),
         prev=np.asarray(prev, np.int64),
         hidden=np.concatenate(hid).astype(np.float32) if hidden else None,
+        ahead=np.stack(later) if ahead else None,
     )
 
 

@@ -53,7 +53,8 @@ class GridData:
         path = self.dir / runs.PRESET
         mine = json.loads(json.dumps(dataclasses.asdict(self.exp)))
         if path.exists():
-            theirs = json.loads(path.read_text())
+            # A field added since the grid began, at its default, is no change.
+            theirs = {**field_defaults(), **json.loads(path.read_text())}
             differ = sorted(
                 k for k in mine.keys() | theirs.keys() if mine.get(k) != theirs.get(k)
             )
@@ -145,3 +146,14 @@ class GridData:
 
     def t0_dir(self, model: str) -> Path:
         return runs.throttled(self.dir, model, self.proto.Ts[0])
+
+
+def field_defaults() -> dict[str, Any]:
+    """Each ExperimentPreset field that has a default, at it, as JSON."""
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(ExperimentPreset):
+        if f.default is not dataclasses.MISSING:
+            out[f.name] = f.default
+        elif f.default_factory is not dataclasses.MISSING:
+            out[f.name] = f.default_factory()
+    return json.loads(json.dumps(out))

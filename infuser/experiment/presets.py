@@ -10,7 +10,12 @@ from collections.abc import Mapping
 from typing import Any
 
 from infuser.core.actions import ActionSpec
-from infuser.core.config import PolicyConfig, ndp_stable_substeps, policy_preset
+from infuser.core.config import (
+    ACTConfig,
+    PolicyConfig,
+    ndp_stable_substeps,
+    policy_preset,
+)
 from infuser.core.streams import Episode, hidden_width
 from infuser.sim import envs
 
@@ -92,6 +97,8 @@ class ExperimentPreset:
     # widths are paid for once an interval (fusion) or once a sample (decoder).
     latent: int | None = None
     memory: int = 0  # PolicyConfig.memory: the hybrid reset with memory
+    # The ACTConfig fields this preset changes, for the grid's ACT runs.
+    act: Mapping[str, Any] = dataclasses.field(default_factory=dict)
     memory_cell: str = "map"  # PolicyConfig.memory_cell
     stored_memory: bool = False  # TrainConfig.stored_memory
     chain: int = 0  # TrainConfig.chain
@@ -356,4 +363,7 @@ def policy_config(
         )
     if exp.latent is not None:
         pc = dataclasses.replace(pc, fusion_out=exp.latent)
+    if model == "act":
+        # ACT's memory is its buffer of pending chunks, which it keeps itself.
+        pc = dataclasses.replace(pc, act=ACTConfig(**exp.act), memory=0, hidden=0)
     return pc

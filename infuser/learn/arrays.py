@@ -52,7 +52,13 @@ class _Arrays:
         if hidden is not None:
             assert windows.hidden is not None
             targets = ((windows.hidden - hidden[0]) / hidden[1]).astype(np.float32)
-        return _Arrays(image, windows.tau, windows.x, windows.u, prev, targets)
+        # A chunking policy's targets run on past the window (`Windows.ahead`).
+        u = (
+            windows.u
+            if windows.ahead is None
+            else np.concatenate([windows.u, windows.ahead], axis=1)
+        )
+        return _Arrays(image, windows.tau, windows.x, u, prev, targets)
 
     def gather(
         self, idx: np.ndarray, received: np.ndarray | None = None

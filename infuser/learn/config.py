@@ -65,6 +65,10 @@ class TrainConfig:
     # (the privileged targets of Rapid Motor Adaptation, Kumar et al. 2021).
     hidden: tuple[str, ...] = ()
     hidden_weight: float = 0.0
+    # Delayed-BC: each image reaches the policy this many control steps after it
+    # was taken. A window runs T + delay steps from its image's stamp and is
+    # scored from the image's arrival on (`make_windows`' delay).
+    delay: int = 0
 
     @property
     def per_step(self) -> int:
@@ -93,6 +97,10 @@ class TrainConfig:
             or (self.chain > 0 and self.hidden_weight > 0),
             "hidden_weight > 0 only with hidden": self.hidden_weight == 0
             or bool(self.hidden),
+            "delay >= 0": self.delay >= 0,
+            "delay == 0 with stored_memory (chains of delayed windows overlap)": (
+                self.delay == 0 or not self.stored_memory
+            ),
         }
         bad = [k for k, ok in checks.items() if not ok]
         if bad:

@@ -70,6 +70,7 @@ class _Feed:
         self.cfg, self.episodes, self.windows, self.mesh = cfg, episodes, windows, mesh
         self.pool = policy_cfg.encoder.pool
         self.memory_width = policy_cfg.memory
+        self.ahead = policy_cfg.actions_ahead
         # The hidden parameters' mean and scale over the training windows: the
         # head's targets are standardised, so each weighs alike whatever its unit.
         self.hidden = None
@@ -100,7 +101,13 @@ class _Feed:
             if cfg.p_drop:
                 rng = np.random.default_rng([cfg.seed, 11, epoch])
                 w = make_windows(
-                    self.episodes, cfg.T, p_drop=cfg.p_drop, rng=rng, hidden=cfg.hidden
+                    self.episodes,
+                    cfg.T,
+                    p_drop=cfg.p_drop,
+                    rng=rng,
+                    hidden=cfg.hidden,
+                    ahead=self.ahead,
+                    delay=cfg.delay,
                 )
             self._arrays[key] = _Arrays.of(
                 w, self.pool, memory=self.memory_width > 0, hidden=self.hidden

@@ -116,8 +116,13 @@ def train(
             "stop_on='test' needs held-out episodes: set test_fraction > 0 and "
             f"give more than one episode (got {len(episodes)})."
         )
-    base_windows = make_windows(train_eps, cfg.T, hidden=cfg.hidden)
-    test_windows = make_windows(test_eps, cfg.T) if test_eps else None
+    ahead, delay = policy_cfg.actions_ahead, cfg.delay
+    base_windows = make_windows(
+        train_eps, cfg.T, hidden=cfg.hidden, ahead=ahead, delay=delay
+    )
+    test_windows = (
+        make_windows(test_eps, cfg.T, ahead=ahead, delay=delay) if test_eps else None
+    )
     width = 0 if base_windows.hidden is None else base_windows.hidden.shape[1]
     if policy_cfg.hidden != width:
         raise ValueError(
@@ -154,6 +159,7 @@ def train(
     if step:
         feed.resume_received(run_dir / runs.RECEIVED, step, models)
     steps_per_epoch = feed.steps_per_epoch
+    sample_key = jax.random.key(cfg.seed + 1_000_003)
 
     bar = Progress(
         TextColumn("[bold]{task.description}"),
@@ -194,6 +200,10 @@ def train(
                 cfg.penalty_weight,
                 *batch,
                 loss=loss_of,
+                # A loss that samples (ACT's CVAE) draws from this, per step, so
+                # a resumed run draws the same; the others ignore it. Chains are
+                # for policies with memory, whose losses never sample.
+                key=None if cfg.chain else jax.random.fold_in(sample_key, step),
             )
             # The step runs asynchronously: gather the next batch meanwhile. With
             # stored memory that batch starts from what this step's windows

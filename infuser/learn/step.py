@@ -31,6 +31,7 @@ def ensemble_loss(
     *previous: Array,
     penalty_weight: float | Array,
     pooled: bool = False,
+    key: Array | None = None,
 ) -> tuple[Array, Float[Array, " E"], Float[Array, "E B mem"] | None]:
     """The sum of every member's `batch_loss` on its own batch, the losses, and
     with memory the memory each window received ([E, B, mem]; else None).
@@ -40,19 +41,22 @@ def ensemble_loss(
     and whether it exists (`_Arrays.gather`), and with stored memory what the
     predecessor received. The predecessor runs from that memory (else zero) and
     passes its memory on, so the gradient reaches the memory through one
-    interval: truncated backpropagation through time, one interval deep."""
+    interval: truncated backpropagation through time, one interval deep.
+
+    `key`: randomness for a policy whose loss samples (ACT), one per member."""
     # The encoder is unrolled over members: vmapping a convolution over weight sets
     # makes XLA:CPU run it as a grouped convolution, about 3x slower than one
     # batched NHWC convolution per member. The rest (small matmuls) is vmapped.
     z_s = _embedded(models, image, pooled)
     if not previous:
+        keys = None if key is None else jax.random.split(key, tau.shape[0])
 
-        def one(model, z, t, xx, uu):
+        def one(model, z, t, xx, uu, k):
             return batch_loss_embedded(
-                model, z, t, xx, uu, penalty_weight=penalty_weight
+                model, z, t, xx, uu, penalty_weight=penalty_weight, key=k
             )
 
-        losses = eqx.filter_vmap(one)(models, z_s, tau, x, u)
+        losses = eqx.filter_vmap(one)(models, z_s, tau, x, u, keys)
         return jnp.sum(losses), losses, None
     prev_image, prev_tau, prev_x, has_prev, *stored = previous
     z_prev = _embedded(models, prev_image, pooled)
@@ -96,13 +100,19 @@ def _passed_on(model, zp, tp, xp, has, got) -> Float[Array, "B mem"]:
 
 
 @eqx.filter_jit
-def _train_step(models, opt_state, lr, penalty_weight, *batch, loss=ensemble_loss):
+def _train_step(
+    models, opt_state, lr, penalty_weight, *batch, loss=ensemble_loss, key=None
+):
     """One step of every member on `batch` for `loss` (`ensemble_loss` or
     `chain_loss`); images already pooled by the encoder's factor. Also returns
-    the memory each window received (None without memory)."""
+    the memory each window received (None without memory). `key`: the step's
+    randomness, for a loss that samples (ACT's, through `ensemble_loss`)."""
+    extra = {} if key is None else {"key": key}
 
     def total(models):
-        t, losses, m = loss(models, *batch, penalty_weight=penalty_weight, pooled=True)
+        t, losses, m = loss(
+            models, *batch, penalty_weight=penalty_weight, pooled=True, **extra
+        )
         return t, (losses, m)
 
     (_, (loss, m)), grads = eqx.filter_value_and_grad(total, has_aux=True)(models)

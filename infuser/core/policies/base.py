@@ -1,6 +1,7 @@
-"""The HCT contract every policy shares, and the one integrator they all run on.
+"""The contract every policy shares, and the one integrator the HCT policies run on.
 
-A policy is an image encoder plus three maps over a latent `state`:
+An HCT policy (`IntervalPolicy`) is an image encoder plus three maps over a latent
+`state`:
 
 - `initial_state(z_s, x0)`: the state at tau = 0 from the image embedding and the
   first high-rate sample (so u(0) depends on (s, x(0)) only),
@@ -15,8 +16,13 @@ for an episode's first interval): the hybrid reset with memory.
 
 `advance` integrates one control interval piece by piece, one solver step per piece
 (or `substeps`), so no step straddles a kink of the per-interval path. `flow` is
-nothing but `advance` scanned over a window's intervals, and the online form calls
-the same `advance` one interval at a time, which is why both give the same actions.
+nothing but `advance` scanned over a window's intervals, and the online form
+(`online`) calls the same `advance` one interval at a time, which is why both give
+the same actions.
+
+A `StepPolicy` (ACT) acts only at control steps and brings its own online form and
+window; the functions here hand them to it, so every caller (training, the
+evaluator, the controller) takes either kind the same way.
 """
 
 from __future__ import annotations
@@ -32,7 +38,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float, Scalar
 
 from infuser.core.config import PolicyConfig
-from infuser.core.interpolation import PiecewisePath, interval_path, window_paths
+from infuser.core.interpolation import PiecewisePath, window_paths
 from infuser.core.nn import ImageEncoder
 from infuser.core.normalise import Normaliser
 from infuser.core.policies._common import Fusion
@@ -43,10 +49,32 @@ State = Any  # a PyTree of arrays; its structure is the policy's own
 Integrand = Callable[[Array, Array], Scalar]
 
 
+class OnlineState(eqx.Module):
+    """What the online form carries between control steps."""
+
+    z_s: Float[Array, " e"]
+    memory: Float[Array, " mem"]  # what this interval started with
+    state: Any
+    last_tau: Scalar
+    last_x: Float[Array, " n"]
+
+
 class AbstractPolicy(eqx.Module):
+    """What every policy has: an image encoder, a normaliser and its config."""
+
     config: eqx.AbstractVar[PolicyConfig]
     encoder: eqx.AbstractVar[ImageEncoder]
     norm: eqx.AbstractVar[Normaliser]
+
+    @abc.abstractmethod
+    def penalty(self) -> Scalar:
+        """Weight regulariser added to the training loss (l2 of the CDE field)."""
+
+
+class IntervalPolicy(AbstractPolicy):
+    """An HCT policy: its latent runs over each image's interval in continuous
+    time, on the maps below and the integrator of this module."""
+
     fusion: eqx.AbstractVar[Fusion]
 
     @abc.abstractmethod
@@ -75,9 +103,56 @@ class AbstractPolicy(eqx.Module):
     ) -> Float[Array, " d"]:
         """z_o at X: what the interval passes on through the memory."""
 
+
+class StepPolicy(AbstractPolicy):
+    """A policy that acts only at control steps (ACT). It steps its own online
+    form and window; what it carries from step to step, across images too, is
+    its "memory", which the runtime passes on as it does an HCT policy's."""
+
     @abc.abstractmethod
-    def penalty(self) -> Scalar:
-        """Weight regulariser added to the training loss (l2 of the CDE field)."""
+    def restart(
+        self, z_s: Float[Array, " e"], x0: Float[Array, " n"], memory: Array | None
+    ) -> tuple[OnlineState, Float[Array, " out"]]:
+        """`online_restart`: an image's first action."""
+
+    @abc.abstractmethod
+    def step(
+        self, carry: OnlineState, tau: Float[Array, " M"], x: Float[Array, "M n"]
+    ) -> tuple[OnlineState, Float[Array, " out"]]:
+        """`online_step`: the next control step's action."""
+
+    @abc.abstractmethod
+    def passes_on(self, carry: OnlineState) -> Array:
+        """`online_memory`: what the next interval starts from."""
+
+    @abc.abstractmethod
+    def window(
+        self,
+        z_s: Float[Array, " e"],
+        tau: Float[Array, " K"],
+        x: Float[Array, "K n"],
+        memory: Array | None,
+    ) -> tuple[Float[Array, "T out"], Array]:
+        """A window's T actions as the online form gives them, and its memory."""
+
+    @abc.abstractmethod
+    def window_loss(
+        self,
+        z_s: Float[Array, " e"],
+        tau: Float[Array, " K"],
+        x: Float[Array, "K n"],
+        u: Array,
+        key: Array | None,
+    ) -> Scalar:
+        """The policy's own behaviour-cloning loss of a window."""
+
+
+def interval_policy(policy: AbstractPolicy) -> IntervalPolicy:
+    if not isinstance(policy, IntervalPolicy):
+        raise TypeError(
+            f"{type(policy).__name__} is neither an IntervalPolicy nor a StepPolicy."
+        )
+    return policy
 
 
 def embed(policy: AbstractPolicy, image: Array) -> Float[Array, " e"]:
@@ -95,7 +170,7 @@ def embed_batch(
 
 
 def context(
-    policy: AbstractPolicy,
+    policy: IntervalPolicy,
     z_s: Float[Array, " e"],
     memory: Float[Array, " mem"] | None = None,
 ) -> Float[Array, " c"]:
@@ -108,14 +183,16 @@ def context(
     return jnp.concatenate([z_s, memory])
 
 
-def _x0_state(policy: AbstractPolicy, z_s: Array, x0: Array) -> tuple[State, Array]:
+def start_interval(
+    policy: IntervalPolicy, z_s: Array, x0: Array
+) -> tuple[State, Array]:
     state = policy.initial_state(z_s, x0)
     X0 = jnp.concatenate([x0, jnp.zeros(1, x0.dtype)])
     return state, policy.readout(z_s, state, X0)
 
 
 def advance(
-    policy: AbstractPolicy,
+    policy: IntervalPolicy,
     z_s: Float[Array, " e"],
     state: State,
     path: PiecewisePath,
@@ -265,6 +342,15 @@ def flow_passing_memory(
     """`flow_embedded` and `passed_memory` of one window from one solve, for a
     chain of windows that both scores a window and passes its memory on (a
     policy without memory passes on nothing: an empty memory)."""
+    if isinstance(policy, StepPolicy):
+        if integrand is not None:
+            raise TypeError(
+                f"{type(policy).__name__} acts at control steps: it has no "
+                "continuous-time output to integrate; its loss is its own."
+            )
+        outs, passed = policy.window(z_s, tau, x, memory)
+        return outs, jnp.zeros(()), passed
+    policy = interval_policy(policy)
     if memory is None:
         memory = jnp.zeros((policy.config.memory,), z_s.dtype)
     outs, total, latent = _run(policy, context(policy, z_s, memory), tau, x, integrand)
@@ -272,7 +358,7 @@ def flow_passing_memory(
 
 
 def _run(
-    policy: AbstractPolicy,
+    policy: IntervalPolicy,
     c: Float[Array, " c"],
     tau: Float[Array, " K"],
     x: Float[Array, "K n"],
@@ -291,7 +377,7 @@ def _run(
             f"A window needs (T-1) * N + 1 samples for N={N}, got {tau.shape[0]}."
         )
     xn = policy.norm.x(x)
-    state, u0 = _x0_state(policy, c, xn[0])
+    state, u0 = start_interval(policy, c, xn[0])
     X_end = jnp.concatenate([xn[-1], tau[-1:]])
     if tau.shape[0] == 1:
         return u0[None], jnp.zeros(()), policy.latent(c, state, X_end)
@@ -305,62 +391,3 @@ def _run(
     (state, total), us = jax.lax.scan(interval, (state, jnp.zeros(())), paths)
     outs = jnp.concatenate([u0[None], us], axis=0)
     return outs, total, policy.latent(c, state, X_end)
-
-
-class OnlineState(eqx.Module):
-    """What the online form carries between control steps."""
-
-    z_s: Float[Array, " e"]
-    memory: Float[Array, " mem"]  # what this interval started with
-    state: Any
-    last_tau: Scalar
-    last_x: Float[Array, " n"]
-
-
-def online_start(
-    policy: AbstractPolicy, image: Array, x0: Float[Array, " n"]
-) -> tuple[OnlineState, Float[Array, " out"]]:
-    """Begin an episode's first interval on an image: the state at tau = 0, u(0)."""
-    return online_restart(policy, embed(policy, image), x0)
-
-
-def online_restart(
-    policy: AbstractPolicy,
-    z_s: Float[Array, " e"],
-    x0: Float[Array, " n"],
-    memory: Float[Array, " mem"] | None = None,
-) -> tuple[OnlineState, Float[Array, " out"]]:
-    """Begin an interval on an already embedded image (a stale one, after a drop),
-    with the memory the previous interval passed on (`online_memory`; none at an
-    episode's start)."""
-    if memory is None:
-        memory = jnp.zeros((policy.config.memory,), z_s.dtype)
-    xn = policy.norm.x(x0)
-    state, u0 = _x0_state(policy, context(policy, z_s, memory), xn)
-    return OnlineState(z_s, memory, state, jnp.zeros(()), xn), u0
-
-
-def online_memory(policy: AbstractPolicy, carry: OnlineState) -> Float[Array, " mem"]:
-    """The memory the interval in `carry` passes on, from its latent at the last
-    action it stepped to (as `passed_memory` of the same samples)."""
-    c = context(policy, carry.z_s, carry.memory)
-    X = jnp.concatenate([carry.last_x, carry.last_tau[None]])
-    return policy.fusion.memory(policy.latent(c, carry.state, X), carry.memory)
-
-
-def online_step(
-    policy: AbstractPolicy,
-    carry: OnlineState,
-    tau: Float[Array, " M"],
-    x: Float[Array, "M n"],
-) -> tuple[OnlineState, Float[Array, " out"]]:
-    """Advance over one control interval given the samples that arrived in it
-    (`tau` relative to the last image, strictly after the previous action's time;
-    the last one at the new action's time). Returns the new carry and the output."""
-    xn = policy.norm.x(x)
-    taus = jnp.concatenate([carry.last_tau[None], tau])
-    xs = jnp.concatenate([carry.last_x[None], xn])
-    path = interval_path(policy.config.interpolation, taus, xs)
-    c = context(policy, carry.z_s, carry.memory)
-    state, _, u = advance(policy, c, carry.state, path)
-    return OnlineState(carry.z_s, carry.memory, state, tau[-1], xn[-1]), u

@@ -15,10 +15,10 @@ from infuser.core.config import PolicyConfig
 from infuser.core.nn import ImageEncoder, mlp
 from infuser.core.normalise import Normaliser
 from infuser.core.policies._common import Fusion, decoder, latent_dim
-from infuser.core.policies.base import AbstractPolicy
+from infuser.core.policies.base import IntervalPolicy
 
 
-class InFuser(AbstractPolicy):
+class InFuser(IntervalPolicy):
     config: PolicyConfig = eqx.field(static=True)
     encoder: ImageEncoder
     norm: Normaliser

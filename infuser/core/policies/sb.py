@@ -11,10 +11,10 @@ from infuser.core.config import PolicyConfig
 from infuser.core.nn import ImageEncoder
 from infuser.core.normalise import Normaliser
 from infuser.core.policies._common import Fusion, decoder
-from infuser.core.policies.base import AbstractPolicy
+from infuser.core.policies.base import IntervalPolicy
 
 
-class SB(AbstractPolicy):
+class SB(IntervalPolicy):
     config: PolicyConfig = eqx.field(static=True)
     encoder: ImageEncoder
     norm: Normaliser
