@@ -275,9 +275,15 @@ def _drive(ctrl, images, x, N, steps, arrive):
 
 
 @pytest.mark.parametrize("drop_mode", ["continue", "stale"])
-@pytest.mark.parametrize("memory", [0, 4])
-def test_a_late_image_starts_at_its_stamp_and_catches_up(drop_mode, memory, getkey):
-    policy = tiny_policy("infuser", getkey(), memory=memory)
+@pytest.mark.parametrize(
+    ("model", "memory"), [("infuser", 0), ("infuser", 4), ("act", 0)]
+)
+def test_a_late_image_starts_at_its_stamp_and_catches_up(
+    drop_mode, model, memory, getkey
+):
+    """ACT too: its pending chunks are its memory, so the catch-up restarts from
+    those it held at the stamp."""
+    policy = tiny_policy(model, getkey(), memory=memory)
     N, steps = policy.config.samples_per_step, 9
     _, _, x = window_inputs(policy.config, steps + 1, getkey())
     images = [

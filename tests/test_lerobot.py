@@ -208,3 +208,60 @@ def test_the_cli_imports_then_trains_on_a_lerobot_dataset(tmp_path, store):
     argv += ["--steps", "2", "--eval-every", "1", "--seeds", "1", "--batch-size", "4"]
     assert main(argv) == 0
     assert (run / "checkpoint.ckpt").is_file()
+
+
+def test_the_adapter_feeds_a_lerobot_policy_what_its_dataset_held(store, tmp_path):
+    """The reference check runs LeRobot's ACT in our environment: each frame the
+    adapter builds from a live observation must be the item LeRobot trained on,
+    and a policy saved as LeRobot's trainer saves it must load and act."""
+    import torch
+    from lerobot.datasets.utils import dataset_to_policy_features
+    from lerobot.policies.act.configuration_act import ACTConfig
+    from lerobot.policies.act.modeling_act import ACTPolicy
+    from lerobot.policies.factory import make_pre_post_processors
+
+    from infuser.lab.lerobot_policy import LeRobotPolicy, frame, lerobot_rollouts
+
+    rec = tmp_path / "lerobot"
+    export_lerobot(store, rec)
+    ds = LeRobotDataset("local/lerobot", root=rec)
+    ep = load_episodes(store)[0]
+    n, x, steps = ep.samples_per_step, ep.sensor_values(), ep.image_steps()
+    for i in (0, 1, 5, 19):
+        k = int(np.searchsorted(steps, i, side="right")) - 1
+        mine = frame(ep.images.values[k], x[i * n])
+        for key, value in mine.items():
+            torch.testing.assert_close(value, ds[i][key], atol=1e-6, rtol=0)
+
+    feats = dataset_to_policy_features(ds.meta.features)
+    cfg = ACTConfig(
+        input_features={
+            k: feats[k] for k in ("observation.image", "observation.state")
+        },
+        output_features={"action": feats["action"]},
+        chunk_size=4,
+        n_action_steps=1,
+        temporal_ensemble_coeff=0.01,
+        dim_model=16,
+        n_heads=2,
+        dim_feedforward=32,
+        n_encoder_layers=1,
+        n_vae_encoder_layers=1,
+        latent_dim=4,
+        pretrained_backbone_weights=None,
+        device="cpu",
+    )
+    saved = tmp_path / "pretrained_model"
+    pre, post = make_pre_post_processors(cfg, dataset_stats=ds.meta.stats)
+    ACTPolicy(cfg).save_pretrained(saved)
+    pre.save_pretrained(saved)
+    post.save_pretrained(saved)
+
+    policy = LeRobotPolicy(saved)
+    rolls = lerobot_rollouts(
+        lambda: envs.make("oscillator", max_steps=12), policy, [1, 2]
+    )
+    assert [r.steps for r in rolls] == [12, 12]
+    assert all(r.failed is None and np.isfinite(r.reward_sum) for r in rolls)
+    with pytest.raises(FileNotFoundError, match="no config.json"):
+        LeRobotPolicy(tmp_path)

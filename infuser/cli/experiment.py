@@ -60,6 +60,16 @@ def cmd_experiment_dropped(args) -> None:
     console.print(f"dropped grid complete under {grid.dir}")
 
 
+def cmd_experiment_delayed(args) -> None:
+    grid, models, executor = _grid(args)
+    settings = tuple(m.strip() for m in args.settings.split(","))
+    try:
+        grid.delayed(models, settings, executor)
+    except ValueError as e:
+        raise SystemExit(str(e)) from None
+    console.print(f"delayed grid complete under {grid.dir}")
+
+
 def cmd_experiment_report(args) -> None:
     # The report's plotting stack loads only for the command that draws.
     from infuser.report import build_report
@@ -119,10 +129,17 @@ def _add_experiment(sub: Any) -> None:
     for name, func, text in (
         ("throttled", cmd_experiment_throttled, "train at T0, fine-tune at each T"),
         ("dropped", cmd_experiment_dropped, "fine-tune at p_drop 0.1, sweep p_drop"),
+        (
+            "delayed",
+            cmd_experiment_delayed,
+            "fine-tune with late images, sweep the delay (beyond the paper)",
+        ),
     ):
         g = es.add_parser(name, help=text)
         g.add_argument("--env", required=True, choices=envs.names())
-        g.add_argument("--models", default="infuser,sb,masb,ndp")
+        # Delayed-BC, beyond the paper, runs today's baseline beside its four.
+        every = "infuser,sb,masb,ndp" + (",act" if name == "delayed" else "")
+        g.add_argument("--models", default=every)
         g.add_argument("--seeds", type=int, default=3)
         add_preset(g)
         g.add_argument("--root", default="runs/experiments")
@@ -149,8 +166,15 @@ def _add_experiment(sub: Any) -> None:
             g.add_argument(
                 "--T", default=None, help="comma-separated (default: the paper's)"
             )
-        else:
+        elif name == "dropped":
             g.add_argument("--modes", default="stale,continue")
+        else:
+            g.add_argument(
+                "--settings",
+                default="stamped,naive",
+                help="stamped: images keep their capture stamps; naive: stamped "
+                "on arrival",
+            )
         g.set_defaults(func=func)
     ep = es.add_parser(
         "presets", help="list the presets, or show one resolved (--preset)"

@@ -28,6 +28,8 @@ MEMORY_CELLS = ("map", "gru")
 # last image (the paper's policy), "continue" keeps integrating the latent.
 DropMode = Literal["stale", "continue"]
 DROP_MODES: tuple[DropMode, ...] = ("stale", "continue")
+# Delayed-BC: a late image keeps its capture stamp, or is stamped on arrival.
+DELAY_SETTINGS = ("stamped", "naive")
 
 
 @dataclasses.dataclass(frozen=True)

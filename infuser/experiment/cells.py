@@ -20,5 +20,6 @@ class Cell:
     constant_lr: bool
     init_from: Path | None = None
     p_drop: float = 0.0
+    delay: int = 0  # TrainConfig.delay, in control steps
     track: bool = True
     after: tuple[int, ...] = ()

@@ -1,4 +1,5 @@
-"""The paper's protocols as a resumable grid: Throttled-BC and Dropped-BC.
+"""The paper's protocols as a resumable grid: Throttled-BC and Dropped-BC, and
+Delayed-BC beyond the paper.
 
 - Throttled-BC: each model trains at T0 on the expert dataset, then fine-tunes,
   warm-started from its T0 weights, at every larger T on the same episodes re-paired.
@@ -9,13 +10,18 @@
   over `drop_rollouts` rollouts at every p_drop in `drop_grid`, for both drop modes
   ("stale": the interval restarts when an image was due, as the paper; "continue":
   the interval runs on until an image arrives).
+- Delayed-BC: the T0 models fine-tune with every image arriving
+  `delay_finetune` control steps after it was taken, then each seed is evaluated
+  over `drop_rollouts` rollouts at every delay in `delay_grid`, with the images'
+  capture stamps ("stamped") and stamped at arrival ("naive"; `sim.delayed`).
 
 Layout under `root/{env}-{preset}/`: `data/` (the expert dataset),
-`throttled/{model}/T{T}/` and `dropped/{model}/finetune/` (training run directories,
-each with `evals.jsonl` and, once complete, `result.json`), and
-`dropped/{model}/{mode}_p{p}.json`. A re-run skips whatever has its result file and
-resumes whatever was interrupted (training from its checkpoint, evaluations from
-the last step recorded).
+`throttled/{model}/T{T}/`, `dropped/{model}/finetune/` and
+`delayed/{model}/finetune/` (training run directories, each with `evals.jsonl` and,
+once complete, `result.json`), `dropped/{model}/{mode}_p{p}.json` and
+`delayed/{model}/{setting}_d{ms}ms.json`. A re-run skips whatever has its result
+file and resumes whatever was interrupted (training from its checkpoint,
+evaluations from the last step recorded).
 
 A grid's data are `collection`'s, how one cell trains and is evaluated is
 `training`'s; here are the cells of each protocol and the order they run in.
@@ -42,6 +48,7 @@ from infuser.learn.atomic import write_json_atomic
 from infuser.sim import envs
 from infuser.sim import seeds as seed_ranges
 from infuser.sim.data import load_episodes
+from infuser.sim.delayed import SETTINGS, evaluate_delayed
 from infuser.sim.evaluate import evaluate_checkpoint, summarise
 
 
@@ -165,25 +172,59 @@ class Grid(GridData):
 
     def dropped_cells(self, models: list[str]) -> list[Cell]:
         """Every model at T0, then its fine-tune at p_drop 0.1."""
+        return self._t0_finetunes(
+            models,
+            "dropped",
+            "fine-tune at p_drop 0.1",
+            runs.dropped_finetune,
+            p_drop=0.1,
+        )
+
+    def delayed_cells(self, models: list[str]) -> list[Cell]:
+        """Every model at T0, then its fine-tune with every image arriving
+        `delay_finetune` control steps late."""
+        delay = self.exp.delay_finetune
+        return self._t0_finetunes(
+            models,
+            "delayed",
+            f"fine-tune at {self.delay_ms(delay):g} ms",
+            runs.delayed_finetune,
+            delay=delay,
+        )
+
+    def _t0_finetunes(
+        self,
+        models: list[str],
+        protocol: str,
+        what: str,
+        run_dir: Callable[[Path, str], Path],
+        **change: Any,
+    ) -> list[Cell]:
+        """Every model at T0, then one untracked fine-tune of each at T0 from it,
+        with `change` (p_drop, delay) to the Cell."""
         _check_models(models)
         cells = [self._t0_cell(model) for model in models]
         for i, model in enumerate(models):
             cells.append(
                 Cell(
-                    f"{self.env} dropped {model}: fine-tune at p_drop 0.1",
-                    runs.dropped_finetune(self.dir, model),
+                    f"{self.env} {protocol} {model}: {what}",
+                    run_dir(self.dir, model),
                     model,
                     self.proto.Ts[0],
                     self.exp.steps_finetune,
                     self.proto.lr_finetune,
                     False,
                     self.t0_dir(model) / runs.CHECKPOINT,
-                    p_drop=0.1,
                     track=False,
                     after=(i,),
+                    **change,
                 )
             )
         return cells
+
+    def delay_ms(self, steps: int) -> float:
+        """A delay of `steps` control steps, in milliseconds."""
+        return round(steps * 1000.0 * self._env_cfg.control_dt, 6)
 
     def _t0_cell(self, model: str) -> Cell:
         T0 = self.proto.Ts[0]
@@ -232,6 +273,58 @@ class Grid(GridData):
                 self.log(f"  waiting for {cells[ready[0]].label}")
                 self.run_cell(cells[ready[0]])
                 pending.remove(ready[0])
+
+    def delayed(
+        self,
+        models: list[str],
+        settings: tuple[str, ...] = SETTINGS,
+        executor: Executor | None = None,
+    ) -> None:
+        """Delayed-BC: the fine-tunes, then each at every delay of `delay_grid`
+        in each setting (stamped, naive), `drop_rollouts` rollouts a seed."""
+        bad = [s for s in settings if s not in SETTINGS]
+        if bad:
+            raise ValueError(f"Unknown settings {bad}; expected some of {SETTINGS}.")
+        self.run(self.delayed_cells(models), executor)
+        seeds = seed_ranges.seeds(seed_ranges.GRID_EVAL, self.exp.drop_rollouts)
+        cut = envs.success_threshold(self.env)
+        cfg = {**self.meta["env_config"], "T": self.proto.Ts[0], "p_drop": 0.0}
+        for model in models:
+            ft = runs.delayed_finetune(self.dir, model) / runs.CHECKPOINT
+            for setting in settings:
+                for ms in map(self.delay_ms, self.exp.delay_grid):
+                    path = runs.delayed_result(self.dir, model, setting, ms)
+                    if path.exists():
+                        continue
+                    # On time, the settings are one computation: reuse.
+                    done = [
+                        runs.delayed_result(self.dir, model, other, ms)
+                        for other in SETTINGS
+                        if other != setting
+                    ]
+                    done = [q for q in done if ms == 0 and q.exists()]
+                    if done:
+                        members = json.loads(done[0].read_text())["members"]
+                    else:
+                        members = [
+                            summarise(rolls, cut)
+                            for rolls in evaluate_delayed(
+                                ft, self.env, cfg, seeds, ms / 1000.0, setting
+                            )
+                        ]
+                    write_json_atomic(
+                        path,
+                        {
+                            "model": model,
+                            "setting": setting,
+                            "delay_ms": ms,
+                            "members": members,
+                        },
+                    )
+                    self.log(
+                        f"  {model} {setting} delay {ms:g} ms: r_max "
+                        + " ".join(f"{m['r_max_mean']:.3f}" for m in members)
+                    )
 
     def spec(self) -> GridSpec:
         """What rebuilds this grid in another process."""

@@ -59,8 +59,12 @@ class ExperimentPreset:
     eval_every: int
     eval_rollouts: int
     window: int  # evaluations averaged at the end of each run
-    drop_rollouts: int
+    drop_rollouts: int  # rollouts per seed at each point of a sweep
     drop_grid: tuple[float, ...] = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5)
+    # Delayed-BC: the image delays swept and the one the models fine-tune at, in
+    # control steps (BiC's 20 ms steps: 0-160 ms, fine-tuned at 40 ms).
+    delay_grid: tuple[int, ...] = (0, 1, 2, 4, 8)
+    delay_finetune: int = 2
     # Rollouts per seed of the final evaluation of each run, on fixed held-out
     # seeds; 0: a run's figure is the mean of its last `window` evaluations.
     final_rollouts: int = 0
@@ -135,6 +139,11 @@ class ExperimentPreset:
             raise ValueError(
                 f"Preset {self.name}: the window ({self.window} evaluations every "
                 f"{self.eval_every} steps) must fit in {self.steps_t0} T0 steps."
+            )
+        if min(self.delay_grid, default=0) < 0 or self.delay_finetune < 0:
+            raise ValueError(
+                f"Preset {self.name}: delays are control steps >= 0; got "
+                f"{self.delay_grid} and {self.delay_finetune}."
             )
         if self.held_out_every < 1:
             raise ValueError(

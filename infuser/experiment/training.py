@@ -60,6 +60,7 @@ def _train_and_evaluate(grid: Grid, cell: Cell) -> dict[str, Any]:
         checkpoint_every=min(e.eval_every, 1000),
         seeds=grid.seeds,
         p_drop=p_drop,
+        delay=cell.delay,
         stop_on=e.stop_on,
         stall_epochs=e.stall_epochs,
         stop_epochs=e.stop_epochs,

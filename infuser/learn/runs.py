@@ -63,6 +63,18 @@ def dropped_result(grid: Path, model: str, mode: str, p: float) -> Path:
     return grid / "dropped" / model / f"{mode}_p{p:.1f}.json"
 
 
+def delayed_finetune(grid: Path, model: str) -> Path:
+    return grid / "delayed" / model / "finetune"
+
+
+def delayed_result(grid: Path, model: str, setting: str, delay_ms: float) -> Path:
+    return grid / "delayed" / model / f"{setting}_d{delay_ms:g}ms.json"
+
+
+def delayed_results(grid: Path, model: str, setting: str) -> list[Path]:
+    return sorted((grid / "delayed" / model).glob(f"{setting}_d*ms.json"))
+
+
 class Busy(RuntimeError):
     """Another process holds the directory (it is training that run or collecting
     that dataset)."""

@@ -20,9 +20,16 @@ from infuser.experiment.summary import machine
 from infuser.learn import runs
 from infuser.learn.atomic import write_json_atomic
 from infuser.report.paper import PAPER as PAPER
-from infuser.report.plots import plot_dropped, plot_learning, plot_loss, plot_throttled
+from infuser.report.plots import (
+    plot_delayed,
+    plot_dropped,
+    plot_learning,
+    plot_loss,
+    plot_throttled,
+)
 from infuser.report.results import (
     LossRows,
+    delayed_results,
     dropped_results,
     grid_records,
     load_json,
@@ -32,11 +39,13 @@ from infuser.report.results import summary_records as summary_records
 from infuser.report.results import throttled_results as throttled_results
 from infuser.report.tables import (
     claim,
+    delayed_table,
     diagnostics,
     dropped_table,
     preset_tables,
     scale_line,
     throttled_tables,
+    versus,
 )
 from infuser.sim.data.dataset import metadata
 from infuser.sim.video import checkpoint_gif
@@ -105,6 +114,9 @@ def build_report(
         if env in ("bic", "vbic"):
             lines += ["InFuser ahead of every baseline by more than one σ?", ""]
             lines += claim(env, res) + [""]
+        if "act" in res and "infuser" in res:
+            lines += ["InFuser against ACT, today's baseline (beyond the paper):", ""]
+            lines += versus(res, "act") + [""]
         if env == "cc":
             near = [
                 f"{MODEL_NAMES[m]} T={T}: {r['r_max_mean']:.3f}"
@@ -132,6 +144,13 @@ def build_report(
             lines += dropped_table(drop)
         else:
             lines += ["No Dropped-BC runs yet.", ""]
+        delayed = delayed_results(grid)
+        if delayed:
+            lines += ["### Delayed-BC (beyond the paper)", ""]
+            fig = out / f"delayed_{env}_{preset_name}.png"
+            plot_delayed(env, delayed, fig)
+            lines += [f"![Delayed-BC {env}]({fig.name})", ""]
+            lines += delayed_table(delayed)
         if gifs:
             gif = out / f"rollouts_{env}_{preset_name}.gif"
             entry = _rollouts_gif(env, grid, gif, gifs, recorded.get(gif.name))

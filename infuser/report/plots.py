@@ -13,7 +13,12 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from infuser.core.config import DROP_MODES, MODEL_NAMES, MODELS  # noqa: E402
+from infuser.core.config import (  # noqa: E402
+    DELAY_SETTINGS,
+    DROP_MODES,
+    MODEL_NAMES,
+    MODELS,
+)
 from infuser.experiment.presets import PROTOCOLS  # noqa: E402
 from infuser.learn import runs  # noqa: E402
 from infuser.report.paper import METRICS, PAPER  # noqa: E402
@@ -45,7 +50,7 @@ def plot_throttled(env: str, res, path: Path) -> None:
                     capsize=3,
                     label=f"{MODEL_NAMES[m]} (ours)",
                 )
-            if env in PAPER:
+            if m in PAPER.get(env, {}).get(key, {}):
                 pm = np.array([v[0] for v in PAPER[env][key][m]])
                 ax.plot(
                     Ts,
@@ -63,26 +68,46 @@ def plot_throttled(env: str, res, path: Path) -> None:
 
 
 def plot_dropped(env: str, res, path: Path) -> None:
-    fig, axes = plt.subplots(2, 2, figsize=(9, 6), squeeze=False)
-    for r, mode in enumerate(DROP_MODES):
-        for c, (key, label) in enumerate(METRICS.items()):
+    plot_sweep(
+        res, DROP_MODES, "drop mode", "p_drop", "p_drop", f"Dropped-BC, {env}", path
+    )
+
+
+def plot_delayed(env: str, res, path: Path) -> None:
+    plot_sweep(
+        res,
+        DELAY_SETTINGS,
+        "images",
+        "delay_ms",
+        "image delay (ms)",
+        f"Delayed-BC, {env}",
+        path,
+    )
+
+
+def plot_sweep(res, modes, mode_name, key, x_label, title, path: Path) -> None:
+    """r_max and r_sum (mean ± σ over seeds) of each model along a sweep over
+    `key`, one row of panels per mode."""
+    fig, axes = plt.subplots(len(modes), 2, figsize=(9, 3 * len(modes)), squeeze=False)
+    for r, mode in enumerate(modes):
+        for c, (metric, label) in enumerate(METRICS.items()):
             ax = axes[r][c]
             for i, m in enumerate(MODELS):
                 rows = res.get(m, {}).get(mode)
                 if not rows:
                     continue
-                p = np.array([row["p_drop"] for row in rows])
+                x = np.array([row[key] for row in rows])
                 vals = np.array(
-                    [[mm[f"{key}_mean"] for mm in row["members"]] for row in rows]
+                    [[mm[f"{metric}_mean"] for mm in row["members"]] for row in rows]
                 )
                 mu, sd = vals.mean(1), vals.std(1)
-                ax.plot(p, mu, marker="o", color=f"C{i}", label=MODEL_NAMES[m])
-                ax.fill_between(p, mu - sd, mu + sd, color=f"C{i}", alpha=0.2)
-            ax.set_xlabel("p_drop")
+                ax.plot(x, mu, marker="o", color=f"C{i}", label=MODEL_NAMES[m])
+                ax.fill_between(x, mu - sd, mu + sd, color=f"C{i}", alpha=0.2)
+            ax.set_xlabel(x_label)
             ax.set_ylabel(label)
-            ax.set_title(f"drop mode {mode}", fontsize=9)
+            ax.set_title(f"{mode_name} {mode}", fontsize=9)
     axes[0][0].legend(fontsize=7)
-    save(fig, f"Dropped-BC, {env}", path)
+    save(fig, title, path)
 
 
 def plot_loss(env: str, grid: Path, path: Path) -> bool:

@@ -10,6 +10,7 @@ from typing import Any
 
 import numpy as np
 
+from infuser.core.config import DELAY_SETTINGS as SETTINGS
 from infuser.core.config import DROP_MODES, MODELS
 from infuser.experiment.configs import find_preset
 from infuser.experiment.presets import PROTOCOLS
@@ -44,17 +45,22 @@ def throttled_results(grid: Path, env: str) -> dict[str, dict[int, dict[str, Any
 
 
 def dropped_results(grid: Path) -> dict[str, dict[str, list[dict[str, Any]]]]:
+    """model -> drop mode -> the Dropped-BC points, by p_drop."""
+    return _sweep(grid, runs.dropped_results, DROP_MODES, "p_drop")
+
+
+def delayed_results(grid: Path) -> dict[str, dict[str, list[dict[str, Any]]]]:
+    """model -> setting -> the Delayed-BC points, by delay."""
+    return _sweep(grid, runs.delayed_results, SETTINGS, "delay_ms")
+
+
+def _sweep(grid: Path, files, modes, key: str) -> dict[str, Any]:
     out: dict[str, dict[str, list[dict[str, Any]]]] = {}
     for model in MODELS:
-        for mode in DROP_MODES:
-            rows = [
-                json.loads(p.read_text())
-                for p in runs.dropped_results(grid, model, mode)
-            ]
+        for mode in modes:
+            rows = [json.loads(p.read_text()) for p in files(grid, model, mode)]
             if rows:
-                out.setdefault(model, {})[mode] = sorted(
-                    rows, key=lambda r: r["p_drop"]
-                )
+                out.setdefault(model, {})[mode] = sorted(rows, key=lambda r: r[key])
     return out
 
 
@@ -95,30 +101,43 @@ def grid_records(grid: Path, env: str, preset_name: str, res, drop) -> list[Any]
                 }
             )
     T0 = PROTOCOLS[env].Ts[0]
-    for model, by_mode in drop.items():
-        for mode, rows in by_mode.items():
-            for row in rows:
-                ms = row["members"]
-                records.append(
-                    {
-                        **base,
-                        "protocol": "dropped",
-                        "model": model,
-                        "T": T0,
-                        "p_drop": row["p_drop"],
-                        "drop_mode": mode,
-                        "seeds": len(ms),
-                        "rollouts_per_seed": ms[0]["rollouts"],
-                        **{
-                            f"{k}_{s}": float(
-                                getattr(np, s)([m[f"{k}_mean"] for m in ms])
-                            )
-                            for k in ("r_max", "r_sum")
-                            for s in ("mean", "std")
-                        },
-                    }
-                )
+    points = [
+        ("dropped", model, mode, row, {"p_drop": row["p_drop"], "drop_mode": mode})
+        for model, by_mode in drop.items()
+        for mode, rows in by_mode.items()
+        for row in rows
+    ] + [
+        (
+            "delayed",
+            model,
+            setting,
+            row,
+            {"p_drop": 0.0, "drop_mode": None, "delay_ms": row["delay_ms"]},
+        )
+        for model, by_setting in delayed_results(grid).items()
+        for setting, rows in by_setting.items()
+        for row in rows
+    ]
+    for protocol, model, mode, row, where in points:
+        record = {**base, "protocol": protocol, "model": model, "T": T0, **where}
+        if protocol == "delayed":
+            record["setting"] = mode
+        records.append({**record, **_sweep_figures(row["members"])})
     return records
+
+
+def _sweep_figures(ms: list[dict[str, Any]]) -> dict[str, Any]:
+    """A sweep point's seeds, rollouts and figures across its members."""
+    return {
+        "seeds": len(ms),
+        "rollouts_per_seed": ms[0]["rollouts"],
+        **{
+            f"{k}_{s}": float(getattr(np, s)([m[f"{k}_mean"] for m in ms]))
+            for k in ("r_max", "r_sum")
+            for s in ("mean", "std")
+        },
+        "success_mean": float(np.mean([m["success"] for m in ms])),
+    }
 
 
 def run_figures(run: Path, res: dict[str, Any]) -> dict[str, Any]:

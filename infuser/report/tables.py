@@ -9,7 +9,13 @@ from typing import Any
 
 import numpy as np
 
-from infuser.core.config import DROP_MODES, MODEL_NAMES, MODELS
+from infuser.core.config import (
+    DELAY_SETTINGS,
+    DROP_MODES,
+    MODEL_NAMES,
+    MODELS,
+    PAPER_MODELS,
+)
 from infuser.experiment.presets import PROTOCOLS
 from infuser.learn import runs
 from infuser.report.paper import METRICS, PAPER
@@ -25,6 +31,34 @@ def cell(res: dict[str, Any] | None, key: str) -> str:
     return cell
 
 
+def shown(*results: dict[str, Any]) -> list[str]:
+    """The models a table shows: the paper's four, and any other that ran."""
+    return [m for m in MODELS if m in PAPER_MODELS or any(m in r for r in results)]
+
+
+def versus(res: dict[str, dict[int, dict[str, Any]]], other: str) -> list[str]:
+    """InFuser against one model at every T both ran: who is ahead by more than
+    one σ (the larger of the two), or neither."""
+    lines = []
+    for T in sorted(set(res.get("infuser", {})) & set(res.get(other, {}))):
+        a, b = res["infuser"][T], res[other][T]
+        gap = a["r_max_mean"] - b["r_max_mean"]
+        sigma = max(a["r_max_std"], b["r_max_std"])
+        who = (
+            "InFuser ahead"
+            if gap > sigma
+            else f"{MODEL_NAMES[other]} ahead"
+            if -gap > sigma
+            else "within one σ"
+        )
+        lines.append(
+            f"- T = {T}: **{who}** (r_max InFuser {a['r_max_mean']:.3f}, "
+            f"{MODEL_NAMES[other]} {b['r_max_mean']:.3f}; gap {gap:+.3f}, "
+            f"σ {sigma:.3f})"
+        )
+    return lines
+
+
 def claim(env: str, res: dict[str, dict[int, dict[str, Any]]]) -> list[str]:
     """Whether InFuser beats every baseline by more than one sigma at T > T0:
     its mean above each baseline's mean by more than the larger of the two sigmas."""
@@ -34,7 +68,7 @@ def claim(env: str, res: dict[str, dict[int, dict[str, Any]]]) -> list[str]:
         verdicts: list[str | None] = []
         for T in Ts[1:]:
             ours = res.get("infuser", {}).get(T)
-            others = {m: res.get(m, {}).get(T) for m in MODELS if m != "infuser"}
+            others = {m: res.get(m, {}).get(T) for m in PAPER_MODELS if m != "infuser"}
             if ours is None or any(v is None for v in others.values()):
                 lines.append(f"- {METRICS[key]}, T = {T}: not all four models ran.")
                 verdicts.append(None)
@@ -76,11 +110,12 @@ def throttled_tables(env: str, res) -> list[str]:
             f"| model | {head} |",
             "|---" * (1 + 2 * len(Ts)) + "|",
         ]
-        for m in MODELS:
+        for m in shown(res):
             cells = []
             for k, T in enumerate(Ts):
                 cells.append(cell(res.get(m, {}).get(T), key))
-                mu, sd = PAPER[env][key][m][k] if env in PAPER else (np.nan, np.nan)
+                paper = PAPER.get(env, {}).get(key, {}).get(m)
+                mu, sd = paper[k] if paper else (np.nan, np.nan)
                 cells.append(f"{mu:.3f} ± {sd:.3f}" if np.isfinite(mu) else "–")
             out.append(f"| {MODEL_NAMES[m]} | " + " | ".join(cells) + " |")
         out.append("")
@@ -143,9 +178,10 @@ def preset_tables(
         T0 = PROTOCOLS[env].Ts[0]
         if not out:
             out += ["## Presets compared at T0", ""]
+        models = shown(*(res for res, _ in by_preset.values()))
         header = [
-            "| preset | " + " | ".join(MODEL_NAMES[m] for m in MODELS) + " |",
-            "|---" * (1 + len(MODELS)) + "|",
+            "| preset | " + " | ".join(MODEL_NAMES[m] for m in models) + " |",
+            "|---" * (1 + len(models)) + "|",
         ]
         scores = [f"{env}, T = {T0}: r_max (r_Σ), mean ± σ across seeds", ""]
         loss_table = [
@@ -157,7 +193,7 @@ def preset_tables(
         loss_table += header
         for preset_name, (res, losses) in by_preset.items():
             cells, loss_cells = [], []
-            for m in MODELS:
+            for m in models:
                 r = res.get(m, {}).get(T0)
                 cells.append(
                     "–" if r is None else f"{cell(r, 'r_max')} ({cell(r, 'r_sum')})"
@@ -174,24 +210,34 @@ def preset_tables(
 
 
 def dropped_table(drop) -> list[str]:
+    return sweep_table(drop, DROP_MODES, "drop mode", "p_drop", "p={:.1f}")
+
+
+def delayed_table(delayed) -> list[str]:
+    return sweep_table(delayed, DELAY_SETTINGS, "images", "delay_ms", "{:g} ms")
+
+
+def sweep_table(res, modes, mode_name: str, key: str, head: str) -> list[str]:
+    """r_max (mean ± σ over seeds) of each model at each point of a sweep over
+    `key`, one table per mode."""
     out = []
-    for mode in DROP_MODES:
-        rows = {m: d[mode] for m, d in drop.items() if mode in d}
+    for mode in modes:
+        rows = {m: d[mode] for m, d in res.items() if mode in d}
         if not rows:
             continue
-        ps = sorted({r["p_drop"] for v in rows.values() for r in v})
+        xs = sorted({r[key] for v in rows.values() for r in v})
         out += [
-            f"r_max, drop mode `{mode}`",
+            f"r_max, {mode_name} `{mode}`",
             "",
-            "| model | " + " | ".join(f"p={p:.1f}" for p in ps) + " |",
-            "|---" * (1 + len(ps)) + "|",
+            "| model | " + " | ".join(head.format(x) for x in xs) + " |",
+            "|---" * (1 + len(xs)) + "|",
         ]
         for m, v in rows.items():
-            by_p = {r["p_drop"]: r for r in v}
+            by_x = {r[key]: r for r in v}
             cells = []
-            for p in ps:
-                if p in by_p:
-                    vals = [mm["r_max_mean"] for mm in by_p[p]["members"]]
+            for x in xs:
+                if x in by_x:
+                    vals = [mm["r_max_mean"] for mm in by_x[x]["members"]]
                     cells.append(f"{np.mean(vals):.3f} ± {np.std(vals):.3f}")
                 else:
                     cells.append("–")

@@ -20,17 +20,19 @@ policy can act before it has seen anything.
 from __future__ import annotations
 
 import collections
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from infuser.core.config import DELAY_SETTINGS as SETTINGS
 from infuser.core.policies import AbstractPolicy
 from infuser.deploy.controller import Controller
 from infuser.deploy.programs import Programs
+from infuser.learn.ensemble import load_policy, member
+from infuser.sim.envs import make
 from infuser.sim.evaluate import Rollout, guarded_step
-
-SETTINGS = ("stamped", "naive")
 
 
 def delayed_rollouts(
@@ -103,3 +105,24 @@ def _episode(
         len(rewards),
         failed=failed,
     )
+
+
+def evaluate_delayed(
+    path: str | Path,
+    env: str,
+    env_config: Mapping[str, Any],
+    seeds: list[int],
+    delay: float,
+    setting: str,
+) -> list[list[Rollout]]:
+    """Each member of the ensemble at `path` rolled out on `seeds` in `env`, every
+    image `delay` seconds late (`delayed_rollouts`)."""
+    ensemble, header = load_policy(path)
+
+    def make_env() -> Any:
+        return make(env, **env_config)
+
+    return [
+        delayed_rollouts(make_env, member(ensemble, i), seeds, delay, setting=setting)
+        for i in range(header["ensemble"])
+    ]

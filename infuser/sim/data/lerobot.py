@@ -10,6 +10,8 @@ per control step:
   at the frame's own time to the one at the next frame's (each boundary sample
   stands in two frames, so every frame holds its whole interval), with
   `observation.high_rate_t`, their times relative to the frame (float64);
+- `observation.state`: the sample at the frame's own time, the one state per
+  frame that LeRobot's policies (ACT, Diffusion Policy) read;
 - `action` and, where the store has rewards, `next.reward`.
 
 Import takes any LeRobot dataset in a local directory: the user names the image
@@ -53,6 +55,7 @@ VALID = "observation.camera_fresh"
 AGE = "observation.camera_age"
 HIGH_RATE = "observation.high_rate"
 HIGH_RATE_T = f"{HIGH_RATE}_t"
+STATE = "observation.state"
 ACTION = "action"
 REWARD = "next.reward"
 _ACTION_NAME = re.compile(r"^(continuous|binary)_\d+$")
@@ -85,6 +88,7 @@ def _features(ep: Episode, spec: ActionSpec, rewards: bool) -> dict[str, Any]:
         AGE: {"dtype": "float32", "shape": (1,), "names": None},
         HIGH_RATE: {"dtype": "float32", "shape": (n, c), "names": None},
         HIGH_RATE_T: {"dtype": "float64", "shape": (n,), "names": None},
+        STATE: {"dtype": "float32", "shape": (c,), "names": None},
         ACTION: {
             "dtype": "float32",
             "shape": (spec.dim,),
@@ -180,6 +184,7 @@ def _frames(ep: Episode, rewards: np.ndarray | None):
             AGE: np.array([(i - steps[k]) * dt if k >= 0 else 0.0], np.float32),
             HIGH_RATE: x[i * n : (i + 1) * n + 1].astype(np.float32),
             HIGH_RATE_T: xt[i * n : (i + 1) * n + 1] - ep.actions.t[i],
+            STATE: x[i * n].astype(np.float32),
             ACTION: actions[i],
         }
         if rewards is not None:
