@@ -257,9 +257,10 @@ def test_evaluation_refuses_an_environment_at_another_sample_rate(getkey):
         policy_rollouts(lambda: envs.make("oscillator"), policy, [0])
 
 
-def _drive(ctrl, images, x, N, steps, arrive):
+def _drive(ctrl, images, x, N, steps, arrive, eager=False):
     """A control loop whose k-th image (taken at step 2k) reaches the controller
-    at step arrive(k), through `embed` and `embedded_image` as a server would."""
+    at step arrive(k), through `embed` and `embedded_image` as a server would;
+    `eager`: taken at once (`catch_up`), as the server does when it is ready."""
     out, due = [], {}
     for k, img in enumerate(images):
         due.setdefault(arrive(k), []).append((2 * k * DT, img))
@@ -270,6 +271,8 @@ def _drive(ctrl, images, x, N, steps, arrive):
                 ctrl.sensor(i * DT / N, x[i])
         for t_img, img in due.get(j, []):
             ctrl.embedded_image(t_img, ctrl.embed(img))
+            if eager:
+                assert ctrl.catch_up() == (t_img < j * DT)
         out.append((ctrl.raw_action(j * DT), ctrl.image_t))
     return out
 
@@ -291,12 +294,16 @@ def test_a_late_image_starts_at_its_stamp_and_catches_up(
     ]
     x = np.asarray(x)
 
-    def run(arrive):
+    def run(arrive, eager=False):
         ctrl = Controller(policy, control_dt=DT, image_period=2, drop_mode=drop_mode)
-        return _drive(ctrl, images, x, N, steps, arrive)
+        return _drive(ctrl, images, x, N, steps, arrive, eager)
 
     in_time = run(lambda k: 2 * k)
     late = run(lambda k: 2 * k + (1 if k else 0))  # every image but the first late
+    eager = run(lambda k: 2 * k + (1 if k else 0), eager=True)
+    for (u, t), (v, s) in zip(late, eager, strict=True):
+        np.testing.assert_allclose(v, u, rtol=1e-6, atol=1e-6)
+        assert s == t
     for j in range(steps):
         if j % 2 == 1 or j == 0:
             # The step after each image's stamp: caught up, the same action.

@@ -38,7 +38,6 @@ nothing: timestamps must be finite, pixels and values finite, shapes the policy'
 from __future__ import annotations
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from infuser.core.config import DROP_MODES, DropMode
@@ -171,7 +170,7 @@ class Controller:
         """The image's embedding z_s, for `embedded_image`: the costly part of an
         image, which a server runs beside the action path. Reads no state; the
         pixels are checked by `check_image` first."""
-        return self._embed(jnp.asarray(pixels))
+        return self._embed(pixels)
 
     def embedded_image(self, t: float, z_s: jax.Array) -> None:
         """An image stamped t (when it was taken), already through `embed`."""
@@ -243,7 +242,7 @@ class Controller:
         """A new interval at t: on `pixels`, on an embedded image `z_s`, or (both
         None) on the last image again; from sample `x0` (default: the latest) and
         the memory of `carry` (default: the current interval's)."""
-        x = jnp.asarray(self._latest_x() if x0 is None else x0)
+        x = self._latest_x() if x0 is None else x0
         carry = self._carry if carry is None else carry
         if pixels is None and z_s is None:
             assert carry is not None
@@ -255,9 +254,9 @@ class Controller:
                 else self._next_embedded(carry, z_s, x)
             )
         elif carry is None:
-            self._carry, raw = self._start(jnp.asarray(pixels), x)
+            self._carry, raw = self._start(pixels, x)
         else:
-            self._carry, raw = self._next_image(carry, jnp.asarray(pixels), x)
+            self._carry, raw = self._next_image(carry, pixels, x)
         self._interval_t0 = t
         return np.asarray(raw)
 
@@ -299,10 +298,10 @@ class Controller:
             ts.append(t)
             xs.append(fallback)
         tau = (np.asarray(ts, np.float64) - self._interval_t0) / self.control_dt
+        # Host arrays straight into the compiled step: a jnp.asarray of each
+        # would cost a dispatch of its own on the action's path.
         self._carry, raw = self._step(
-            self._carry,
-            jnp.asarray(tau, jnp.float32),
-            jnp.asarray(np.stack(xs)),
+            self._carry, tau.astype(np.float32), np.stack(xs)
         )
         return np.asarray(raw)
 
@@ -339,9 +338,7 @@ class Controller:
         t_img = self._last_image_t
         if pending and self._carry is not None and t_img < t - self._eps:
             # Taken before this action: start at its stamp, catch up, go on.
-            self._catch_up(t_img, self._pending_z, self._pending)
-            self._pending = self._pending_z = None
-            self._start_history(t_img)
+            self._take_late()
             after = [
                 (u, x)
                 for u, x in zip(self._buffer_t, self._buffer_x, strict=True)
@@ -367,6 +364,28 @@ class Controller:
         if len(self._acted) > self.history:
             del self._acted[0]
         return raw
+
+    def catch_up(self) -> bool:
+        """Take a late image now rather than at the next action: start its
+        interval at its stamp and step it to every action already answered, so
+        that the next action steps only over the samples since the last one, as
+        any other does. A server calls it once an embedding is ready. Returns
+        whether there was such an image (one stamped at or before the last
+        action); the actions that follow are the same either way."""
+        late = (
+            (self._pending is not None or self._pending_z is not None)
+            and self._carry is not None
+            and self._last_image_t <= self._last_action_t + self._eps
+        )
+        if late:
+            self._take_late()
+        return late
+
+    def _take_late(self) -> None:
+        t_img = self._last_image_t
+        self._catch_up(t_img, self._pending_z, self._pending)
+        self._pending = self._pending_z = None
+        self._start_history(t_img)
 
     def _start_history(self, t_img: float) -> None:
         """Keep only what a later image could need: from this image's stamp on."""

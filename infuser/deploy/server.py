@@ -2,9 +2,10 @@
 websockets with msgpack messages (`protocol`), never pickle.
 
 An image's embedding runs in a worker thread, off the action path: an action
-asked for before it is ready comes from the interval in progress, and the next
-one after it starts the new interval at the image's capture stamp, caught up
-over the samples already received (`Controller.embedded_image`). An action
+asked for before it is ready comes from the interval in progress. Once it is
+ready, between messages, the new interval starts at the image's capture stamp,
+caught up over the samples already received (`Controller.embedded_image`, then
+`Controller.catch_up`), so the next action costs one step like any other. An action
 message with `"sync": true` waits instead for every image stamped at or before
 it: lock-step driving, where the actions must be the evaluator's. An episode's
 first action always waits for its first image: it has nothing else to act from.
@@ -308,6 +309,9 @@ class _Session:
         pixels = self.ctrl.check_image(t, pixels)
         self.last_image_t = t
         fut = self.loop.run_in_executor(self.server._embedder, self.ctrl.embed, pixels)
+        # Taken as soon as it is ready, between messages: a late image's catch-up
+        # then happens before the next action asks, not on its path.
+        fut.add_done_callback(lambda _: self._apply_ready())
         self.embedding.append((t, fut))
 
     def _apply_ready(self) -> None:
@@ -322,3 +326,5 @@ class _Session:
             except ValueError:
                 # Checked on arrival; only what came since can make it too old.
                 self.dropped_images += 1
+                continue
+            self.ctrl.catch_up()
