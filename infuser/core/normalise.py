@@ -132,9 +132,15 @@ class Normaliser(eqx.Module):
         """Raw policy output (any leading shape) -> actions in the env's units,
         binary dimensions as 0/1. On the host: it runs once per control step,
         where a device dispatch would cost more than the arithmetic."""
-        raw = np.asarray(raw)
-        m = spec.continuous
-        cont = raw[..., :m] * np.asarray(self.u_std) + np.asarray(self.u_mean)
-        logits = raw[..., m:].reshape(*raw.shape[:-1], spec.binary, 2)
-        binary = np.argmax(logits, axis=-1).astype(cont.dtype)
-        return np.concatenate([cont, binary], axis=-1)
+        return host_action(raw, np.asarray(self.u_std), np.asarray(self.u_mean), spec)
+
+
+def host_action(raw, u_std: np.ndarray, u_mean: np.ndarray, spec: ActionSpec):
+    """`Normaliser.action` with its statistics already on the host (an online
+    controller reads them once, not at every step)."""
+    raw = np.asarray(raw)
+    m = spec.continuous
+    cont = raw[..., :m] * u_std + u_mean
+    logits = raw[..., m:].reshape(*raw.shape[:-1], spec.binary, 2)
+    binary = np.argmax(logits, axis=-1).astype(cont.dtype)
+    return np.concatenate([cont, binary], axis=-1)

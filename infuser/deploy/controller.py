@@ -41,11 +41,8 @@ import jax
 import numpy as np
 
 from infuser.core.config import DROP_MODES, DropMode
-from infuser.core.policies import (
-    AbstractPolicy,
-    OnlineState,
-)
-from infuser.deploy.programs import Programs
+from infuser.core.policies import AbstractPolicy
+from infuser.deploy.programs import Carry, Programs
 
 _ORDER = (
     "{kind} message at t={t} is not after the previous {what} at t={prev}; "
@@ -70,14 +67,15 @@ def _stamp(kind: str, t) -> float:
 
 
 def _check_values(kind: str, t: float, a: np.ndarray) -> None:
-    if a.dtype == np.bool_ or not (
-        np.issubdtype(a.dtype, np.integer) or np.issubdtype(a.dtype, np.floating)
-    ):
+    # By dtype kind: signed, unsigned, float (np.issubdtype costs more than the
+    # rest of a sample's handling).
+    k = a.dtype.kind
+    if k not in "iuf":
         raise ValueError(
             f"{kind} message at t={t}: values should be integers or floats, got "
             f"dtype {a.dtype}."
         )
-    if np.issubdtype(a.dtype, np.floating) and not np.all(np.isfinite(a)):
+    if k == "f" and not np.isfinite(a).all():
         raise ValueError(_NAN.format(kind=kind, t=t))
 
 
@@ -113,13 +111,15 @@ class Controller:
         self.image_period = int(image_period)
         self.drop_mode: DropMode = drop_mode
         self.history = int(history)
+        self._sensor_dim = policy.config.sensor_dim
+        self._image_shape = tuple(policy.config.image_shape)
         # Timestamps closer than this count as the same instant (float round-off).
         self._eps = 1e-6 * self.control_dt
         self.reset()
 
     def reset(self) -> None:
         """Forget every message and latent (start of a new episode)."""
-        self._carry: OnlineState | None = None
+        self._carry: Carry | None = None
         self._pending: np.ndarray | None = None
         self._pending_z: jax.Array | None = None
         self._last_image_t = -np.inf
@@ -128,7 +128,7 @@ class Controller:
         # time with the carry after it, for a late image to catch up over.
         self._seen_t: list[float] = []
         self._seen_x: list[np.ndarray] = []
-        self._acted: list[tuple[float, OnlineState]] = []
+        self._acted: list[tuple[float, Carry]] = []
         self._last_sensor_t = -np.inf
         self._last_action_t = -np.inf
         self._last_x: np.ndarray | None = None
@@ -158,7 +158,7 @@ class Controller:
         """The image as `embed` takes it, or the error `image` would raise; reads
         the state, changes nothing."""
         t = _stamp("image", t)
-        shape = tuple(self.policy.config.image_shape)
+        shape = self._image_shape
         pixels = np.asarray(pixels)
         if pixels.shape != shape:
             raise ValueError(_SHAPE.format(kind="image", want=shape, got=pixels.shape))
@@ -195,7 +195,7 @@ class Controller:
 
     def sensor(self, t: float, values) -> None:
         t = _stamp("sensor", t)
-        n = self.policy.config.sensor_dim
+        n = self._sensor_dim
         raw = np.asarray(values)
         if raw.shape != (n,):
             raise ValueError(_SHAPE.format(kind="sensor", want=(n,), got=raw.shape))
@@ -237,7 +237,7 @@ class Controller:
         pixels: np.ndarray | None,
         z_s: jax.Array | None = None,
         x0: np.ndarray | None = None,
-        carry: OnlineState | None = None,
+        carry: Carry | None = None,
     ) -> np.ndarray:
         """A new interval at t: on `pixels`, on an embedded image `z_s`, or (both
         None) on the last image again; from sample `x0` (default: the latest) and
@@ -300,9 +300,7 @@ class Controller:
         tau = (np.asarray(ts, np.float64) - self._interval_t0) / self.control_dt
         # Host arrays straight into the compiled step: a jnp.asarray of each
         # would cost a dispatch of its own on the action's path.
-        self._carry, raw = self._step(
-            self._carry, tau.astype(np.float32), np.stack(xs)
-        )
+        self._carry, raw = self._step(self._carry, tau.astype(np.float32), np.stack(xs))
         return np.asarray(raw)
 
     def raw_action(self, t: float) -> np.ndarray:
@@ -400,4 +398,4 @@ class Controller:
 
     def action(self, t: float) -> np.ndarray:
         """u(t) in the environment's units (binary dimensions as 0/1)."""
-        return self.policy.norm.action(self.raw_action(t), self.policy.config.action)
+        return self.programs.action(self.raw_action(t))
