@@ -7,7 +7,9 @@ it runs in a robot's own control process.
         client.image(t, pixels)        # stamped when it was taken
         a = client.action(t)           # a.u, a.image_t, a.safe, a.latency_s
 
-Sensors and images are sent without waiting (the server answers them only to refuse
+The connection is read in the caller's thread (`infuser.deploy.link`): nothing runs
+between calls, and a reply costs no hand-over from a reader thread. Sensors and
+images are sent without waiting (the server answers them only to refuse
 them); an error the server sent is read with the next reply and kept in `errors`,
 and `flush` waits for the server to have taken everything sent and raises the first.
 While the server cannot be reached, or has not answered an action within
@@ -21,14 +23,12 @@ returning the safe action until `reset()` starts a new episode.
 from __future__ import annotations
 
 import dataclasses
-import socket
 import time
 from typing import Any
 
 import numpy as np
-from websockets.exceptions import ConnectionClosed, InvalidStatus
-from websockets.sync.client import ClientConnection, connect
 
+from infuser.deploy.link import InvalidStatus, Link
 from infuser.deploy.protocol import pack, unpack
 
 __all__ = ["Action", "PolicyClient", "ServerError"]
@@ -69,7 +69,7 @@ class PolicyClient:
         self.timeout_s, self.retry_s = timeout_s, retry_s
         self.errors: list[ServerError] = []
         self.policy: dict[str, Any] | None = None
-        self._ws: ClientConnection | None = None
+        self._ws: Link | None = None
         self._id = 0  # of the last message that asked for a reply
         self._next_try = 0.0
         self._fresh = False  # connected to a server whose episode we never reset
@@ -81,25 +81,16 @@ class PolicyClient:
     def _connect(self) -> bool:
         headers = {"Authorization": f"Bearer {self.token}"} if self.token else None
         try:
-            self._ws = connect(
-                self.url,
-                additional_headers=headers,
-                open_timeout=self.timeout_s,
-                max_size=None,
-                compression=None,
-                # A connection held across calls, not a context's.
-                legacy=True,
-            )
-            # Small messages go out at once: Nagle's algorithm would hold an
-            # action request behind the samples' unacknowledged bytes.
-            self._ws.socket.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            self._ws = Link(self.url, headers=headers, timeout=self.timeout_s)
             hello = unpack(self._ws.recv(timeout=self.timeout_s))
         except InvalidStatus as e:
             raise ConnectionRefusedError(
                 f"{self.url} refused the connection: HTTP {e.response.status_code} "
                 f"{e.response.body.decode(errors='replace').strip()}"
             ) from None
-        except (OSError, TimeoutError, ConnectionClosed):
+        except (OSError, TimeoutError):
+            if self._ws is not None:
+                self._ws.close()
             self._ws = None
             self._next_try = time.monotonic() + self.retry_s
             return False
@@ -118,12 +109,14 @@ class PolicyClient:
             return False
         try:
             self._ws.send(pack(message))
-        except (ConnectionClosed, OSError):
+        except OSError:
             self._lost()
             return False
         return True
 
     def _lost(self) -> None:
+        if self._ws is not None:
+            self._ws.close()
         self._ws = None
         self._next_try = time.monotonic() + self.retry_s
 
@@ -138,7 +131,7 @@ class PolicyClient:
             except TimeoutError:
                 # Late, not gone: the reply will be skipped when it comes.
                 return None
-            except (ConnectionClosed, OSError):
+            except OSError:
                 self._lost()
                 return None
             if reply.get("id") == mid:
@@ -219,7 +212,7 @@ class PolicyClient:
             try:
                 self._send({"type": "close"})
                 self._ws.close()
-            except (ConnectionClosed, OSError):
+            except OSError:
                 pass
         self._ws = None
 
