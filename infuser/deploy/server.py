@@ -1,8 +1,10 @@
 """The policy server (`infuser serve`): one `Controller` per connection, over
 websockets with msgpack messages (`protocol`), never pickle.
 
-An image's embedding runs in a worker thread, off the action path: an action
-asked for before it is ready comes from the interval in progress. Once it is
+An image's embedding runs in a worker thread, off the action path, started once
+the action asked with the image has been answered (so the two never share the
+CPU): an action asked for before it is ready comes from the interval in
+progress. Once it is
 ready, between messages, the new interval starts at the image's capture stamp,
 caught up over the samples already received (`Controller.embedded_image`, then
 `Controller.catch_up`), so the next action costs one step like any other. An action
@@ -22,6 +24,7 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 import dataclasses
+import functools
 import hashlib
 import hmac
 import http
@@ -181,6 +184,7 @@ class PolicyServer:
                 if reply is None:
                     continue
                 await ws.send(pack(reply))
+                session.start_embedding()
                 if reply.get("closing"):
                     await ws.close(1000, "closed by the client")
                     return
@@ -189,6 +193,7 @@ class PolicyServer:
         finally:
             # Its controller and pending images go with the session.
             session.embedding.clear()
+            session._unstarted.clear()
             self.connections -= 1
 
     async def serve_forever(self, ready: Any = None) -> None:
@@ -214,6 +219,21 @@ def _field(message: dict[str, Any], text: str) -> str:
     return {"sensor": "x", "image": "pixels"}.get(str(kind), "t")
 
 
+# The longest an image waits for its action's reply before it starts embedding.
+EMBED_AFTER_S = 0.002
+
+
+def _settle(fut: asyncio.Future[Any], done: asyncio.Future[Any]) -> None:
+    if fut.done():  # dropped by a reset meanwhile
+        return
+    if done.cancelled():
+        fut.cancel()
+    elif (error := done.exception()) is not None:
+        fut.set_exception(error)
+    else:
+        fut.set_result(done.result())
+
+
 class _Session:
     """One connection's controller and the images still embedding."""
 
@@ -221,6 +241,7 @@ class _Session:
         self.server, self.loop = server, loop
         self.ctrl = server.controller()
         self.embedding: list[tuple[float, asyncio.Future[Any]]] = []
+        self._unstarted: list[tuple[np.ndarray, asyncio.Future[Any]]] = []
         self.last_image_t = -np.inf
         self.dropped_images = 0
 
@@ -267,6 +288,7 @@ class _Session:
             # An episode's first action has no interval to act from: it waits for
             # the first image, as does every action in lock step.
             if m.get("sync") or not self.ctrl.started:
+                self.start_embedding()
                 for stamp, fut in list(self.embedding):
                     if stamp <= t + self.ctrl.eps:
                         await asyncio.wait([fut])
@@ -275,6 +297,7 @@ class _Session:
             return {"type": "action", "t": t, "u": u, "image_t": self.ctrl.image_t}
         if kind == "reset":
             self.embedding.clear()
+            self._unstarted.clear()
             self.ctrl.reset()
             self.last_image_t = -np.inf
             return {"type": "ok"}
@@ -308,11 +331,25 @@ class _Session:
             )
         pixels = self.ctrl.check_image(t, pixels)
         self.last_image_t = t
-        fut = self.loop.run_in_executor(self.server._embedder, self.ctrl.embed, pixels)
+        fut = self.loop.create_future()
         # Taken as soon as it is ready, between messages: a late image's catch-up
         # then happens before the next action asks, not on its path.
         fut.add_done_callback(lambda _: self._apply_ready())
         self.embedding.append((t, fut))
+        # Started once the action that a robot asks with its image has been
+        # answered, so that the two never share the CPU; at the latest after
+        # EMBED_AFTER_S if no reply goes out.
+        self._unstarted.append((pixels, fut))
+        self.loop.call_later(EMBED_AFTER_S, self.start_embedding)
+
+    def start_embedding(self) -> None:
+        """Send every image not yet embedding to the embedding thread."""
+        for pixels, fut in self._unstarted:
+            inner = self.loop.run_in_executor(
+                self.server._embedder, self.ctrl.embed, pixels
+            )
+            inner.add_done_callback(functools.partial(_settle, fut))
+        self._unstarted.clear()
 
     def _apply_ready(self) -> None:
         """Hand the controller every embedding that is ready, in stamp order."""
