@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
+import json
 import os
 
 import numpy as np
@@ -234,10 +235,10 @@ def test_the_adapter_feeds_a_lerobot_policy_what_its_dataset_held(store, tmp_pat
             torch.testing.assert_close(value, ds[i][key], atol=1e-6, rtol=0)
 
     feats = dataset_to_policy_features(ds.meta.features)
+    # Every observation feature, as lerobot-train gives ACT them; it reads the
+    # image and observation.state of them.
     cfg = ACTConfig(
-        input_features={
-            k: feats[k] for k in ("observation.image", "observation.state")
-        },
+        input_features={k: f for k, f in feats.items() if k.startswith("observation.")},
         output_features={"action": feats["action"]},
         chunk_size=4,
         n_action_steps=1,
@@ -265,3 +266,11 @@ def test_the_adapter_feeds_a_lerobot_policy_what_its_dataset_held(store, tmp_pat
     assert all(r.failed is None and np.isfinite(r.reward_sum) for r in rolls)
     with pytest.raises(FileNotFoundError, match="no config.json"):
         LeRobotPolicy(tmp_path)
+
+    out = tmp_path / "reference.json"
+    args = ["reference", "lerobot", "--policy", str(saved), "--env", "oscillator"]
+    args += ["--T", "2", "--rollouts", "2", "--out", str(out)]
+    assert main([*args, "--option", "max_steps=12"]) == 0
+    result = json.loads(out.read_text())
+    assert result["rollouts"] == 2 and result["env_config"]["T"] == 2
+    assert [r["steps"] for r in result["per_rollout"]] == [12, 12]

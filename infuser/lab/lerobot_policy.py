@@ -52,11 +52,15 @@ class LeRobotPolicy:
         self.policy = get_policy_class(cfg.type).from_pretrained(path, config=cfg)
         self.policy.eval()
         self.pre, self.post = make_pre_post_processors(cfg, pretrained_path=str(path))
-        wanted = set(cfg.input_features)
-        if wanted != {IMAGE, STATE}:
+        # ACT reads the image features and `observation.state` alone; the
+        # export's other state-like features (the high-rate block, the camera's
+        # age) are in its config but never reach the model.
+        missing = {IMAGE, STATE} - set(cfg.input_features)
+        if missing:
             raise ValueError(
-                f"{path} reads {sorted(wanted)}; the adapter gives "
-                f"{[IMAGE, STATE]} (a dataset from `infuser export lerobot`)."
+                f"{path} reads {sorted(cfg.input_features)}, without "
+                f"{sorted(missing)}; the adapter gives {[IMAGE, STATE]} (a dataset "
+                "from `infuser export lerobot`)."
             )
 
     def reset(self) -> None:
