@@ -20,6 +20,7 @@ from infuser.experiment.summary import machine
 from infuser.learn import runs
 from infuser.learn.atomic import write_json_atomic
 from infuser.report.paper import PAPER as PAPER
+from infuser.report.paper_protocol import paper_protocol
 from infuser.report.plots import (
     plot_delayed,
     plot_dropped,
@@ -42,6 +43,7 @@ from infuser.report.tables import (
     delayed_table,
     diagnostics,
     dropped_table,
+    paper_protocol_table,
     preset_tables,
     scale_line,
     throttled_tables,
@@ -98,6 +100,15 @@ def build_report(
         by_env.setdefault(env, {})[preset_name] = (res, losses)
         lines += ["### Throttled-BC", ""]
         lines += throttled_tables(env, res)
+        pp = paper_protocol(grid, res)
+        if pp:
+            lines += [
+                "Under the paper's protocol (the mean of the 15-rollout evaluations "
+                "along training over one window, `infuser/report/paper_protocol.py`) "
+                "beside ours (the final evaluation):",
+                "",
+            ]
+            lines += paper_protocol_table(env, res, pp)
         fig = out / f"throttled_{env}_{preset_name}.png"
         plot_throttled(env, res, fig)
         lines += [f"![Throttled-BC {env}]({fig.name})", ""]
@@ -114,6 +125,9 @@ def build_report(
         if env in ("bic", "vbic"):
             lines += ["InFuser ahead of every baseline by more than one σ?", ""]
             lines += claim(env, res) + [""]
+            if pp:
+                lines += ["The same, under the paper's protocol:", ""]
+                lines += claim(env, pp) + [""]
         if "act" in res and "infuser" in res:
             lines += ["InFuser against ACT, today's baseline (beyond the paper):", ""]
             lines += versus(res, "act") + [""]

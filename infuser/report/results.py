@@ -15,6 +15,7 @@ from infuser.core.config import DROP_MODES, MODELS
 from infuser.experiment.configs import find_preset
 from infuser.experiment.presets import PROTOCOLS
 from infuser.learn import runs
+from infuser.report.paper_protocol import paper_protocol, record_fields
 
 # Per model, the metrics rows of its T0 run that carry a test loss.
 LossRows = Mapping[str, list[dict[str, Any]]]
@@ -86,6 +87,7 @@ def grid_records(grid: Path, env: str, preset_name: str, res, drop) -> list[Any]
     preset = find_preset(preset_name)
     variant = preset.variant(env) if preset is not None else "default"
     base = {"env": env, "variant": variant, "preset": preset_name}
+    pp = paper_protocol(grid, res)
     records = []
     for model, byT in res.items():
         for T, r in sorted(byT.items()):
@@ -98,6 +100,7 @@ def grid_records(grid: Path, env: str, preset_name: str, res, drop) -> list[Any]
                     "p_drop": 0.0,
                     "drop_mode": None,
                     **run_figures(runs.throttled(grid, model, T), r),
+                    **record_fields(pp, model, T),
                 }
             )
     T0 = PROTOCOLS[env].Ts[0]

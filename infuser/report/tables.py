@@ -122,6 +122,43 @@ def throttled_tables(env: str, res) -> list[str]:
     return out
 
 
+def paper_protocol_table(env: str, res, pp) -> list[str]:
+    """r_max per cell: ours (final evaluation), under the paper's protocol (with
+    its window), and the paper's own."""
+    Ts = PROTOCOLS[env].Ts
+    head = " | ".join(f"T={T} ours | T={T} paper's protocol | T={T} paper" for T in Ts)
+    out = [f"| model | {head} |", "|---" * (1 + 3 * len(Ts)) + "|"]
+    for m in shown(res):
+        cells = []
+        for k, T in enumerate(Ts):
+            cells.append(cell(res.get(m, {}).get(T), "r_max"))
+            fig = pp.get(m, {}).get(T)
+            cells.append(
+                "–"
+                if fig is None
+                else f"{fig['r_max_mean']:.3f} ± {fig['r_max_std']:.3f}"
+            )
+            paper = PAPER.get(env, {}).get("r_max", {}).get(m)
+            mu, sd = paper[k] if paper else (np.nan, np.nan)
+            cells.append(f"{mu:.3f} ± {sd:.3f}" if np.isfinite(mu) else "–")
+        out.append(f"| {MODEL_NAMES[m]} | " + " | ".join(cells) + " |")
+    windows = sorted(
+        {
+            (T, tuple(f["window_steps"]), f["rollouts"])
+            for byT in pp.values()
+            for T, f in byT.items()
+        }
+    )
+    out += [
+        "",
+        "Windows (training steps of the tracked evaluations averaged, the same for "
+        "every model of a cell; rollouts a seed): "
+        + "; ".join(f"T = {T}: {list(s)} ({n})" for T, s, n in windows),
+        "",
+    ]
+    return out
+
+
 def diagnostics(env: str, grid: Path, res, losses: LossRows) -> list[str]:
     """Measured hints at what limits the T0 runs: whether the test loss is still
     falling (training length), the train/test gap (data size), and how much of the
