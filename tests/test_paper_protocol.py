@@ -40,7 +40,10 @@ def test_each_seed_is_averaged_over_the_same_window_then_across_seeds(tmp_path):
     )
     _write(tmp_path, "sb", 2, [(100, [0.5, 0.5]), (200, [0.7, 0.9]), (300, [0, 0])])
     _write(tmp_path, "sb", 4, [(50, [0.1]), (100, [0.3])])
-    res = {"infuser": {2: {}}, "sb": {2: {}, 4: {}}}
+    # ACT, beyond the paper's four, stopped before the window: it neither sets
+    # nor shares it.
+    _write(tmp_path, "act", 2, [(100, [0.9]), (150, [0.9])])
+    res = {"infuser": {2: {}}, "sb": {2: {}, 4: {}}, "act": {2: {}}}
     pp = paper_protocol(tmp_path, res)
     # Window [100, 200]; InFuser's seeds 0.2 and 0.4, SB's 0.6 and 0.7.
     assert pp["infuser"][2]["window_steps"] == [100, 200]
@@ -56,3 +59,4 @@ def test_each_seed_is_averaged_over_the_same_window_then_across_seeds(tmp_path):
         0.65
     )
     assert record_fields(pp, "infuser", 8)["r_max_paper_protocol_mean"] is None
+    assert 2 not in pp.get("act", {})

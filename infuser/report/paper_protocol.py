@@ -8,9 +8,10 @@ the finished checkpoint on 100 held-out rollouts a seed. A model that learns mor
 slowly looks worse under the paper's protocol and not under ours.
 
 The window here, per environment and T: the evaluation steps that every model
-which ran that cell has in its tracked evaluations (`evals.jsonl`), from half the
-last such step to it. Each seed's figure is its mean over the window; the cell's
-is their mean ± σ across seeds.
+of the paper's four which ran that cell has in its tracked evaluations
+(`evals.jsonl`), from half the last such step to it; another model (ACT) is
+scored over the same window if it tracked those steps. Each seed's figure is
+its mean over the window; the cell's is their mean ± σ across seeds.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from infuser.core.config import PAPER_MODELS
 from infuser.learn import runs
 
 Results = dict[str, dict[int, dict[str, Any]]]
@@ -48,10 +50,15 @@ def paper_protocol(grid: Path, res: Results) -> Results:
     for T in sorted({T for byT in res.values() for T in byT}):
         models = [m for m, byT in res.items() if T in byT]
         evals = {m: _evals(grid, m, T) for m in models}
-        steps = window([set(e) for e in evals.values()])
+        # The paper's table sets the window; a model beyond it (ACT) gets the
+        # same one if it tracked those steps.
+        setters = [m for m in models if m in PAPER_MODELS] or models
+        steps = window([set(evals[m]) for m in setters])
         if not steps:
             continue
         for m in models:
+            if not set(steps) <= set(evals[m]):
+                continue
             rows = [evals[m][s] for s in steps]
             seeds = len(rows[0])
             fig: dict[str, Any] = {
@@ -77,8 +84,8 @@ def record_fields(pp: Results, model: str, T: int) -> dict[str, Any]:
         return {
             "r_max_paper_protocol_mean": None,
             "r_max_paper_protocol_std": None,
-            "paper_protocol_note": "no evaluation step that every model of the "
-            "cell tracked",
+            "paper_protocol_note": "no window: the paper's models of the cell share "
+            "no tracked evaluation step, or this run did not track the window's",
         }
     return {
         "r_max_paper_protocol_mean": fig["r_max_mean"],
