@@ -1,0 +1,101 @@
+"""Where the time of a grid's final evaluation goes: physics, rendering, the
+policy and the host.
+
+`python -m benchmarks.eval_split [--rollouts 100] [--checkpoint C]`
+
+Runs the evaluation a BiC grid cell ends with (each seed of the ensemble over
+`--rollouts` held-out episodes, in lockstep batches, `infuser eval --grid-seeds`)
+on the committed `bic-best` InFuser T0 checkpoint, and times each environment's
+physics (`_advance`) and rendering (`_draw`) where they run. The rest of each
+environment step and reset (observation assembly, reward) is "env host"; what is left of
+the wall time is the batched policy call and the loop around it ("policy and
+host"). Prints seconds and shares, and control steps per second.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import dataclasses
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from infuser.experiment.provenance import checkpoint_env  # noqa: E402
+from infuser.learn.ensemble import load_policy, member  # noqa: E402
+from infuser.sim import envs  # noqa: E402
+from infuser.sim import seeds as seed_ranges  # noqa: E402
+from infuser.sim.evaluate import policy_rollouts  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
+CKPT = (
+    ROOT
+    / "results/experiments/checkpoints/bic-cpu-converged-b64/throttled/infuser/T2"
+    / "checkpoint.ckpt"
+)
+
+
+def _timed(env: Any, spent: dict[str, float]) -> Any:
+    """`env` with its physics, rendering and whole step timed into `spent`."""
+    parts = (
+        ("_advance", "physics"),
+        ("_draw", "render"),
+        ("step", "env"),
+        ("reset", "env"),
+    )
+    for name, part in parts:
+        inner = getattr(env, name)
+
+        def timed(*a: Any, _inner: Any = inner, _part: str = part) -> Any:
+            start = time.perf_counter()
+            try:
+                return _inner(*a)
+            finally:
+                spent[_part] += time.perf_counter() - start
+
+        setattr(env, name, timed)
+    return env
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--rollouts", type=int, default=100, help="per seed")
+    ap.add_argument("--checkpoint", default=str(CKPT))
+    a = ap.parse_args()
+    ensemble, header = load_policy(a.checkpoint)
+    env_name, cfg = checkpoint_env(a.checkpoint, header)
+    cfg = dataclasses.replace(cfg, image_size=header["policy"]["image_shape"][0])
+    spent: dict[str, float] = collections.defaultdict(float)
+
+    def make_env() -> Any:
+        return _timed(envs.make(env_name, **dataclasses.asdict(cfg)), spent)
+
+    seeds = seed_ranges.seeds(seed_ranges.GRID_EVAL, a.rollouts)
+    # Compiled before the clock starts, as a grid's evaluation finds it.
+    policy_rollouts(make_env, member(ensemble, 0), seeds[:2])
+    spent.clear()
+    start = time.perf_counter()
+    steps = 0
+    for i in range(header["ensemble"]):
+        rolls, _ = policy_rollouts(make_env, member(ensemble, i), seeds)
+        steps += sum(r.steps for r in rolls)
+    wall = time.perf_counter() - start
+    parts = {
+        "physics": spent["physics"],
+        "render": spent["render"],
+        "env host": spent["env"] - spent["physics"] - spent["render"],
+        "policy and host": wall - spent["env"],
+    }
+    print(
+        f"{env_name}, T = {cfg.T}, {header['ensemble']} seeds x {a.rollouts} "
+        f"rollouts: {wall:.1f} s, {steps} control steps ({steps / wall:.0f}/s)"
+    )
+    for name, s in parts.items():
+        print(f"  {name:16s} {s:7.1f} s  {100 * s / wall:5.1f}%")
+
+
+if __name__ == "__main__":
+    main()
