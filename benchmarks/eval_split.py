@@ -49,10 +49,10 @@ def _timed(env: Any, spent: dict[str, float]) -> Any:
     for name, part in parts:
         inner = getattr(env, name)
 
-        def timed(*a: Any, _inner: Any = inner, _part: str = part) -> Any:
+        def timed(*a: Any, _inner: Any = inner, _part: str = part, **kw: Any) -> Any:
             start = time.perf_counter()
             try:
-                return _inner(*a)
+                return _inner(*a, **kw)
             finally:
                 spent[_part] += time.perf_counter() - start
 

@@ -6,6 +6,7 @@ the Markdown in `tables` and the figures in `plots`."""
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import shutil
@@ -14,16 +15,18 @@ from pathlib import Path
 from typing import Any
 
 from infuser.core.config import MODEL_NAMES, MODELS
-from infuser.experiment.configs import find_preset
+from infuser.experiment.configs import find_preset, summary
 from infuser.experiment.presets import PROTOCOLS
 from infuser.experiment.summary import machine
 from infuser.learn import runs
 from infuser.learn.atomic import write_json_atomic
+from infuser.report.headline import ENVS, TITLES, best_presets, headline, opening
 from infuser.report.paper import PAPER as PAPER
 from infuser.report.paper_protocol import paper_protocol
 from infuser.report.plots import (
     plot_delayed,
     plot_dropped,
+    plot_dropped_paper,
     plot_learning,
     plot_loss,
     plot_throttled,
@@ -53,23 +56,36 @@ from infuser.sim.data.dataset import metadata
 from infuser.sim.video import checkpoint_gif
 
 
+@dataclasses.dataclass(frozen=True)
+class _Section:
+    """One grid's part of the report, and what the opening reads from it."""
+
+    env: str
+    preset: str
+    lines: list[str]
+    res: Any
+    pp: Any
+    drop: Any
+
+
 def build_report(
     root: str | Path, out: str | Path, *, command: str, gifs: int = 2
 ) -> Path:
-    """Write `out/report.md` and its figures from every grid found under `root`;
-    copy each run's evaluation JSON next to it."""
+    """Write `out/report.md` (each environment's best preset first, beside the
+    paper) and `out/report-other.md` (every other grid of those environments),
+    their figures from every grid found under `root`, and `summary.json`; copy
+    each run's evaluation JSON next to them."""
     root, out = Path(root), Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    lines = [
-        "# Throttled-BC and Dropped-BC",
-        "",
+    stamp = [
         f"- command: `{command}`",
         f"- built: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}",
         f"- machine: {machine()}",
         "",
-        "Each cell is mean ± σ across seeds of each seed's mean over the last "
-        "evaluations of its run (see the preset); the paper's numbers sit beside "
-        "ours. – marks a run that has not finished.",
+        "Each cell is mean ± σ across seeds of each seed's figure (a final "
+        "evaluation, or the mean of the last evaluations of its run: see the "
+        "preset); the paper's numbers sit beside ours. – marks a run that has not "
+        "finished.",
         "",
     ]
     # What each GIF shows and what it was recorded from: a grid whose checkpoints
@@ -81,6 +97,7 @@ def build_report(
     # env -> preset -> (Throttled results, T0 loss rows per model)
     by_env: dict[str, dict[str, tuple[Any, LossRows]]] = {}
     records: list[dict[str, Any]] = []  # summary.json
+    sections: list[_Section] = []
     for grid in grids:
         env, preset_name = runs.grid_parts(grid)
         if env not in PROTOCOLS:
@@ -91,80 +108,11 @@ def build_report(
         res = throttled_results(grid, env)
         if not res:
             continue
-        lines += [f"## {env}, preset `{preset_name}`", ""]
-        preset = find_preset(preset_name)
-        if preset is not None:
-            lines += [scale_line(preset.for_env(env), env), ""]
         T0 = PROTOCOLS[env].Ts[0]
         losses = {m: loss_rows(grid, m, T0) for m in MODELS}
         by_env.setdefault(env, {})[preset_name] = (res, losses)
-        lines += ["### Throttled-BC", ""]
-        lines += throttled_tables(env, res)
-        pp = paper_protocol(grid, res)
-        if pp:
-            lines += [
-                "Under the paper's protocol (the mean of the 15-rollout evaluations "
-                "along training over one window, `infuser/report/paper_protocol.py`) "
-                "beside ours (the final evaluation):",
-                "",
-            ]
-            lines += paper_protocol_table(env, res, pp)
-        fig = out / f"throttled_{env}_{preset_name}.png"
-        plot_throttled(env, res, fig)
-        lines += [f"![Throttled-BC {env}]({fig.name})", ""]
-        loss_fig = out / f"loss_{env}_{preset_name}.png"
-        if plot_loss(env, grid, loss_fig):
-            lines += [f"![test loss {env}]({loss_fig.name})", ""]
-        if preset is not None:
-            learn_fig = out / f"learning_{env}_{preset_name}.png"
-            if plot_learning(env, grid, preset.for_env(env).steps_t0, learn_fig):
-                lines += [f"![r_max along training {env}]({learn_fig.name})", ""]
-        diag = diagnostics(env, grid, res, losses)
-        if diag:
-            lines += ["What limits the T0 runs, measured:", ""] + diag
-        if env in ("bic", "vbic"):
-            lines += ["InFuser ahead of every baseline by more than one σ?", ""]
-            lines += claim(env, res) + [""]
-            if pp:
-                lines += ["The same, under the paper's protocol:", ""]
-                lines += claim(env, pp) + [""]
-        if "act" in res and "infuser" in res:
-            lines += ["InFuser against ACT, today's baseline (beyond the paper):", ""]
-            lines += versus(res, "act") + [""]
-        if env == "cc":
-            near = [
-                f"{MODEL_NAMES[m]} T={T}: {r['r_max_mean']:.3f}"
-                for m, byT in res.items()
-                for T, r in byT.items()
-            ]
-            ok = all(
-                r["r_max_mean"] >= 0.95 for byT in res.values() for r in byT.values()
-            )
-            if near:
-                lines += [
-                    f"All models near r_max ≈ 0.99 (≥ 0.95): "
-                    f"**{'yes' if ok else 'no'}** ({', '.join(near)})",
-                    "",
-                ]
-            else:
-                lines += ["All models near r_max ≈ 0.99: no runs yet.", ""]
-        drop = dropped_results(grid)
-        records += grid_records(grid, env, preset_name, res, drop)
-        lines += ["### Dropped-BC", ""]
-        if drop:
-            fig = out / f"dropped_{env}_{preset_name}.png"
-            plot_dropped(env, drop, fig)
-            lines += [f"![Dropped-BC {env}]({fig.name})", ""]
-            lines += dropped_table(drop)
-        else:
-            lines += ["No Dropped-BC runs yet.", ""]
-        delayed = delayed_results(grid)
-        if delayed:
-            lines += ["### Delayed-BC (beyond the paper)", ""]
-            fig = out / f"delayed_{env}_{preset_name}.png"
-            plot_delayed(env, delayed, fig)
-            lines += [f"![Delayed-BC {env}]({fig.name})", ""]
-            lines += delayed_table(delayed)
+        section = _grid_section(grid, env, preset_name, res, losses, out)
+        records += grid_records(grid, env, preset_name, res, section.drop)
         if gifs:
             gif = out / f"rollouts_{env}_{preset_name}.gif"
             entry = _rollouts_gif(env, grid, gif, gifs, recorded.get(gif.name))
@@ -172,14 +120,139 @@ def build_report(
                 recorded[gif.name] = entry
             if gif.exists() and gif.name in recorded:
                 caption = _caption(recorded[gif.name])
-                lines += [f"Rollouts: {caption}: ![rollouts]({gif.name})", ""]
+                section.lines.extend(
+                    [f"Rollouts: {caption}: ![rollouts]({gif.name})", ""]
+                )
         copy_evaluations(grid, out / "runs" / grid.name)
-    lines += preset_tables(by_env)
+        sections.append(section)
+    best = best_presets()
+    first = [s for s in sections if best.get(s.env, s.preset) == s.preset]
+    other = [s for s in sections if s not in first]
+    lines = ["# InFuser and the paper: Throttled-BC, Dropped-BC and Delayed-BC", ""]
+    lines += stamp + opening(best, {s.preset for s in first}, out)
+    tops = {s.env: s for s in first if best.get(s.env) == s.preset}
+    if tops:
+        lines += ["## Each environment at its best preset, beside the paper", ""]
+        for env in ENVS:
+            if env in tops:
+                t = tops[env]
+                lines += headline(env, t.preset, t.res, t.pp)
+        fig = out / "dropped_paper.png"
+        plot_dropped_paper(
+            {env: tops[env].drop for env in ENVS if env in tops}, TITLES, fig
+        )
+        lines += [
+            "### Dropped-BC, as the paper draws it",
+            "",
+            f"![Dropped-BC]({fig.name})",
+            "",
+            "The paper gives this figure as curves without numbers, so it is not "
+            "drawn beside ours; an environment whose best preset has no Dropped-BC "
+            "run says so in its panel.",
+            "",
+        ]
+    lines += ["## Every grid of the best presets in detail", ""]
+    for s in first:
+        lines += s.lines
+    if other:
+        lines += [
+            "## Other grids",
+            "",
+            "The `cpu` scale and the ablations, each with what it was for: "
+            "[report-other.md](report-other.md).",
+            "",
+        ]
+        rest = ["# Other grids: the `cpu` scale and the ablations", "", *stamp]
+        for s in other:
+            rest += s.lines[:1] + [f"What it was for: {_purpose(s.preset)}", ""]
+            rest += s.lines[1:]
+        rest += preset_tables(by_env)
+        (out / "report-other.md").write_text("\n".join(rest) + "\n")
+    else:
+        lines += preset_tables(by_env)
     write_json_atomic(recorded_path, recorded)
     write_json_atomic(out / "summary.json", records)
     path = out / "report.md"
     path.write_text("\n".join(lines) + "\n")
     return path
+
+
+def _purpose(preset: str) -> str:
+    try:
+        return summary(preset) or "(its preset gives no reason)"
+    except (OSError, KeyError):
+        return "(its preset is no longer defined)"
+
+
+def _grid_section(
+    grid: Path, env: str, preset_name: str, res: Any, losses: LossRows, out: Path
+) -> _Section:
+    lines = [f"## {env}, preset `{preset_name}`", ""]
+    preset = find_preset(preset_name)
+    if preset is not None:
+        lines += [scale_line(preset.for_env(env), env), ""]
+    lines += ["### Throttled-BC", ""]
+    lines += throttled_tables(env, res)
+    pp = paper_protocol(grid, res)
+    if pp:
+        lines += [
+            "Under the paper's protocol (the mean of the 15-rollout evaluations "
+            "along training over one window, `infuser/report/paper_protocol.py`) "
+            "beside ours (the final evaluation):",
+            "",
+        ]
+        lines += paper_protocol_table(env, res, pp)
+    fig = out / f"throttled_{env}_{preset_name}.png"
+    plot_throttled(env, res, fig)
+    lines += [f"![Throttled-BC {env}]({fig.name})", ""]
+    loss_fig = out / f"loss_{env}_{preset_name}.png"
+    if plot_loss(env, grid, loss_fig):
+        lines += [f"![test loss {env}]({loss_fig.name})", ""]
+    if preset is not None:
+        learn_fig = out / f"learning_{env}_{preset_name}.png"
+        if plot_learning(env, grid, preset.for_env(env).steps_t0, learn_fig):
+            lines += [f"![r_max along training {env}]({learn_fig.name})", ""]
+    diag = diagnostics(env, grid, res, losses)
+    if diag:
+        lines += ["What limits the T0 runs, measured:", ""] + diag
+    if env in PAPER:
+        lines += ["InFuser ahead of every baseline by more than one σ?", ""]
+        lines += claim(env, res) + [""]
+        if pp:
+            lines += ["The same, under the paper's protocol:", ""]
+            lines += claim(env, pp) + [""]
+    if "act" in res and "infuser" in res:
+        lines += ["InFuser against ACT, today's baseline (beyond the paper):", ""]
+        lines += versus(res, "act") + [""]
+    if env == "cc":
+        near = [
+            f"{MODEL_NAMES[m]} T={T}: {r['r_max_mean']:.3f}"
+            for m, byT in res.items()
+            for T, r in byT.items()
+        ]
+        ok = all(r["r_max_mean"] >= 0.95 for byT in res.values() for r in byT.values())
+        lines += [
+            f"All models near r_max ≈ 0.99 (≥ 0.95): **{'yes' if ok else 'no'}** "
+            f"({', '.join(near)})",
+            "",
+        ]
+    drop = dropped_results(grid)
+    lines += ["### Dropped-BC", ""]
+    if drop:
+        fig = out / f"dropped_{env}_{preset_name}.png"
+        plot_dropped(env, drop, fig)
+        lines += [f"![Dropped-BC {env}]({fig.name})", ""]
+        lines += dropped_table(drop)
+    else:
+        lines += ["No Dropped-BC runs yet.", ""]
+    delayed = delayed_results(grid)
+    if delayed:
+        lines += ["### Delayed-BC (beyond the paper)", ""]
+        fig = out / f"delayed_{env}_{preset_name}.png"
+        plot_delayed(env, delayed, fig)
+        lines += [f"![Delayed-BC {env}]({fig.name})", ""]
+        lines += delayed_table(delayed)
+    return _Section(env, preset_name, lines, res, pp, drop)
 
 
 def _rollouts_gif(

@@ -85,6 +85,44 @@ def plot_delayed(env: str, res, path: Path) -> None:
     )
 
 
+def plot_dropped_paper(drops: dict[str, Any], titles: dict[str, str], path: Path):
+    """The paper's Dropped-BC figure: one row per environment (`drops`: env ->
+    its Dropped-BC points, in the paper's order), r_max and r_Σ, mean ± σ bands
+    over seeds; `stale` solid as the paper runs it, `continue` dashed beside it.
+    The paper draws its curves without numbers, so only ours are here."""
+    fig, axes = plt.subplots(
+        len(drops), 2, figsize=(9, 2.8 * len(drops)), squeeze=False
+    )
+    for r, (env, res) in enumerate(drops.items()):
+        for c, (metric, label) in enumerate(METRICS.items()):
+            ax = axes[r][c]
+            for i, m in enumerate(MODELS):
+                for mode, ls in zip(DROP_MODES, ("-", "--"), strict=True):
+                    rows = res.get(m, {}).get(mode)
+                    if not rows:
+                        continue
+                    x = np.array([row["p_drop"] for row in rows])
+                    vals = np.array(
+                        [
+                            [mm[f"{metric}_mean"] for mm in row["members"]]
+                            for row in rows
+                        ]
+                    )
+                    mu, sd = vals.mean(1), vals.std(1)
+                    name = f"{MODEL_NAMES[m]} ({mode})"
+                    ax.plot(x, mu, ls=ls, marker="o", ms=3, color=f"C{i}", label=name)
+                    ax.fill_between(x, mu - sd, mu + sd, color=f"C{i}", alpha=0.15)
+            if not res:
+                ax.text(0.5, 0.5, "no run yet", ha="center", transform=ax.transAxes)
+            ax.set_xlabel("p_drop")
+            ax.set_ylabel(label)
+            ax.set_title(titles[env], fontsize=9)
+    drawn = [ax for ax in axes.flat if ax.get_legend_handles_labels()[0]]
+    if drawn:
+        drawn[0].legend(fontsize=6, ncol=2)
+    save(fig, "Dropped-BC, each environment at its best preset", path)
+
+
 def plot_sweep(res, modes, mode_name, key, x_label, title, path: Path) -> None:
     """r_max and r_sum (mean ± σ over seeds) of each model along a sweep over
     `key`, one row of panels per mode."""

@@ -99,10 +99,11 @@ def claim(env: str, res: dict[str, dict[int, dict[str, Any]]]) -> list[str]:
     return lines
 
 
-def throttled_tables(env: str, res) -> list[str]:
+def throttled_tables(env: str, res, keys=tuple(METRICS)) -> list[str]:
     Ts = PROTOCOLS[env].Ts
     out = []
-    for key, label in METRICS.items():
+    for key in keys:
+        label = METRICS[key]
         head = " | ".join(f"T={T} ours | T={T} paper" for T in Ts)
         out += [
             f"**{label}**",
