@@ -496,3 +496,20 @@ def test_a_second_grid_process_skips_a_busy_cell_and_resumes_it_when_its_holder_
         was = json.loads((grid.dir / run.relative_to(g.dir) / runs.RESULT).read_text())
         now = json.loads((run / runs.RESULT).read_text())
         assert {**now, "seconds": 0} == {**was, "seconds": 0}
+
+
+def test_the_continue_trained_fine_tune_lengthens_intervals_and_is_swept_in_continue(
+    tmp_path,
+):
+    g = Grid(tmp_path, "oscillator", get_preset("smoke"), seeds=2, log=lambda s: None)
+    g.dropped(["sb"], ("stale", "continue-trained"))
+    ft = g.dir / "dropped" / "sb" / "finetune-continue"
+    cfg = json.loads((ft / "config.json").read_text())["train"]
+    assert cfg["stretch"] == g.exp.drop_stretch and cfg["p_drop"] == 0.1
+    assert (g.dir / "dropped" / "sb" / "finetune" / "result.json").exists()
+    row = json.loads(
+        (g.dir / "dropped" / "sb" / "continue-trained_p0.5.json").read_text()
+    )
+    direct = g.evaluate(ft / "checkpoint.ckpt", 2, g.exp.drop_rollouts, 0.5, "continue")
+    assert row["members"] == direct
+    assert not (g.dir / "dropped" / "sb" / "continue_p0.5.json").exists()

@@ -58,3 +58,19 @@ def test_linear_interpolant():
     assert float(linear_interpolant(u, jnp.array(0.5))[0]) == pytest.approx(1.0)
     assert float(linear_interpolant(u, jnp.array(1.75))[0]) == pytest.approx(-1.0)
     assert float(linear_interpolant(u, jnp.array(2.0))[0]) == pytest.approx(-2.0)
+
+
+@pytest.mark.parametrize("model", ["infuser", "sb", "ndp"])
+def test_what_follows_an_interval_never_reaches_its_loss(model, getkey):
+    """A continue-mode window runs on past its interval with NaN actions: its loss
+    is the loss of the interval alone."""
+    policy = tiny_policy(model, getkey())
+    N, own, L = policy.config.samples_per_step, 3, 7
+    image, tau, x = window_inputs(policy.config, L, getkey())
+    u = np.asarray(jnp.tanh(np.random.default_rng(0).normal(size=(L, 2))), np.float32)
+    padded = u.copy()
+    padded[own:] = np.nan
+    cut = (own - 1) * N + 1
+    whole = window_loss(policy, image, tau, x, jnp.asarray(padded))
+    alone = window_loss(policy, image, tau[:cut], x[:cut], jnp.asarray(u[:own]))
+    np.testing.assert_allclose(whole, alone, rtol=1e-5)

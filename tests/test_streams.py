@@ -170,5 +170,42 @@ def test_delayed_windows_run_from_the_stamp_and_score_from_arrival():
     assert np.isnan(w.u[:, :3]).all()
     np.testing.assert_array_equal(w.u[1, 3:], u[5:7])
     np.testing.assert_allclose(w.tau[0, -1], 4.0)
-    with pytest.raises(ValueError, match="delay must be >= 0"):
+    with pytest.raises(ValueError, match="must be >= 0"):
         make_windows([ep], 2, delay=-1)
+
+
+def test_continue_windows_run_from_each_delivered_image_to_the_next():
+    K, N, T, k = 24, 2, 2, 3
+    ep = episode(K=K, N=N, T0=T)
+    w = make_windows([ep], T, p_drop=0.4, rng=np.random.default_rng(5), stretch=k)
+    dropped = drop_mask(K // T, 0.4, np.random.default_rng(5))
+    assert dropped.any()
+    delivered = [i * T for i in range(K // T) if not dropped[i]]
+    u = np.asarray(ep.actions.values, np.float32).reshape(K, -1)
+    x = ep.sensor_values()
+    assert w.u.shape == (len(delivered), k * T, 1)
+    assert w.x.shape[1] == (k * T - 1) * N + 1
+    np.testing.assert_array_equal(w.prev, [-1, *range(len(delivered) - 1)])
+    for i, s in enumerate(delivered):
+        end = delivered[i + 1] if i + 1 < len(delivered) else K
+        own = min(end, s + k * T) - s
+        np.testing.assert_array_equal(w.u[i, :own], u[s : s + own])
+        assert np.isnan(w.u[i, own:]).all()
+        np.testing.assert_array_equal(w.image[i], ep.images.values[s // T])
+        assert w.image_age[i] == 0
+        real = min(len(x) - s * N, w.x.shape[1])
+        np.testing.assert_array_equal(w.x[i, :real], x[s * N : s * N + real])
+        # Past the episode's end: the last sample held, the clock running on.
+        np.testing.assert_array_equal(
+            w.x[i, real:], np.repeat(x[-1:], w.x.shape[1] - real, 0)
+        )
+        np.testing.assert_allclose(w.tau[i], np.arange(w.x.shape[1]) / N, atol=1e-5)
+
+
+def test_continue_windows_without_drops_hold_one_interval_each():
+    ep = episode(K=8, N=3, T0=2)
+    w = make_windows([ep], 2, stretch=2)
+    assert w.u.shape == (4, 4, 1)
+    assert np.isfinite(w.u[:, :2]).all() and np.isnan(w.u[:, 2:]).all()
+    with pytest.raises(ValueError, match="no delay or ahead"):
+        make_windows([ep], 2, stretch=2, delay=1)

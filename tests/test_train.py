@@ -345,3 +345,28 @@ def test_a_checkpoint_written_before_the_renames_loads():
     cfg = PolicyConfig.from_json(json.loads(json.dumps(fields)))
     assert cfg.layers == 3 and cfg.memory == 0
     assert cfg == dataclasses.replace(config("infuser"), layers=3)
+
+
+def test_a_fine_tune_takes_its_own_precision_and_records_it(episodes, tmp_path, capsys):
+    pc = config("sb")
+    tc = TrainConfig(T=2, batch_size=16, seeds=2, max_steps=2, test_fraction=0.0)
+    t0 = train(tmp_path / "t0", pc, tc, episodes, progress=False)
+    tuned = train(
+        tmp_path / "bf16",
+        pc,
+        dataclasses.replace(tc, precision="bf16"),
+        episodes,
+        init_from=tmp_path / "t0" / CHECKPOINT,
+        progress=False,
+    )
+    assert t0.encoder.precision == "fp32" and tuned.encoder.precision == "bf16"
+    assert "encoder precision bf16 (asked for)" in capsys.readouterr().out
+    run = json.loads((tmp_path / "bf16" / "config.json").read_text())
+    assert run["policy"]["encoder"]["precision"] == "bf16"
+    assert run["train"]["precision"] == "bf16"
+    loaded, _ = load_policy(tmp_path / "bf16" / CHECKPOINT)
+    assert loaded.encoder.precision == "bf16"
+    # A resumed "auto" run keeps the precision its checkpoint began with.
+    auto = dataclasses.replace(tc, precision="auto", max_steps=3)
+    train(tmp_path / "bf16", pc, auto, episodes, resume=True, progress=False)
+    assert "encoder precision bf16 (auto: as the run began)" in capsys.readouterr().out

@@ -167,7 +167,13 @@ def _add_experiment(sub: Any) -> None:
                 "--T", default=None, help="comma-separated (default: the paper's)"
             )
         elif name == "dropped":
-            g.add_argument("--modes", default="stale,continue")
+            g.add_argument(
+                "--modes",
+                default="stale,continue",
+                help="stale, continue (the paper's fine-tune, evaluated each way) "
+                "and continue-trained (a fine-tune whose dropped images lengthen "
+                "the interval, evaluated in continue mode)",
+            )
         else:
             g.add_argument(
                 "--settings",

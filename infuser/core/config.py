@@ -28,8 +28,16 @@ MEMORY_CELLS = ("map", "gru")
 # last image (the paper's policy), "continue" keeps integrating the latent.
 DropMode = Literal["stale", "continue"]
 DROP_MODES: tuple[DropMode, ...] = ("stale", "continue")
+# Dropped-BC's sweeps: each drop mode on the fine-tune that re-pairs dropped
+# images (the paper's), and "continue-trained": the `continue` mode on a
+# fine-tune whose dropped images lengthen the interval (TrainConfig.stretch).
+CONTINUE_TRAINED = "continue-trained"
+SWEEP_MODES = (*DROP_MODES, CONTINUE_TRAINED)
 # Delayed-BC: a late image keeps its capture stamp, or is stamped on arrival.
 DELAY_SETTINGS = ("stamped", "naive")
+
+
+PRECISIONS = ("fp32", "bf16")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -43,10 +51,20 @@ class EncoderConfig:
     # Average-pool the input image by this factor first: a cheap lower resolution
     # that, unlike rendering smaller, keeps a 3-pixel ball visible as a blob.
     pool: int = 1
+    # What the convolutions compute in: "fp32", or "bf16" (inputs and weights
+    # rounded to bfloat16, products summed in float32; parameters stay
+    # float32), as PyTorch's autocast does. bf16 keeps fp32's exponent range, so
+    # the loss needs no scaling. Set by TrainConfig.precision.
+    precision: str = "fp32"
 
     def __post_init__(self) -> None:
         if min(self.width, self.embed, self.stem_stride, self.pool) < 1:
             raise ValueError(f"EncoderConfig fields must be >= 1, got {self}.")
+        if self.precision not in PRECISIONS:
+            raise ValueError(
+                f"EncoderConfig.precision must be one of {PRECISIONS}, got "
+                f"{self.precision!r}."
+            )
 
 
 @dataclasses.dataclass(frozen=True)

@@ -88,15 +88,15 @@ def window_loss_and_memory(
         loss = policy.window_loss(z_s, tau, x, u, key)
         return loss, jnp.zeros((0,), z_s.dtype)
     spec = policy.config.action
-    # NaN rows have no target (Delayed-BC's, before the image arrives): a piece
-    # of the interpolant counts where both its ends are real. The integral is
-    # then averaged over the real rows, as over all T without NaN.
+    # NaN rows have no target (Delayed-BC's, before the image arrives; a
+    # continue-mode window's, after its interval): a control interval counts
+    # where both its ends are real. The integral is then averaged over the
+    # real rows, as over all T without NaN.
     real = jnp.all(jnp.isfinite(u), axis=1)
     target = policy.norm.u(jnp.where(real[:, None], u, 0.0))
     T = u.shape[0]
 
-    def integrand(raw, t):
-        k = jnp.clip(jnp.floor(t), 0, max(T - 2, 0)).astype(jnp.int32)
+    def integrand(raw, t, k):
         counts = real[k] & real[jnp.minimum(k + 1, T - 1)]
         loss = pointwise_loss(raw, linear_interpolant(target, t), spec)
         return jnp.where(counts, loss, 0.0)

@@ -11,29 +11,36 @@ from jaxtyping import Array, Float, PRNGKeyArray
 
 from infuser.core.config import EncoderConfig
 
+# What each EncoderConfig.precision rounds a layer's inputs and weights to; the
+# products are summed in float32 either way.
+_DTYPES = {"fp32": jnp.float32, "bf16": jnp.bfloat16}
+
 
 def _conv(
-    conv: eqx.nn.Conv2d, h: Float[Array, "B H W c"]
+    conv: eqx.nn.Conv2d, h: Float[Array, "B H W c"], precision: str = "fp32"
 ) -> Float[Array, "B H2 W2 c2"]:
     # NHWC activations against Equinox's OIHW weights: XLA:CPU runs batched NHWC
     # convolutions several times faster than per-image (vmapped) NCHW ones, and
     # the weights keep Equinox's layout, so checkpoints are unchanged.
     assert conv.bias is not None
+    dtype = _DTYPES[precision]
+    weight = conv.weight.astype(dtype)
     if conv.stride != (1, 1):
-        y = _strided_conv(conv, h)
+        y = _strided_conv(conv, weight, h.astype(dtype))
     else:
         y = jax.lax.conv_general_dilated(
-            h,
-            conv.weight,
+            h.astype(dtype),
+            weight,
             conv.stride,
             conv.padding,
             dimension_numbers=("NHWC", "OIHW", "NHWC"),
+            preferred_element_type=jnp.float32,
         )
     return y + conv.bias.reshape(1, 1, 1, -1)
 
 
 def _strided_conv(
-    conv: eqx.nn.Conv2d, h: Float[Array, "B H W c"]
+    conv: eqx.nn.Conv2d, weight: Array, h: Float[Array, "B H W c"]
 ) -> Float[Array, "B H2 W2 c2"]:
     # A strided convolution as its taps gathered by strided slices, then one
     # matmul (im2col). XLA:CPU's strided convolutions, and their gradients, run
@@ -42,7 +49,7 @@ def _strided_conv(
     # ones stay convolutions: as im2col they took 1.5-2x as long.
     assert conv.dilation == (1, 1) and conv.groups == 1
     assert not isinstance(conv.padding, str), "the encoder pads explicitly"
-    cout, cin, kh, kw = conv.weight.shape
+    cout, cin, kh, kw = weight.shape
     sh, sw = conv.stride
     (pt, pb), (pl, pr) = ((int(a), int(b)) for a, b in conv.padding)
     h = jnp.pad(h, ((0, 0), (pt, pb), (pl, pr), (0, 0)))
@@ -54,8 +61,9 @@ def _strided_conv(
         for j in range(kw)
     ]
     cols = jnp.concatenate(taps, axis=-1)
-    w = jnp.transpose(conv.weight, (2, 3, 1, 0)).reshape(kh * kw * cin, cout)
-    return jnp.dot(cols.reshape(-1, kh * kw * cin), w).reshape(B, Ho, Wo, cout)
+    w = jnp.transpose(weight, (2, 3, 1, 0)).reshape(kh * kw * cin, cout)
+    y = jnp.dot(cols.reshape(-1, kh * kw * cin), w, preferred_element_type=jnp.float32)
+    return y.reshape(B, Ho, Wo, cout)
 
 
 def pool_images(images: Any, factor: int) -> Any:
@@ -75,8 +83,12 @@ class _Block(eqx.Module):
     conv1: eqx.nn.Conv2d
     conv2: eqx.nn.Conv2d
     skip: eqx.nn.Conv2d | None
+    precision: str = eqx.field(static=True)
 
-    def __init__(self, cin: int, cout: int, stride: int, *, key: PRNGKeyArray):
+    def __init__(
+        self, cin: int, cout: int, stride: int, precision: str, *, key: PRNGKeyArray
+    ):
+        self.precision = precision
         k1, k2, k3 = jax.random.split(key, 3)
         self.conv1 = eqx.nn.Conv2d(cin, cout, 3, stride=stride, padding=1, key=k1)
         self.conv2 = eqx.nn.Conv2d(cout, cout, 3, padding=1, key=k2)
@@ -87,8 +99,9 @@ class _Block(eqx.Module):
         )
 
     def __call__(self, h: Float[Array, "B H W c"]) -> Float[Array, "B H2 W2 c2"]:
-        out = _conv(self.conv2, jax.nn.relu(_conv(self.conv1, h)))
-        short = h if self.skip is None else _conv(self.skip, h)
+        p = self.precision
+        out = _conv(self.conv2, jax.nn.relu(_conv(self.conv1, h, p)), p)
+        short = h if self.skip is None else _conv(self.skip, h, p)
         return jax.nn.relu(out + short)
 
 
@@ -103,6 +116,7 @@ class ImageEncoder(eqx.Module):
     blocks: tuple[_Block, ...]
     head: eqx.nn.Linear
     pool: int = eqx.field(static=True)
+    precision: str = eqx.field(static=True)
 
     def __init__(self, channels: int, cfg: EncoderConfig, *, key: PRNGKeyArray):
         keys = jax.random.split(key, 6)
@@ -115,11 +129,12 @@ class ImageEncoder(eqx.Module):
         blocks = []
         cin = w
         for i, (cout, s) in enumerate(zip(widths, strides, strict=True)):
-            blocks.append(_Block(cin, cout, s, key=keys[1 + i]))
+            blocks.append(_Block(cin, cout, s, cfg.precision, key=keys[1 + i]))
             cin = cout
         self.blocks = tuple(blocks)
         self.head = eqx.nn.Linear(cin, cfg.embed, key=keys[5])
         self.pool = cfg.pool
+        self.precision = cfg.precision
 
     def __call__(self, image: Float[Array, "H W C"]) -> Float[Array, " e"]:
         return self.batch(image[None])[0]
@@ -131,7 +146,7 @@ class ImageEncoder(eqx.Module):
         already average-pooled by `pool` (see `pool_images`)."""
         if not pooled:
             images = pool_images(images, self.pool)
-        h = jax.nn.relu(_conv(self.stem, images))
+        h = jax.nn.relu(_conv(self.stem, images, self.precision))
         for block in self.blocks:
             h = block(h)
         return jax.vmap(self.head)(jnp.mean(h, axis=(1, 2)))

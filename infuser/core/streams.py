@@ -257,6 +257,7 @@ def make_windows(
     hidden: Sequence[str] = (),
     ahead: int = 0,
     delay: int = 0,
+    stretch: int = 0,
 ) -> Windows:
     """Cut episodes into non-overlapping windows of T control steps.
 
@@ -273,11 +274,24 @@ def make_windows(
     after it was taken), a window runs T + d steps from its image's stamp, and
     its first d actions are NaN: the interval in progress acts until the image
     arrives, so this interval's own actions count only from then on.
+
+    With `stretch` k (the `continue` drop mode, trained for), a dropped image
+    lengthens the interval in progress instead of re-pairing the last image:
+    windows start only at delivered images and run to the next one, at most k
+    image periods. Every window is k T steps long so that they batch; the
+    actions past its own interval are NaN, and where that runs past the
+    episode's end the last sample is held. Each control step's path reads only
+    its own samples, so what follows an interval never reaches its actions.
     """
     if not isinstance(T, int | np.integer) or T < 1:
         raise ValueError(_T_BAD.format(T=T))
-    if ahead < 0 or delay < 0:
-        raise ValueError(f"ahead and delay must be >= 0, got {ahead} and {delay}.")
+    if ahead < 0 or delay < 0 or stretch < 0:
+        raise ValueError(
+            f"ahead, delay and stretch must be >= 0, got {ahead}, {delay} and "
+            f"{stretch}."
+        )
+    if stretch and (delay or ahead):
+        raise ValueError("stretch (continue-mode windows) takes no delay or ahead.")
     if p_drop and rng is None:
         raise ValueError("p_drop > 0 needs an explicit `rng` so drops are repeatable.")
     ns = sorted({ep.samples_per_step for ep in episodes})
@@ -290,21 +304,30 @@ def make_windows(
         N = ep.samples_per_step
         L = T + delay  # control steps a window runs from its image
         starts = np.arange(0, ep.num_steps - L + 1, T)
+        if stretch:
+            L = stretch * T
         if starts.size == 0:
             continue
-        if hidden:
-            hid.append(_hidden_at(ep, e, hidden, starts))
         dropped = (
             drop_mask(starts.size, p_drop, rng)
             if rng is not None and p_drop
             else np.zeros(starts.size, bool)
         )
+        if hidden:
+            kept = starts[~dropped] if stretch else starts
+            hid.append(_hidden_at(ep, e, hidden, kept))
         img_steps = ep.image_steps()
         x_all = ep.sensor_values()
         t_all = ep.sensor_t
         u_all = np.asarray(ep.actions.values, np.float32).reshape(ep.num_steps, -1)
         last_delivered: int | None = None
+        # Continue mode: where each interval ends, at the next delivered image
+        # (or the episode's end), at most L steps on.
+        ends = np.append(starts[~dropped], ep.num_steps)[1:]
+        first = len(us)
         for w, s in enumerate(starts):
+            if stretch and dropped[w]:
+                continue
             avail = np.flatnonzero(img_steps <= s)
             if not dropped[w] and avail.size:
                 last_delivered = int(avail[-1])
@@ -314,11 +337,17 @@ def make_windows(
             t0 = t_all[lo]
             images.append(ep.images.values[last_delivered])
             ages.append(s - img_steps[last_delivered])
-            taus.append((t_all[lo:hi] - t0) / ep.control_dt)
-            xs.append(x_all[lo:hi])
-            prev.append(len(us) - 1 if w else -1)
-            u = u_all[s : s + L].copy()
-            u[:delay] = np.nan
+            t, x = t_all[lo:hi], x_all[lo:hi]
+            u = np.full((L, u_all.shape[1]), np.nan, np.float32)
+            if stretch:
+                t, x = _held(t, x, int(hi - lo), float(ep.control_dt) / N)
+                own = min(int(ends[len(us) - first]), int(s) + L) - int(s)
+                u[:own] = u_all[s : s + own]
+            else:
+                u[delay:] = u_all[s + delay : s + L]
+            taus.append((t - t0) / ep.control_dt)
+            xs.append(x)
+            prev.append(len(us) - 1 if len(us) > first else -1)
             us.append(u)
             if ahead:
                 rows = np.full((ahead, u_all.shape[1]), np.nan, np.float32)
@@ -338,6 +367,18 @@ def make_windows(
         hidden=np.concatenate(hid).astype(np.float32) if hidden else None,
         ahead=np.stack(later) if ahead else None,
     )
+
+
+def _held(
+    t: np.ndarray, x: np.ndarray, M: int, dt: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """`t` and `x` carried on to M samples past an episode's end: the clock at the
+    sampling period, the last sample held."""
+    short = M - len(t)
+    if short <= 0:
+        return t, x
+    t = np.concatenate([t, t[-1] + dt * np.arange(1, short + 1)])
+    return t, np.concatenate([x, np.repeat(x[-1:], short, axis=0)])
 
 
 def hidden_width(ep: Episode, names: Sequence[str]) -> int:

@@ -21,5 +21,6 @@ class Cell:
     init_from: Path | None = None
     p_drop: float = 0.0
     delay: int = 0  # TrainConfig.delay, in control steps
+    stretch: int = 0  # TrainConfig.stretch: continue-mode windows
     track: bool = True
     after: tuple[int, ...] = ()

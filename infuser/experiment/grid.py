@@ -9,14 +9,16 @@ Delayed-BC beyond the paper.
 - Dropped-BC: the T0 models fine-tune at p_drop = 0.1, then each seed is evaluated
   over `drop_rollouts` rollouts at every p_drop in `drop_grid`, for both drop modes
   ("stale": the interval restarts when an image was due, as the paper; "continue":
-  the interval runs on until an image arrives).
+  the interval runs on until an image arrives); with `continue-trained`, a
+  second fine-tune whose dropped images lengthen the interval (`drop_stretch`),
+  evaluated in `continue` mode.
 - Delayed-BC: the T0 models fine-tune with every image arriving
   `delay_finetune` control steps after it was taken, then each seed is evaluated
   over `drop_rollouts` rollouts at every delay in `delay_grid`, with the images'
   capture stamps ("stamped") and stamped at arrival ("naive"; `sim.delayed`).
 
 Layout under `root/{env}-{preset}/`: `data/` (the expert dataset),
-`throttled/{model}/T{T}/`, `dropped/{model}/finetune/` and
+`throttled/{model}/T{T}/`, `dropped/{model}/finetune[-continue]/` and
 `delayed/{model}/finetune/` (training run directories, each with `evals.jsonl` and,
 once complete, `result.json`), `dropped/{model}/{mode}_p{p}.json` and
 `delayed/{model}/{setting}_d{ms}ms.json`. A re-run skips whatever has its result
@@ -36,7 +38,7 @@ from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
 from infuser.core.actions import ActionSpec
-from infuser.core.config import DROP_MODES, PolicyConfig
+from infuser.core.config import CONTINUE_TRAINED, DROP_MODES, PolicyConfig
 from infuser.core.streams import Episode
 from infuser.experiment.cells import Cell
 from infuser.experiment.collection import GridData
@@ -170,15 +172,33 @@ class Grid(GridData):
                 )
         return cells
 
-    def dropped_cells(self, models: list[str]) -> list[Cell]:
-        """Every model at T0, then its fine-tune at p_drop 0.1."""
-        return self._t0_finetunes(
-            models,
-            "dropped",
-            "fine-tune at p_drop 0.1",
-            runs.dropped_finetune,
-            p_drop=0.1,
-        )
+    def dropped_cells(
+        self, models: list[str], modes: tuple[str, ...] = DROP_MODES
+    ) -> list[Cell]:
+        """Every model at T0, then its fine-tune at p_drop 0.1 for the modes
+        asked: the paper's, which re-pairs a dropped image, and the one whose
+        dropped images lengthen the interval (`continue-trained`)."""
+        cells: list[Cell] = []
+        if set(modes) & set(DROP_MODES):
+            cells += self._t0_finetunes(
+                models,
+                "dropped",
+                "fine-tune at p_drop 0.1",
+                runs.dropped_finetune,
+                p_drop=0.1,
+            )
+        if CONTINUE_TRAINED in modes:
+            more = self._t0_finetunes(
+                models,
+                "dropped",
+                "fine-tune at p_drop 0.1, dropped images lengthening the interval",
+                runs.continue_finetune,
+                p_drop=0.1,
+                stretch=self.exp.drop_stretch,
+            )
+            # One T0 cell per model: both lists put them first, in one order.
+            cells += more[len(models) :] if cells else more
+        return cells
 
     def delayed_cells(self, models: list[str]) -> list[Cell]:
         """Every model at T0, then its fine-tune with every image arriving
@@ -342,27 +362,36 @@ class Grid(GridData):
         executor: Executor | None = None,
     ) -> None:
         check_drop_modes(modes)
-        self.run(self.dropped_cells(models), executor)
+        self.run(self.dropped_cells(models, modes), executor)
         T0 = self.proto.Ts[0]
         for model in models:
-            ft = runs.dropped_finetune(self.dir, model)
             for mode in modes:
+                trained = mode == CONTINUE_TRAINED
+                ft = (runs.continue_finetune if trained else runs.dropped_finetune)(
+                    self.dir, model
+                )
                 for p in self.exp.drop_grid:
                     path = runs.dropped_result(self.dir, model, mode, p)
                     if path.exists():
                         continue
-                    # With no drops the modes are one computation (same policy,
-                    # seeds and images): reuse another mode's numbers.
-                    done = (
-                        [q for q in path.parent.glob("*_p0.0.json") if q != path]
-                        if p == 0.0
-                        else []
-                    )
+                    # With no drops the paper's fine-tune's two modes are one
+                    # computation (same policy, seeds and images): reuse the
+                    # other's numbers.
+                    done = [
+                        runs.dropped_result(self.dir, model, other, p)
+                        for other in DROP_MODES
+                        if other != mode and p == 0.0 and not trained
+                    ]
+                    done = [q for q in done if q.exists()]
                     if done:
                         members = json.loads(done[0].read_text())["members"]
                     else:
                         members = self.evaluate(
-                            ft / runs.CHECKPOINT, T0, self.exp.drop_rollouts, p, mode
+                            ft / runs.CHECKPOINT,
+                            T0,
+                            self.exp.drop_rollouts,
+                            p,
+                            "continue" if trained else mode,
                         )
                     write_json_atomic(
                         path,

@@ -65,6 +65,10 @@ class ExperimentPreset:
     # control steps (BiC's 20 ms steps: 0-160 ms, fine-tuned at 40 ms).
     delay_grid: tuple[int, ...] = (0, 1, 2, 4, 8)
     delay_finetune: int = 2
+    # Dropped-BC's continue-trained fine-tune: the longest interval a window
+    # holds, in image periods (TrainConfig.stretch). At p_drop 0.1 a longer one
+    # comes once in 10^3 intervals; every window pays the CDE for all of it.
+    drop_stretch: int = 3
     # Rollouts per seed of the final evaluation of each run, on fixed held-out
     # seeds; 0: a run's figure is the mean of its last `window` evaluations.
     final_rollouts: int = 0

@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from infuser.core.config import DROP_MODES, MODELS
+from infuser.core.config import MODELS, SWEEP_MODES
 
 
 def final_summary(members: list[dict[str, float]]) -> dict[str, Any]:
@@ -39,11 +39,11 @@ def parse_models(text: str) -> list[str]:
 
 
 def check_drop_modes(modes: Sequence[str]) -> None:
-    bad = [m for m in modes if m not in DROP_MODES]
+    bad = [m for m in modes if m not in SWEEP_MODES]
     if bad or not modes:
         raise ValueError(
-            f"Unknown drop modes {bad or list(modes)}; expected one or both of "
-            f"{', '.join(DROP_MODES)}."
+            f"Unknown drop modes {bad or list(modes)}; expected some of "
+            f"{', '.join(SWEEP_MODES)}."
         )
 
 

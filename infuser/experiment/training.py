@@ -61,6 +61,7 @@ def _train_and_evaluate(grid: Grid, cell: Cell) -> dict[str, Any]:
         seeds=grid.seeds,
         p_drop=p_drop,
         delay=cell.delay,
+        stretch=cell.stretch,
         stop_on=e.stop_on,
         stall_epochs=e.stall_epochs,
         stop_epochs=e.stop_epochs,

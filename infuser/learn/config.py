@@ -69,6 +69,16 @@ class TrainConfig:
     # was taken. A window runs T + delay steps from its image's stamp and is
     # scored from the image's arrival on (`make_windows`' delay).
     delay: int = 0
+    # Dropped-BC's `continue` mode, trained for: with image drops, a dropped
+    # image lengthens the interval in progress (windows from one delivered image
+    # to the next, at most `stretch` image periods; `make_windows`) instead of
+    # re-pairing the last image as if new. 0: the paper's re-pairing.
+    stretch: int = 0
+    # The encoder's convolutions in "fp32" or "bf16" (EncoderConfig.precision),
+    # or "auto": bf16 where the device computes it natively
+    # (`learn.precision`). fp32 by default until a training run on such a device
+    # shows bf16 reaching the same r_max sooner.
+    precision: str = "fp32"
 
     @property
     def per_step(self) -> int:
@@ -101,6 +111,11 @@ class TrainConfig:
             "delay == 0 with stored_memory (chains of delayed windows overlap)": (
                 self.delay == 0 or not self.stored_memory
             ),
+            "stretch >= 0": self.stretch >= 0,
+            "precision in ('auto', 'fp32', 'bf16')": self.precision
+            in ("auto", "fp32", "bf16"),
+            "stretch == 0 with delay or stored_memory": self.stretch == 0
+            or (self.delay == 0 and not self.stored_memory),
         }
         bad = [k for k, ok in checks.items() if not ok]
         if bad:

@@ -43,14 +43,19 @@ def split_episodes(
     return train, test
 
 
-def _batches(n: int, batch: int, seed: int, members: int, epoch: int) -> np.ndarray:
-    """[steps, members, batch] indices: each member's own shuffle of the epoch."""
-    steps = max(1, n // batch)
+def _batches(
+    n: int, batch: int, seed: int, members: int, epoch: int, steps: int = 0
+) -> np.ndarray:
+    """[steps, members, batch] indices: each member's own shuffle of the epoch.
+    With `steps`, an epoch of that many steps whatever n: an epoch of fewer
+    windows (continue-mode windows, one per delivered image) wraps round its
+    shuffle."""
+    steps = steps or max(1, n // batch)
     b = min(batch, n)
     out = np.empty((steps, members, b), np.int64)
     for m in range(members):
         perm = np.random.default_rng([seed, m, epoch]).permutation(n)
-        out[:, m] = perm[: steps * b].reshape(steps, b)
+        out[:, m] = np.resize(perm, steps * b).reshape(steps, b)
     return out
 
 
@@ -108,6 +113,7 @@ class _Feed:
                     hidden=cfg.hidden,
                     ahead=self.ahead,
                     delay=cfg.delay,
+                    stretch=cfg.stretch,
                 )
             self._arrays[key] = _Arrays.of(
                 w, self.pool, memory=self.memory_width > 0, hidden=self.hidden
@@ -156,13 +162,18 @@ class _Feed:
     def batch(self, step: int) -> tuple[jax.Array, ...]:
         cfg = self.cfg
         epoch, within = divmod(step, self.steps_per_epoch)
+        arrays = self._epoch_arrays(epoch)
         if epoch not in self._order:
             self._order.clear()
             # With chains: each member's chains start at its shuffle's windows.
             self._order[epoch] = _batches(
-                len(self.windows), cfg.per_step, cfg.seed, cfg.seeds, epoch
+                len(arrays.u),
+                cfg.per_step,
+                cfg.seed,
+                cfg.seeds,
+                epoch,
+                self.steps_per_epoch if cfg.stretch else 0,
             )
-        arrays = self._epoch_arrays(epoch)
         idx = self._order[epoch][within]
         if cfg.chain:
             assert self._received is not None

@@ -50,6 +50,7 @@ from infuser.learn.config import TrainConfig
 from infuser.learn.ensemble import checked_header, make_ensemble, untrained
 from infuser.learn.feed import _Feed, split_episodes
 from infuser.learn.heldout import _held_out, _held_out_loss
+from infuser.learn.precision import resolve as resolve_precision
 from infuser.learn.schedule import _in_evaluations, _lr, _Schedule, _why_stopped
 from infuser.learn.sharding import (
     agree,
@@ -110,6 +111,7 @@ def train(
     that evaluation builds that environment."""
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
+    policy_cfg = _with_precision(run_dir, policy_cfg, cfg, resume)
     train_eps, test_eps = split_episodes(episodes, cfg.test_fraction, cfg.seed)
     if cfg.stop_on == "test" and not test_eps:
         raise ValueError(
@@ -134,6 +136,14 @@ def train(
     if cfg.stored_memory and policy_cfg.memory == 0:
         raise ValueError(
             "stored_memory needs a policy with memory (PolicyConfig.memory > 0)."
+        )
+    if cfg.stretch and (policy_cfg.memory or policy_cfg.actions_ahead):
+        # A stretched window runs on past its interval, so the memory it passes
+        # on would be read past the next image.
+        raise ValueError(
+            "TrainConfig.stretch (continue-mode windows) needs a policy without "
+            f"memory or actions ahead; got memory={policy_cfg.memory}, "
+            f"actions_ahead={policy_cfg.actions_ahead}."
         )
     if resume and (run_dir / runs.CHECKPOINT).exists():
         models, opt_state, step, schedule = _resumed(run_dir, policy_cfg, cfg)
@@ -275,6 +285,31 @@ def train(
     return to_host(models) if jax.process_count() > 1 else models
 
 
+def _with_precision(
+    run_dir: Path, policy_cfg: PolicyConfig, cfg: TrainConfig, resume: bool
+) -> PolicyConfig:
+    """`policy_cfg` with the encoder precision TrainConfig.precision comes to here
+    (a resumed "auto" run keeps its checkpoint's), said on start-up."""
+    path = run_dir / runs.CHECKPOINT
+    if cfg.precision == "auto" and resume and path.exists():
+        saved = PolicyConfig.from_json(ckpt.read(path)[0]["policy"])
+        precision, why = saved.encoder.precision, "auto: as the run began"
+    else:
+        precision, why = resolve_precision(cfg.precision)
+    if is_writer():
+        print(f"{run_dir}: encoder precision {precision} ({why})", flush=True)
+    encoder = dataclasses.replace(policy_cfg.encoder, precision=precision)
+    return dataclasses.replace(policy_cfg, encoder=encoder)
+
+
+def _recast(models: AbstractPolicy, policy_cfg: PolicyConfig, E: int):
+    """Warm-started weights in `policy_cfg`'s skeleton: its static settings (the
+    encoder's precision) instead of those the weights were trained with."""
+    skeleton = eqx.filter_eval_shape(lambda: untrained(policy_cfg, E))
+    leaves = jax.tree_util.tree_leaves(models)
+    return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(skeleton), leaves)
+
+
 def _resumed(
     run_dir: Path, policy_cfg: PolicyConfig, cfg: TrainConfig
 ) -> tuple[AbstractPolicy, Any, int, _Schedule]:
@@ -312,6 +347,7 @@ def _fresh(
                 f"Warm start from {init_from}: it has {got} members, "
                 f"this run trains {E}."
             )
+        models = _recast(models, policy_cfg, E)
     else:
         models = make_ensemble(
             policy_cfg, Normaliser.fit(windows, policy_cfg.action), E, cfg.seed

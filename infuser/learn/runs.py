@@ -59,6 +59,11 @@ def dropped_finetune(grid: Path, model: str) -> Path:
     return grid / "dropped" / model / "finetune"
 
 
+def continue_finetune(grid: Path, model: str) -> Path:
+    """Dropped-BC's fine-tune whose dropped images lengthen the interval."""
+    return grid / "dropped" / model / "finetune-continue"
+
+
 def dropped_result(grid: Path, model: str, mode: str, p: float) -> Path:
     return grid / "dropped" / model / f"{mode}_p{p:.1f}.json"
 

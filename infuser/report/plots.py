@@ -15,9 +15,9 @@ import numpy as np  # noqa: E402
 
 from infuser.core.config import (  # noqa: E402
     DELAY_SETTINGS,
-    DROP_MODES,
     MODEL_NAMES,
     MODELS,
+    SWEEP_MODES,
 )
 from infuser.experiment.presets import PROTOCOLS  # noqa: E402
 from infuser.learn import runs  # noqa: E402
@@ -69,7 +69,7 @@ def plot_throttled(env: str, res, path: Path) -> None:
 
 def plot_dropped(env: str, res, path: Path) -> None:
     plot_sweep(
-        res, DROP_MODES, "drop mode", "p_drop", "p_drop", f"Dropped-BC, {env}", path
+        res, SWEEP_MODES, "drop mode", "p_drop", "p_drop", f"Dropped-BC, {env}", path
     )
 
 
@@ -88,7 +88,8 @@ def plot_delayed(env: str, res, path: Path) -> None:
 def plot_dropped_paper(drops: dict[str, Any], titles: dict[str, str], path: Path):
     """The paper's Dropped-BC figure: one row per environment (`drops`: env ->
     its Dropped-BC points, in the paper's order), r_max and r_Σ, mean ± σ bands
-    over seeds; `stale` solid as the paper runs it, `continue` dashed beside it.
+    over seeds; `stale` solid as the paper runs it, `continue` dashed beside it, and
+    `continue` on the fine-tune trained for it dotted.
     The paper draws its curves without numbers, so only ours are here."""
     fig, axes = plt.subplots(
         len(drops), 2, figsize=(9, 2.8 * len(drops)), squeeze=False
@@ -97,7 +98,7 @@ def plot_dropped_paper(drops: dict[str, Any], titles: dict[str, str], path: Path
         for c, (metric, label) in enumerate(METRICS.items()):
             ax = axes[r][c]
             for i, m in enumerate(MODELS):
-                for mode, ls in zip(DROP_MODES, ("-", "--"), strict=True):
+                for mode, ls in zip(SWEEP_MODES, ("-", "--", ":"), strict=True):
                     rows = res.get(m, {}).get(mode)
                     if not rows:
                         continue

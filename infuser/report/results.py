@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 
 from infuser.core.config import DELAY_SETTINGS as SETTINGS
-from infuser.core.config import DROP_MODES, MODELS
+from infuser.core.config import MODELS, SWEEP_MODES
 from infuser.experiment.configs import find_preset
 from infuser.experiment.presets import PROTOCOLS
 from infuser.learn import runs
@@ -47,7 +47,7 @@ def throttled_results(grid: Path, env: str) -> dict[str, dict[int, dict[str, Any
 
 def dropped_results(grid: Path) -> dict[str, dict[str, list[dict[str, Any]]]]:
     """model -> drop mode -> the Dropped-BC points, by p_drop."""
-    return _sweep(grid, runs.dropped_results, DROP_MODES, "p_drop")
+    return _sweep(grid, runs.dropped_results, SWEEP_MODES, "p_drop")
 
 
 def delayed_results(grid: Path) -> dict[str, dict[str, list[dict[str, Any]]]]:

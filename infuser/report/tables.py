@@ -11,10 +11,10 @@ import numpy as np
 
 from infuser.core.config import (
     DELAY_SETTINGS,
-    DROP_MODES,
     MODEL_NAMES,
     MODELS,
     PAPER_MODELS,
+    SWEEP_MODES,
 )
 from infuser.experiment.presets import PROTOCOLS
 from infuser.learn import runs
@@ -248,7 +248,7 @@ def preset_tables(
 
 
 def dropped_table(drop) -> list[str]:
-    return sweep_table(drop, DROP_MODES, "drop mode", "p_drop", "p={:.1f}")
+    return sweep_table(drop, SWEEP_MODES, "drop mode", "p_drop", "p={:.1f}")
 
 
 def delayed_table(delayed) -> list[str]:

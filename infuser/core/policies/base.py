@@ -45,8 +45,12 @@ from infuser.core.policies._common import Fusion
 from infuser.core.solvers import Stages, make_solver, stages
 
 State = Any  # a PyTree of arrays; its structure is the policy's own
-# integrand(raw_output, tau) -> running cost density; integrated against dtau.
-Integrand = Callable[[Array, Array], Scalar]
+# integrand(raw_output, tau, interval) -> running cost density, integrated
+# against dtau; `interval` is the control interval of the window the solver is
+# in (a stage at an interval's end has tau on the next one's knot).
+Integrand = Callable[[Array, Array, Array], Scalar]
+# The same within one control interval: (raw_output, tau) -> cost density.
+IntervalCost = Callable[[Array, Array], Scalar]
 
 
 class OnlineState(eqx.Module):
@@ -197,7 +201,7 @@ def advance(
     state: State,
     path: PiecewisePath,
     *,
-    integrand: Integrand | None = None,
+    integrand: IntervalCost | None = None,
 ) -> tuple[State, Scalar, Float[Array, " out"]]:
     """Integrate over one interval's path; returns the new state, the integral of
     `integrand` against dtau over the interval (0 without one), and the output at
@@ -383,11 +387,13 @@ def _run(
         return u0[None], jnp.zeros(()), policy.latent(c, state, X_end)
     paths = window_paths(cfg.interpolation, tau, xn, N)
 
-    def interval(carry, path):
-        st, total = carry
-        st, cost, u = advance(policy, c, st, path, integrand=integrand)
+    def interval(carry, inputs):
+        (st, total), (path, j) = carry, inputs
+        g = None if integrand is None else lambda raw, t: integrand(raw, t, j)
+        st, cost, u = advance(policy, c, st, path, integrand=g)
         return (st, total + cost), u
 
-    (state, total), us = jax.lax.scan(interval, (state, jnp.zeros(())), paths)
+    steps = jnp.arange((tau.shape[0] - 1) // N)
+    (state, total), us = jax.lax.scan(interval, (state, jnp.zeros(())), (paths, steps))
     outs = jnp.concatenate([u0[None], us], axis=0)
     return outs, total, policy.latent(c, state, X_end)
