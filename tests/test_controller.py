@@ -257,10 +257,11 @@ def test_evaluation_refuses_an_environment_at_another_sample_rate(getkey):
         policy_rollouts(lambda: envs.make("oscillator"), policy, [0])
 
 
-def _drive(ctrl, images, x, N, steps, arrive, eager=False):
+def _drive(ctrl, images, x, N, steps, arrive, eager=False, first=0):
     """A control loop whose k-th image (taken at step 2k) reaches the controller
     at step arrive(k), through `embed` and `embedded_image` as a server would;
-    `eager`: taken at once (`catch_up`), as the server does when it is ready."""
+    `eager`: taken at once (`catch_up`), as the server does when it is ready.
+    Actions from step `first` on (the robot holding still before)."""
     out, due = [], {}
     for k, img in enumerate(images):
         due.setdefault(arrive(k), []).append((2 * k * DT, img))
@@ -273,7 +274,8 @@ def _drive(ctrl, images, x, N, steps, arrive, eager=False):
             ctrl.embedded_image(t_img, ctrl.embed(img))
             if eager:
                 assert ctrl.catch_up() == (t_img < j * DT)
-        out.append((ctrl.raw_action(j * DT), ctrl.image_t))
+        if j >= first:
+            out.append((ctrl.raw_action(j * DT), ctrl.image_t))
     return out
 
 
@@ -312,3 +314,31 @@ def test_a_late_image_starts_at_its_stamp_and_catches_up(
         else:
             # At the stamp itself the image has not come: the interval in progress.
             assert late[j][1] == in_time[j - 2][1]
+
+
+def test_images_in_flight_together_each_catch_up_from_their_stamps(getkey):
+    """Every image 4 steps late, the first too (the robot holds still until it
+    comes, and its interval starts at the first action), with one every 2 steps:
+    the second is taken before the first arrives. Each later image's interval,
+    caught up on arrival, acts as it would have with that image on time and none
+    after it (a policy without memory). The second's is left out: it catches up
+    over the control steps the robot held still in one step, not two."""
+    policy = tiny_policy("infuser", getkey())
+    N, steps, late = policy.config.samples_per_step, 12, 4
+    _, _, x = window_inputs(policy.config, steps + 1, getkey())
+    x = np.asarray(x)
+    images = [
+        np.asarray(window_inputs(policy.config, 2, getkey())[0]) for _ in range(5)
+    ]
+
+    def run(imgs, arrive, first=0):
+        ctrl = Controller(policy, control_dt=DT, image_period=2, drop_mode="continue")
+        return _drive(ctrl, imgs, x, N, steps, arrive, first=first)
+
+    delayed = run(images, lambda k: 2 * k + late, first=late)
+    for k in range(2, (steps - late + 1) // 2):
+        j = 2 * k + late  # image k's arrival
+        alone = run(images[: k + 1], lambda i: 2 * i)[j]
+        u, t = delayed[j - late]
+        np.testing.assert_allclose(u, alone[0], rtol=1e-5, atol=1e-5)
+        assert t == alone[1] == 2 * k * DT

@@ -28,8 +28,11 @@ come from the interval in progress. At the next action after it arrives, the new
 interval starts at the image's own stamp, from the sample held then and the memory
 the interval had at that action, and catches up over the samples received since,
 stepping to each action time already answered, as if it had come in time. An image
-older than the kept history (`history` samples) is refused. `image_t` says which
-image the latest action's interval started from.
+older than the kept history is refused: the history runs from the stamp of the
+image in use (`history` samples at most), and an image stamped before it (two in
+flight at once, the later one arriving first) would need the memory of an
+interval already forgotten. `image_t` says which image the latest action's
+interval started from.
 
 Every message is checked before it touches any state, so a refused message changes
 nothing: timestamps must be finite, pixels and values finite, shapes the policy's.
@@ -129,6 +132,8 @@ class Controller:
         self._seen_t: list[float] = []
         self._seen_x: list[np.ndarray] = []
         self._acted: list[tuple[float, Carry]] = []
+        # Samples and actions are all kept from this time on.
+        self._kept_since = -np.inf
         self._last_sensor_t = -np.inf
         self._last_action_t = -np.inf
         self._last_x: np.ndarray | None = None
@@ -184,13 +189,10 @@ class Controller:
             raise ValueError(
                 _ORDER.format(kind="image", t=t, what="image", prev=self._last_image_t)
             )
-        if t < self._last_action_t - self._eps and (
-            not self._acted or t < self._acted[0][0] - self._eps
-        ):
+        if t < self._kept_since - self._eps:
             raise ValueError(
-                f"image message at t={t}: older than the kept history (actions "
-                f"answered since t={self._acted[0][0] if self._acted else None}); "
-                "it was rejected."
+                f"image message at t={t}: older than the kept history (kept since "
+                f"t={self._kept_since}, the image in use); it was rejected."
             )
 
     def sensor(self, t: float, values) -> None:
@@ -224,6 +226,7 @@ class Controller:
         self._seen_x.append(values)
         if len(self._seen_t) > self.history:
             del self._seen_t[0], self._seen_x[0]
+            self._kept_since = max(self._kept_since, self._seen_t[0])
 
     def _latest_x(self) -> np.ndarray:
         if self._buffer_x:
@@ -348,7 +351,9 @@ class Controller:
         elif pending and self._last_image_t <= t + self._eps:
             raw = self._begin(t, self._pending, self._pending_z)
             self._pending = self._pending_z = None
-            self._start_history(t)
+            # From the image's stamp: one taken after it but before this
+            # action may still come, and catches up from there.
+            self._start_history(t_img)
         elif due and self.drop_mode == "stale":
             raw = self._begin(t, None)
         else:
@@ -361,6 +366,7 @@ class Controller:
         self._acted.append((t, self._carry))
         if len(self._acted) > self.history:
             del self._acted[0]
+            self._kept_since = max(self._kept_since, self._acted[0][0])
         return raw
 
     def catch_up(self) -> bool:
@@ -395,6 +401,7 @@ class Controller:
         first = max(first - 1, 0)
         del self._seen_t[:first], self._seen_x[:first]
         self._acted = [(a, c) for a, c in self._acted if a >= t_img - self._eps]
+        self._kept_since = t_img
 
     def action(self, t: float) -> np.ndarray:
         """u(t) in the environment's units (binary dimensions as 0/1)."""
