@@ -124,6 +124,7 @@ def cmd_train(args) -> dict[str, Any]:
         seed=args.seed,
         devices=devices,
         p_drop=args.p_drop,
+        precision=args.precision,
         stall_epochs=args.stall_epochs,
         stop_epochs=args.stop_epochs,
         stored_memory=args.stored_memory,
@@ -250,6 +251,13 @@ def _add_train(sub: Any) -> None:
     mh.add_argument("--process-id", type=int, default=0)
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--p-drop", type=float, default=0.0)
+    t.add_argument(
+        "--precision",
+        default="fp32",
+        choices=("auto", "fp32", "bf16"),
+        help="the encoder's convolutions: bf16 with float32 sums, or auto: bf16 "
+        "where the device computes it natively",
+    )
     t.add_argument("--stall-epochs", type=int, default=50)
     t.add_argument("--stop-epochs", type=int, default=100)
     t.add_argument("--out", required=True, help="run directory")

@@ -69,6 +69,8 @@ class ExperimentPreset:
     # holds, in image periods (TrainConfig.stretch). At p_drop 0.1 a longer one
     # comes once in 10^3 intervals; every window pays the CDE for all of it.
     drop_stretch: int = 3
+    # TrainConfig.precision for every run of the grid.
+    precision: str = "fp32"
     # Rollouts per seed of the final evaluation of each run, on fixed held-out
     # seeds; 0: a run's figure is the mean of its last `window` evaluations.
     final_rollouts: int = 0

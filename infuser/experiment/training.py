@@ -62,6 +62,7 @@ def _train_and_evaluate(grid: Grid, cell: Cell) -> dict[str, Any]:
         p_drop=p_drop,
         delay=cell.delay,
         stretch=cell.stretch,
+        precision=e.precision,
         stop_on=e.stop_on,
         stall_epochs=e.stall_epochs,
         stop_epochs=e.stop_epochs,
