@@ -47,7 +47,7 @@ def test_each_point_is_written_once_per_setting(grid):
 
 
 def test_the_report_and_summary_carry_the_sweep(grid, tmp_path):
-    report = build_report(grid.root, tmp_path / "out", gifs=0)
+    report = build_report(grid.root, tmp_path / "out", command="test", gifs=0)
     text = report.read_text()
     assert "### Delayed-BC (beyond the paper)" in text
     records = json.loads((tmp_path / "out" / "summary.json").read_text())
