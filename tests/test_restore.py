@@ -40,6 +40,7 @@ def grid(tmp_path):
     _run(g, "throttled/sb/T4", finished=False, ckpt=True, step=6)
     _run(g, "throttled/sb/T6", finished=False, ckpt=False)
     _run(g, "dropped/infuser/finetune", finished=True, ckpt=True)
+    _run(g, "delayed/sb/finetune", finished=True, ckpt=True)
     (g / "dropped/infuser/stale_p0.1.json").write_text('{"r_max": 0.5}')
     (g / "data").mkdir()
     return g
@@ -57,6 +58,7 @@ def test_keep_commits_what_the_rest_of_the_grid_needs(grid, tmp_path):
     kept = _commit(grid, results)
     base = results / "checkpoints" / GRID
     assert sorted(p.parent.relative_to(base).as_posix() for p in kept) == [
+        "delayed/sb/finetune",  # the delay sweep evaluates it
         "dropped/infuser/finetune",  # the p_drop sweep evaluates it
         "throttled/infuser/T2",  # T0s: every fine-tune starts from them
         "throttled/sb/T2",
@@ -77,6 +79,7 @@ def test_restore_puts_back_what_keep_committed(grid, tmp_path):
     done = restore(results, fresh)
     g = fresh / GRID
     assert sorted(p.relative_to(g).as_posix() for p in done.finished) == [
+        "delayed/sb/finetune",
         "dropped/infuser/finetune",
         "throttled/infuser/T2",
         "throttled/infuser/T4",
@@ -181,10 +184,10 @@ def test_the_commands_keep_and_restore_a_grid(grid, tmp_path, capsys):
     assert (
         main(["experiment", "keep", GRID, "--root", root, "--out", str(results)]) == 0
     )
-    assert "kept 4 checkpoint(s)" in capsys.readouterr().out
+    assert "kept 5 checkpoint(s)" in capsys.readouterr().out
     copy_evaluations(grid, results / "runs" / GRID)
     main(["experiment", "restore", "--from", str(results), "--root", str(fresh)])
     out = " ".join(capsys.readouterr().out.split())
-    assert "4 finished run(s), 1 to resume" in out
+    assert "5 finished run(s), 1 to resume" in out
     with pytest.raises(SystemExit, match="No grid 'bic-nope'"):
         main(["experiment", "keep", "bic-nope", "--root", root])

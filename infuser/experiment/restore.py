@@ -3,8 +3,8 @@ results, since run directories (datasets, checkpoints) are not committed.
 
 `keep` copies into `RESULTS/checkpoints/GRID/...` the checkpoints that the rest of
 a grid still needs: each model's T0 run, which every fine-tune warm-starts from,
-its Dropped-BC fine-tune, which the p_drop sweep evaluates, and any run that has
-not finished, so that it resumes where it stopped instead of from scratch. With
+its Dropped-BC and Delayed-BC fine-tunes, which the sweeps evaluate, and any run
+that has not finished, so that it resumes where it stopped instead of from scratch. With
 each checkpoint go its run's JSON files, as of the same moment, and an unfinished
 run's stored memory unless it is left behind (`memory=False`: it is as large as
 the training set's windows times the memory width), when the resumed run refills
@@ -67,6 +67,8 @@ def _needed_later(grid: Path) -> Callable[[Path], bool]:
             in (
                 runs.throttled(grid, model, T0),
                 runs.dropped_finetune(grid, model),
+                runs.continue_finetune(grid, model),
+                runs.delayed_finetune(grid, model),
             )
             or not (run / runs.RESULT).exists()
         )
