@@ -126,7 +126,8 @@ def plot_dropped_paper(drops: dict[str, Any], titles: dict[str, str], path: Path
 
 def plot_sweep(res, modes, mode_name, key, x_label, title, path: Path) -> None:
     """r_max and r_sum (mean ± σ over seeds) of each model along a sweep over
-    `key`, one row of panels per mode."""
+    `key`, one row of panels per mode that ran."""
+    modes = [m for m in modes if any(m in d for d in res.values())] or list(modes[:1])
     fig, axes = plt.subplots(len(modes), 2, figsize=(9, 3 * len(modes)), squeeze=False)
     for r, mode in enumerate(modes):
         for c, (metric, label) in enumerate(METRICS.items()):
