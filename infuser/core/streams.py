@@ -275,23 +275,15 @@ def make_windows(
     its first d actions are NaN: the interval in progress acts until the image
     arrives, so this interval's own actions count only from then on.
 
-    With `stretch` k (the `continue` drop mode, trained for), a dropped image
-    lengthens the interval in progress instead of re-pairing the last image:
-    windows start only at delivered images and run to the next one, at most k
-    image periods. Every window is k T steps long so that they batch; the
-    actions past its own interval are NaN, and where that runs past the
-    episode's end the last sample is held. Each control step's path reads only
-    its own samples, so what follows an interval never reaches its actions.
+    With `stretch` k (`continue` mode, trained for), windows run from each
+    delivered image to the next (at most k periods), k T steps long, NaN past it.
     """
     if not isinstance(T, int | np.integer) or T < 1:
         raise ValueError(_T_BAD.format(T=T))
-    if ahead < 0 or delay < 0 or stretch < 0:
-        raise ValueError(
-            f"ahead, delay and stretch must be >= 0, got {ahead}, {delay} and "
-            f"{stretch}."
-        )
+    if min(ahead, delay, stretch) < 0:
+        raise ValueError(f"ahead, delay, stretch must be >= 0: {ahead, delay, stretch}")
     if stretch and (delay or ahead):
-        raise ValueError("stretch (continue-mode windows) takes no delay or ahead.")
+        raise ValueError("stretch (continue-mode windows) takes no delay or ahead")
     if p_drop and rng is None:
         raise ValueError("p_drop > 0 needs an explicit `rng` so drops are repeatable.")
     ns = sorted({ep.samples_per_step for ep in episodes})
@@ -321,8 +313,7 @@ def make_windows(
         t_all = ep.sensor_t
         u_all = np.asarray(ep.actions.values, np.float32).reshape(ep.num_steps, -1)
         last_delivered: int | None = None
-        # Continue mode: where each interval ends, at the next delivered image
-        # (or the episode's end), at most L steps on.
+        # Continue mode: each interval ends at the next delivered image.
         ends = np.append(starts[~dropped], ep.num_steps)[1:]
         first = len(us)
         for w, s in enumerate(starts):
@@ -372,8 +363,7 @@ def make_windows(
 def _held(
     t: np.ndarray, x: np.ndarray, M: int, dt: float
 ) -> tuple[np.ndarray, np.ndarray]:
-    """`t` and `x` carried on to M samples past an episode's end: the clock at the
-    sampling period, the last sample held."""
+    """`t` and `x` carried on to M samples: the clock ticking, x held."""
     short = M - len(t)
     if short <= 0:
         return t, x

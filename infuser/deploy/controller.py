@@ -12,9 +12,8 @@ keeps integrating the latent from where it is, as a throttled interval would. Wi
 policy trained with memory (`PolicyConfig.memory`), every restart after the first
 also takes what the interval before passes on; `reset` forgets it.
 
-Late sensor samples. On a real loop a sample can arrive after an action later than
-its stamp (sensor latency). Such a sample cannot change the path already integrated,
-so it is not refused: it is counted (`late_samples`), and if it is newer than every
+Late sensor samples (sensor latency) cannot change the path already integrated,
+so they are not refused: it is counted (`late_samples`), and if it is newer than every
 sample seen so far it becomes the held value: the start of the zero-order hold at
 the next action when no newer sample has come, and x0 of the next interval. A late
 sample older than one already seen is superseded and only counted
@@ -28,14 +27,10 @@ come from the interval in progress. At the next action after it arrives, the new
 interval starts at the image's own stamp, from the sample held then and the memory
 the interval had at that action, and catches up over the samples received since,
 stepping to each action time already answered, as if it had come in time. An image
-older than the kept history is refused: the history runs from the stamp of the
-image in use (`history` samples at most), and an image stamped before it (two in
-flight at once, the later one arriving first) would need the memory of an
-interval already forgotten. `image_t` says which image the latest action's
-interval started from.
+older than the kept history (from the image in use's stamp) is refused. `image_t`
+says which image the latest action's interval started from.
 
-Every message is checked before it touches any state, so a refused message changes
-nothing: timestamps must be finite, pixels and values finite, shapes the policy's.
+Every message is checked before it touches any state: a refused one changes nothing.
 """
 
 from __future__ import annotations
@@ -132,8 +127,7 @@ class Controller:
         self._seen_t: list[float] = []
         self._seen_x: list[np.ndarray] = []
         self._acted: list[tuple[float, Carry]] = []
-        # Samples and actions are all kept from this time on.
-        self._kept_since = -np.inf
+        self._kept_since = -np.inf  # samples and actions all kept from here
         self._last_sensor_t = -np.inf
         self._last_action_t = -np.inf
         self._last_x: np.ndarray | None = None
@@ -191,8 +185,8 @@ class Controller:
             )
         if t < self._kept_since - self._eps:
             raise ValueError(
-                f"image message at t={t}: older than the kept history (kept since "
-                f"t={self._kept_since}, the image in use); it was rejected."
+                f"image message at t={t}: older than the kept history (from "
+                f"t={self._kept_since}); it was rejected."
             )
 
     def sensor(self, t: float, values) -> None:
@@ -351,8 +345,6 @@ class Controller:
         elif pending and self._last_image_t <= t + self._eps:
             raw = self._begin(t, self._pending, self._pending_z)
             self._pending = self._pending_z = None
-            # From the image's stamp: one taken after it but before this
-            # action may still come, and catches up from there.
             self._start_history(t_img)
         elif due and self.drop_mode == "stale":
             raw = self._begin(t, None)

@@ -175,9 +175,8 @@ class Grid(GridData):
     def dropped_cells(
         self, models: list[str], modes: tuple[str, ...] = DROP_MODES
     ) -> list[Cell]:
-        """Every model at T0, then its fine-tune at p_drop 0.1 for the modes
-        asked: the paper's, which re-pairs a dropped image, and the one whose
-        dropped images lengthen the interval (`continue-trained`)."""
+        """Every model at T0, then its fine-tunes at p_drop 0.1 for the modes
+        asked (the paper's, and `continue-trained`)."""
         cells: list[Cell] = []
         if set(modes) & set(DROP_MODES):
             cells += self._t0_finetunes(
@@ -196,7 +195,6 @@ class Grid(GridData):
                 p_drop=0.1,
                 stretch=self.exp.drop_stretch,
             )
-            # One T0 cell per model: both lists put them first, in one order.
             cells += more[len(models) :] if cells else more
         return cells
 
@@ -375,8 +373,7 @@ class Grid(GridData):
                     if path.exists():
                         continue
                     # With no drops the paper's fine-tune's two modes are one
-                    # computation (same policy, seeds and images): reuse the
-                    # other's numbers.
+                    # computation: reuse the other's numbers.
                     done = [
                         runs.dropped_result(self.dir, model, other, p)
                         for other in DROP_MODES

@@ -20,7 +20,14 @@ from infuser.experiment.presets import PROTOCOLS
 from infuser.experiment.summary import machine
 from infuser.learn import runs
 from infuser.learn.atomic import write_json_atomic
-from infuser.report.headline import ENVS, TITLES, best_presets, headline, opening
+from infuser.report.headline import (
+    ENVS,
+    TITLES,
+    best_presets,
+    headline,
+    opening,
+    verdicts,
+)
 from infuser.report.paper import PAPER as PAPER
 from infuser.report.paper_protocol import paper_protocol
 from infuser.report.plots import (
@@ -42,7 +49,6 @@ from infuser.report.results import (
 from infuser.report.results import summary_records as summary_records
 from infuser.report.results import throttled_results as throttled_results
 from infuser.report.tables import (
-    claim,
     delayed_table,
     diagnostics,
     dropped_table,
@@ -50,7 +56,6 @@ from infuser.report.tables import (
     preset_tables,
     scale_line,
     throttled_tables,
-    versus,
 )
 from infuser.sim.data.dataset import metadata
 from infuser.sim.video import checkpoint_gif
@@ -216,14 +221,7 @@ def _grid_section(
     if diag:
         lines += ["What limits the T0 runs, measured:", ""] + diag
     if env in PAPER:
-        lines += ["InFuser ahead of every baseline by more than one σ?", ""]
-        lines += claim(env, res) + [""]
-        if pp:
-            lines += ["The same, under the paper's protocol:", ""]
-            lines += claim(env, pp) + [""]
-    if "act" in res and "infuser" in res:
-        lines += ["InFuser against ACT, today's baseline (beyond the paper):", ""]
-        lines += versus(res, "act") + [""]
+        lines += verdicts(env, res, pp)
     if env == "cc":
         near = [
             f"{MODEL_NAMES[m]} T={T}: {r['r_max_mean']:.3f}"

@@ -139,7 +139,13 @@ def headline(env: str, name: str, res, pp: dict[str, Any]) -> list[str]:
     lines += ["**r_max**: ours, under the paper's protocol, and the paper's", ""]
     lines += paper_protocol_table(env, res, pp)
     lines += throttled_tables(env, res, keys=("r_sum",))
-    lines += ["InFuser ahead of every baseline by more than one σ, ours:", ""]
+    return lines + verdicts(env, res, pp)
+
+
+def verdicts(env: str, res, pp: dict[str, Any]) -> list[str]:
+    """The paper's claim under our protocol and under its own, and InFuser
+    against ACT where it ran."""
+    lines = ["InFuser ahead of every baseline by more than one σ, ours:", ""]
     lines += claim(env, res) + [""]
     if pp:
         lines += ["The same under the paper's protocol:", ""]
