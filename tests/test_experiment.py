@@ -156,6 +156,24 @@ def test_a_gif_is_recorded_again_only_when_what_it_shows_changes(grid, tmp_path)
     assert entry["source"].split()[1] == "2"
 
 
+def test_act_beside_infuser_gets_a_gif_of_its_own(grid, tmp_path):
+    shutil.copytree(grid.dir, tmp_path / "exp" / grid.dir.name)
+    g = Grid(tmp_path / "exp", "oscillator", get_preset("smoke"), seeds=2, log=print)
+    g.throttled(["act"], [2])
+    out = tmp_path / "results"
+    text = build_report(tmp_path / "exp", out, command="test", gifs=1).read_text()
+    entries = json.loads((out / "rollouts.json").read_text())
+    assert (out / "rollouts_oscillator_smoke_act.gif").stat().st_size > 1000
+    assert entries["rollouts_oscillator_smoke_act.gif"]["caption"].startswith(
+        "ACT (seed 0) at T = 2"
+    )
+    # InFuser's stays where it was, from its largest T.
+    assert entries["rollouts_oscillator_smoke.gif"]["caption"].startswith(
+        "InFuser (seed 0) at T = 4"
+    )
+    assert "![rollouts](rollouts_oscillator_smoke_act.gif)" in text
+
+
 def test_a_grid_with_no_finished_run_is_left_out_of_the_report(grid, tmp_path):
     root = tmp_path / "root"
     shutil.copytree(grid.dir / "throttled", root / "oscillator-smoke" / "throttled")

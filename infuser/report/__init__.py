@@ -118,9 +118,11 @@ def build_report(
         by_env.setdefault(env, {})[preset_name] = (res, losses)
         section = _grid_section(grid, env, preset_name, res, losses, out)
         records += grid_records(grid, env, preset_name, res, section.drop)
-        if gifs:
-            gif = out / f"rollouts_{env}_{preset_name}.gif"
-            entry = _rollouts_gif(env, grid, gif, gifs, recorded.get(gif.name))
+        for model in GIF_MODELS if gifs else ():
+            tail = "" if model == "infuser" else f"_{model}"
+            gif = out / f"rollouts_{env}_{preset_name}{tail}.gif"
+            before = recorded.get(gif.name)
+            entry = _rollouts_gif(env, grid, model, gif, gifs, before)
             if entry:
                 recorded[gif.name] = entry
             if gif.exists() and gif.name in recorded:
@@ -253,14 +255,19 @@ def _grid_section(
     return _Section(env, preset_name, lines, res, pp, drop)
 
 
+# InFuser, and ACT beside it where a grid ran it: today's baseline, which a
+# reader will want to watch too.
+GIF_MODELS = ("infuser", "act")
+
+
 def _rollouts_gif(
-    env: str, grid: Path, path: Path, rollouts: int, before: Any
+    env: str, grid: Path, model: str, path: Path, rollouts: int, before: Any
 ) -> dict[str, str] | None:
-    """Rollouts of InFuser at the largest T it finished, recorded into `path`
+    """Rollouts of `model` at the largest T it finished, recorded into `path`
     unless `before` (what the GIF there was recorded from) says it is the same
     checkpoint, settings and rollouts; the GIF's caption and source."""
     for T in reversed(PROTOCOLS[env].Ts):
-        ckpt = runs.throttled(grid, "infuser", T) / runs.CHECKPOINT
+        ckpt = runs.throttled(grid, model, T) / runs.CHECKPOINT
         if (ckpt.parent / runs.RESULT).exists():
             data = runs.data_dir(grid)
             if not ckpt.exists() or not data.exists():
@@ -277,7 +284,7 @@ def _rollouts_gif(
             checkpoint_gif(path, ckpt, env, cfg, rollouts)
             day = time.strftime("%Y-%m-%d")
             return {
-                "caption": f"InFuser (seed 0) at T = {T}, recorded {day}",
+                "caption": f"{MODEL_NAMES[model]} (seed 0) at T = {T}, recorded {day}",
                 "source": source,
             }
     return None
