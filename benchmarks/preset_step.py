@@ -39,7 +39,7 @@ from infuser.core.normalise import Normaliser
 from infuser.core.policies import embed_batch
 from infuser.core.streams import make_windows
 from infuser.experiment.configs import get_preset
-from infuser.experiment.presets import policy_config, protocol
+from infuser.experiment.presets import policy_config
 from infuser.learn.arrays import _Arrays
 from infuser.learn.ensemble import make_ensemble, member
 from infuser.learn.feed import _batches, split_episodes
@@ -90,7 +90,7 @@ def run(
     solver: str | None = None,
 ):
     exp = get_preset(preset_name).for_env(env)
-    proto = protocol(env)
+    proto = exp.env_protocol(env)
     eps = collect_episodes(env, exp.env_config(env), episodes, seed=0)
     T = proto.Ts[0]
     train_eps, test_eps = split_episodes(eps, 0.1, 0)

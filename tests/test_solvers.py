@@ -8,7 +8,8 @@ import pytest
 
 from infuser.core.actions import ActionSpec
 from infuser.core.config import ndp_stable_substeps, policy_preset
-from infuser.core.solvers import REAL_STABILITY, SOLVERS, make_solver
+from infuser.core.policies.base import explicit_step
+from infuser.core.solvers import REAL_STABILITY, SOLVERS, make_solver, stages
 
 
 def _integrate(name, f, y0, t1, steps):
@@ -17,19 +18,44 @@ def _integrate(name, f, y0, t1, steps):
 
 
 def _steps(name, f, y0, t1, steps):
-    solver = make_solver(name)
-    term = diffrax.ODETerm(lambda t, y, args: f(t, y))
+    """The step the policies take (`explicit_step`), from the solver's tableau."""
+    tab = stages(make_solver(name))
+    piece = jnp.asarray(0)
 
     @jax.jit
     def step(a, b, y):
-        state = solver.init(term, a, b, y, None)
-        return solver.step(term, a, b, y, None, state, True)[0]
+        return explicit_step(tab, lambda t, y, _: f(t, y), a, b, y, piece)[0]
 
     y = jnp.asarray(y0, jnp.float64)
     ts = jnp.linspace(0.0, t1, steps + 1)
     for a, b in zip(ts[:-1], ts[1:], strict=True):
         y = step(a, b, y)
     return float(y)
+
+
+@pytest.mark.parametrize("name", sorted(SOLVERS))
+def test_a_step_is_diffraxs_own_step_of_the_same_solver(name):
+    """Diffrax, an independent implementation of each tableau, on a nonlinear,
+    time-dependent system with a pytree state."""
+
+    def f(t, y):
+        a, b = y
+        return (jnp.sin(t) * b - a**2, a * b - jnp.cos(3 * t) * b)
+
+    solver = make_solver(name)
+    term = diffrax.ODETerm(lambda t, y, args: f(t, y))
+    with jax.enable_x64(True):
+        y0 = (jnp.asarray(0.7, jnp.float64), jnp.asarray(-0.4, jnp.float64))
+        state = solver.init(term, 0.3, 0.55, y0, None)
+        want = solver.step(term, 0.3, 0.55, y0, None, state, True)[0]
+        s0, s1, piece = jnp.asarray(0.3), jnp.asarray(0.55), jnp.asarray(0)
+        got, at = explicit_step(
+            stages(solver), lambda t, y, _: f(t, y), s0, s1, y0, piece
+        )
+    for g, w in zip(got, want, strict=True):
+        assert float(g) == pytest.approx(float(w), rel=1e-12, abs=1e-14)
+    # The first stage is evaluated at the step's start.
+    assert [float(a[0]) for a in at] == [0.7, -0.4]
 
 
 @pytest.mark.parametrize("name", ["rk4", "rk38"])

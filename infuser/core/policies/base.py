@@ -31,7 +31,6 @@ import abc
 from collections.abc import Callable
 from typing import Any
 
-import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -214,8 +213,7 @@ def advance(
     batched call, rather than one small call per stage inside it: in SB and MA-SB
     the readout is the whole network (the scan then carries only their filter
     state), in InFuser and NDP it is the decoder."""
-    solver = make_solver(policy.config.solver)
-    tab = stages(solver)
+    tab = stages(make_solver(policy.config.solver))
     sub = policy.config.substeps
 
     def vector_field(s, st, piece):
@@ -223,14 +221,10 @@ def advance(
         dX = path.piece_derivative(piece, s)
         return policy.drift(z_s, st, X, dX)
 
-    term = diffrax.ODETerm(vector_field)
-
     def one_step(st, inputs):
         piece, s0, s1 = inputs
-        solver_state = solver.init(term, s0, s1, st, piece)
-        st1, _, dense, *_ = solver.step(term, s0, s1, st, piece, solver_state, True)
-        kept = None if integrand is None else _stage_states(tab, st, dense)
-        return st1, kept
+        st1, at = explicit_step(tab, vector_field, s0, s1, st, piece)
+        return st1, None if integrand is None else at
 
     knots = path.knots
     pieces = jnp.arange(knots.shape[0] - 1)
@@ -257,21 +251,41 @@ def advance(
     return state, jnp.sum(h * (g @ jnp.asarray(tab.b))), u_end
 
 
-def _stage_states(tab: Stages, y0: State, dense: dict) -> State:
-    """The states a step's stages were evaluated at, stacked on a leading axis:
-    y0, then y0 + sum_j a_ij k_j from the step's increments k (Diffrax's dense
-    output, k_j = f(stage j) * h)."""
-    if not tab.a:  # one stage, at y0 (Euler, whose output holds no k)
-        return jax.tree_util.tree_map(lambda y: y[None], y0)
+def explicit_step(
+    tab: Stages,
+    f: Callable[[Array, State, Array], State],
+    s0: Array,
+    s1: Array,
+    y0: State,
+    piece: Array,
+) -> tuple[State, State]:
+    """One step of an explicit Runge--Kutta method from its tableau: the state
+    at s1, and the states its stages were evaluated at, stacked on a leading
+    axis. Written out stage by stage rather than through Diffrax's generic
+    solver, whose stage loop updates a buffer of every stage's increment in
+    place: that took the CDE side of BiC's training step from 39-50 ms to 15-25
+    (benchmarks.preset_step). Zero coefficients are left out when traced."""
+    h = s1 - s0
 
-    def leaf(y, k):
-        rows = [y] + [
-            y + jnp.tensordot(jnp.asarray(a, k.dtype), k[: len(a)], axes=1)
-            for a in tab.a
-        ]
-        return jnp.stack(rows)
+    def combine(y, weights, ks):
+        kept = [(float(w), k) for w, k in zip(weights, ks, strict=True) if w != 0]
+        if not kept:
+            return y
+        ws = [w for w, _ in kept]
+        return jax.tree_util.tree_map(
+            lambda yl, *kl: yl + h * sum(w * k for w, k in zip(ws, kl, strict=True)),
+            y,
+            *[k for _, k in kept],
+        )
 
-    return jax.tree_util.tree_map(leaf, y0, dense["k"])
+    ks: list[State] = []
+    at: list[State] = []
+    for i, c in enumerate(tab.c):
+        y = y0 if i == 0 else combine(y0, tab.a[i - 1], ks)
+        at.append(y)
+        ks.append(f(s0 + float(c) * h, y, piece))
+    y1 = combine(y0, tab.b, ks)
+    return y1, jax.tree_util.tree_map(lambda *ys: jnp.stack(ys), *at)
 
 
 def flow(
