@@ -25,6 +25,8 @@ import argparse
 import dataclasses
 import os
 import time
+from collections.abc import Callable
+from typing import Any
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -88,6 +90,7 @@ def run(
     episodes: int,
     repeats: int,
     solver: str | None = None,
+    rounds: int = 3,
 ):
     exp = get_preset(preset_name).for_env(env)
     proto = exp.env_protocol(env)
@@ -139,7 +142,7 @@ def run(
         evaluate_loss(ens, test)
         held = (time.perf_counter() - t) * 1e3
         per_eval = min(exp.eval_every, 100)
-        rows.append((pc, enc))
+        rows.append((pc, ens, image))
         print(
             f"  {model:8s} full step {full:7.1f} ms ({1e3 / full:5.2f} steps/s) | "
             f"encoder fwd+bwd {enc:6.1f} | cde+decoder+loss fwd+bwd {rest:6.1f} | "
@@ -148,26 +151,53 @@ def run(
             f"{per_eval} steps)"
         )
     if rows:
-        _reference_encoder(*rows[0], E, B, int(image.shape[2]), repeats)
+        pc, ens, image = rows[0]
+        _reference_encoder(
+            pc,
+            lambda: jax.block_until_ready(_encoder_grad(ens, image)),
+            E,
+            B,
+            int(image.shape[2]),
+            repeats,
+            rounds,
+        )
 
 
-def _reference_encoder(pc, ours: float, E: int, B: int, size: int, repeats: int):
-    """The same encoder work in PyTorch, beside ours (needs `.[reference]`)."""
+def _reference_encoder(
+    pc, ours: Callable[[], Any], E: int, B: int, size: int, repeats: int, rounds: int
+):
+    """The same encoder work in PyTorch, beside ours (needs `.[reference]`). Ours
+    and each reference alternate, `rounds` times `repeats` calls each, and the
+    ratio is taken within each round: on a shared machine the speed drifts by
+    more than the gap between the two over a few minutes."""
     try:
-        from benchmarks.reference.timing import encoder_fwd_bwd_ms
+        from benchmarks.reference.timing import encoder_fwd_bwd_step, median_call_ms
     except ImportError:
         print("  (no PyTorch reference: pip install -e '.[reference]' to add it)")
         return
-    print(f"  encoder fwd+bwd, {E} seeds x {B} images at {size} px: ours {ours:.1f} ms")
+    print(
+        f"  encoder fwd+bwd, {E} seeds x {B} images at {size} px, {rounds} rounds of "
+        f"{repeats} calls, ours and theirs alternating (median over rounds, "
+        "[min, max] of the ratio):"
+    )
     for name, cl, bf in (
         ("PyTorch NCHW fp32", False, False),
         ("PyTorch channels-last fp32", True, False),
         ("PyTorch channels-last bf16 autocast", True, True),
     ):
-        ms = encoder_fwd_bwd_ms(
-            pc, E, B, size, channels_last=cl, bf16=bf, repeats=repeats
+        theirs = encoder_fwd_bwd_step(pc, E, B, size, channels_last=cl, bf16=bf)
+        pairs = np.array(
+            [
+                (median_call_ms(ours, repeats), median_call_ms(theirs, repeats))
+                for _ in range(rounds)
+            ]
         )
-        print(f"    {name:36s} {ms:6.1f} ms (ours / theirs = {ours / ms:.2f})")
+        ratio = pairs[:, 0] / pairs[:, 1]
+        o, t = np.median(pairs, axis=0)
+        print(
+            f"    {name:36s} ours {o:6.1f} ms, theirs {t:6.1f} ms: ours / theirs "
+            f"{np.median(ratio):.2f} [{ratio.min():.2f}, {ratio.max():.2f}]"
+        )
 
 
 def main() -> None:
@@ -178,8 +208,9 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=20)
     ap.add_argument("--repeats", type=int, default=10)
     ap.add_argument("--solver", default=None, help="instead of the preset's (rk4)")
+    ap.add_argument("--rounds", type=int, default=3, help="of the PyTorch reference")
     a = ap.parse_args()
-    run(a.env, a.preset, a.models.split(","), a.episodes, a.repeats, a.solver)
+    run(a.env, a.preset, a.models.split(","), a.episodes, a.repeats, a.solver, a.rounds)
 
 
 if __name__ == "__main__":

@@ -65,7 +65,7 @@ def train_throughput(policy, windows, steps: int, penalty_weight: float) -> floa
     return steps / (time.perf_counter() - t0)
 
 
-def encoder_fwd_bwd_ms(
+def encoder_fwd_bwd_step(
     cfg,
     members: int,
     batch: int,
@@ -73,11 +73,11 @@ def encoder_fwd_bwd_ms(
     *,
     channels_last: bool,
     bf16: bool,
-    repeats: int,
-) -> float:
-    """Forward and backward of `members` encoders, each on its own `batch` images of
-    `size` px: what our ensemble step's encoder does, written as PyTorch users
-    write it (a loop over the models; channels-last and bf16 autocast optional)."""
+):
+    """One forward and backward of `members` encoders, each on its own `batch`
+    images of `size` px, as a callable: what our ensemble step's encoder does,
+    written as PyTorch users write it (a loop over the models; channels-last and
+    bf16 autocast optional). Warmed up."""
     from .torch_policies import Encoder
 
     torch.manual_seed(0)
@@ -103,6 +103,10 @@ def encoder_fwd_bwd_ms(
 
     for _ in range(3):
         step()
+    return step
+
+
+def median_call_ms(step, repeats: int) -> float:
     times = np.empty(repeats)
     for i in range(repeats):
         t0 = time.perf_counter()
