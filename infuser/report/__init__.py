@@ -28,6 +28,7 @@ from infuser.report.headline import (
     opening,
     verdicts,
 )
+from infuser.report.machine_time import machine_time_table
 from infuser.report.paper import PAPER as PAPER
 from infuser.report.paper_protocol import paper_protocol
 from infuser.report.plots import (
@@ -219,6 +220,7 @@ def _grid_section(
         learn_fig = out / f"learning_{env}_{preset_name}.png"
         if plot_learning(env, grid, preset.for_env(env).steps_t0, learn_fig):
             lines += [f"![r_max along training {env}]({learn_fig.name})", ""]
+    lines += machine_time_table(grid, PROTOCOLS[env].Ts)
     diag = diagnostics(env, grid, res, losses)
     if diag:
         lines += ["What limits the T0 runs, measured:", ""] + diag
