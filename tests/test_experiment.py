@@ -423,6 +423,11 @@ def test_summary_has_one_record_per_finished_cell(grid, tmp_path):
     assert point["r_max_mean"] == pytest.approx(
         np.mean([m["r_max_mean"] for m in row["members"]])
     )
+    # Every record has the paper-protocol fields; a sweep point's are null, with
+    # the reason.
+    assert all("r_max_paper_protocol_mean" in r for r in records)
+    assert point["r_max_paper_protocol_mean"] is None
+    assert "no window" in point["paper_protocol_note"]
 
 
 def test_a_final_evaluation_gives_the_runs_figure(tmp_path):

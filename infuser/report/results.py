@@ -125,8 +125,18 @@ def grid_records(grid: Path, env: str, preset_name: str, res, drop) -> list[Any]
         record = {**base, "protocol": protocol, "model": model, "T": T0, **where}
         if protocol == "delayed":
             record["setting"] = mode
-        records.append({**record, **_sweep_figures(row["members"])})
+        records.append({**record, **_sweep_figures(row["members"]), **_NO_WINDOW})
     return records
+
+
+# The paper's protocol averages evaluations made along training; a sweep point is
+# one evaluation of a finished fine-tune, which tracks none along the way.
+_NO_WINDOW = {
+    "r_max_paper_protocol_mean": None,
+    "r_max_paper_protocol_std": None,
+    "paper_protocol_note": "a sweep point is one evaluation of the finished "
+    "fine-tune, which tracks no evaluations along its training: no window to average",
+}
 
 
 def _sweep_figures(ms: list[dict[str, Any]]) -> dict[str, Any]:
