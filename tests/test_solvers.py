@@ -8,8 +8,13 @@ import pytest
 
 from infuser.core.actions import ActionSpec
 from infuser.core.config import ndp_stable_substeps, policy_preset
-from infuser.core.policies.base import explicit_step
-from infuser.core.solvers import REAL_STABILITY, SOLVERS, make_solver, stages
+from infuser.core.solvers import (
+    REAL_STABILITY,
+    SOLVERS,
+    explicit_step,
+    make_solver,
+    stages,
+)
 
 
 def _integrate(name, f, y0, t1, steps):

@@ -1,14 +1,18 @@
 """Fixed-step solvers: classical RK4 and the 3/8 rule (Diffrax has a class for
-neither) and the named Diffrax explicit solvers a policy may be configured with."""
+neither) and the named Diffrax explicit solvers a policy may be configured with,
+and the one explicit step the policies take from any of their tableaus."""
 
 from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable
-from typing import ClassVar, final
+from typing import Any, ClassVar, final
 
 import diffrax
+import jax
+import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Array
 
 _rk4_tableau = diffrax.ButcherTableau(
     a_lower=(
@@ -124,3 +128,40 @@ def stages(solver: diffrax.AbstractSolver) -> Stages:
     return Stages(
         np.concatenate([[0.0], tableau.c]), np.asarray(tableau.b_sol), tableau.a_lower
     )
+
+
+def explicit_step(
+    tab: Stages,
+    f: Callable[[Array, Any, Array], Any],
+    s0: Array,
+    s1: Array,
+    y0: Any,
+    piece: Array,
+) -> tuple[Any, Any]:
+    """One step of an explicit Runge--Kutta method from its tableau: the state
+    at s1, and the states its stages were evaluated at, stacked on a leading
+    axis. Written out stage by stage rather than through Diffrax's generic
+    solver, whose stage loop updates a buffer of every stage's increment in
+    place: that took the CDE side of BiC's training step from 39-50 ms to 15-25
+    (benchmarks.preset_step). Zero coefficients are left out when traced."""
+    h = s1 - s0
+
+    def combine(y, weights, ks):
+        kept = [(float(w), k) for w, k in zip(weights, ks, strict=True) if w != 0]
+        if not kept:
+            return y
+        ws = [w for w, _ in kept]
+        return jax.tree_util.tree_map(
+            lambda yl, *kl: yl + h * sum(w * k for w, k in zip(ws, kl, strict=True)),
+            y,
+            *[k for _, k in kept],
+        )
+
+    ks: list[Any] = []
+    at: list[Any] = []
+    for i, c in enumerate(tab.c):
+        y = y0 if i == 0 else combine(y0, tab.a[i - 1], ks)
+        at.append(y)
+        ks.append(f(s0 + float(c) * h, y, piece))
+    y1 = combine(y0, tab.b, ks)
+    return y1, jax.tree_util.tree_map(lambda *ys: jnp.stack(ys), *at)

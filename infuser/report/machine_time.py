@@ -3,17 +3,19 @@ a rerun, read from the `seconds` every finished run records."""
 
 from __future__ import annotations
 
+import functools
 import json
+from collections.abc import Callable
 from pathlib import Path
 
 from infuser.core.config import MODEL_NAMES, MODELS
 from infuser.learn import runs
 
-# Fine-tunes beside the Throttled-BC runs: (phase folder, run folder, column).
+# Fine-tunes beside the Throttled-BC runs: (column, run directory of a model).
 _FINETUNES = (
-    ("dropped", "finetune", "Dropped-BC fine-tune"),
-    ("dropped", "finetune-continue", "continue-trained fine-tune"),
-    ("delayed", "finetune", "Delayed-BC fine-tune"),
+    ("Dropped-BC fine-tune", runs.dropped_finetune),
+    ("continue-trained fine-tune", runs.continue_finetune),
+    ("Delayed-BC fine-tune", runs.delayed_finetune),
 )
 
 
@@ -27,13 +29,15 @@ def _seconds(run: Path) -> float | None:
 def machine_time_table(grid: Path, Ts: tuple[int, ...]) -> list[str]:
     """Hours of training per model and run, with each model's total; empty when
     no run has finished. Evaluations are not in it: their JSON keeps no time."""
-    cols = [(f"T={T}", "throttled", f"T{T}") for T in Ts]
-    cols += [(name, phase, run) for phase, run, name in _FINETUNES]
+    cols: list[tuple[str, Callable[[Path, str], Path]]] = [
+        (f"T={T}", functools.partial(runs.throttled, T=T)) for T in Ts
+    ]
+    cols += _FINETUNES
     rows: list[tuple[str, list[float | None]]] = []
     for m in MODELS:
         hours = [
-            None if (s := _seconds(grid / phase / m / run)) is None else s / 3600
-            for _, phase, run in cols
+            None if (s := _seconds(run(grid, m))) is None else s / 3600
+            for _, run in cols
         ]
         if any(h is not None for h in hours):
             rows.append((m, hours))

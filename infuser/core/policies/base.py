@@ -41,7 +41,7 @@ from infuser.core.interpolation import PiecewisePath, window_paths
 from infuser.core.nn import ImageEncoder
 from infuser.core.normalise import Normaliser
 from infuser.core.policies._common import Fusion
-from infuser.core.solvers import Stages, make_solver, stages
+from infuser.core.solvers import explicit_step, make_solver, stages
 
 State = Any  # a PyTree of arrays; its structure is the policy's own
 # integrand(raw_output, tau, interval) -> running cost density, integrated
@@ -249,43 +249,6 @@ def advance(
     # [steps, stages] from one vmap over both.
     g = jax.vmap(jax.vmap(density, in_axes=(0, None, 0)))(kept, piece_ids, times)
     return state, jnp.sum(h * (g @ jnp.asarray(tab.b))), u_end
-
-
-def explicit_step(
-    tab: Stages,
-    f: Callable[[Array, State, Array], State],
-    s0: Array,
-    s1: Array,
-    y0: State,
-    piece: Array,
-) -> tuple[State, State]:
-    """One step of an explicit Runge--Kutta method from its tableau: the state
-    at s1, and the states its stages were evaluated at, stacked on a leading
-    axis. Written out stage by stage rather than through Diffrax's generic
-    solver, whose stage loop updates a buffer of every stage's increment in
-    place: that took the CDE side of BiC's training step from 39-50 ms to 15-25
-    (benchmarks.preset_step). Zero coefficients are left out when traced."""
-    h = s1 - s0
-
-    def combine(y, weights, ks):
-        kept = [(float(w), k) for w, k in zip(weights, ks, strict=True) if w != 0]
-        if not kept:
-            return y
-        ws = [w for w, _ in kept]
-        return jax.tree_util.tree_map(
-            lambda yl, *kl: yl + h * sum(w * k for w, k in zip(ws, kl, strict=True)),
-            y,
-            *[k for _, k in kept],
-        )
-
-    ks: list[State] = []
-    at: list[State] = []
-    for i, c in enumerate(tab.c):
-        y = y0 if i == 0 else combine(y0, tab.a[i - 1], ks)
-        at.append(y)
-        ks.append(f(s0 + float(c) * h, y, piece))
-    y1 = combine(y0, tab.b, ks)
-    return y1, jax.tree_util.tree_map(lambda *ys: jnp.stack(ys), *at)
 
 
 def flow(
