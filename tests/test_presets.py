@@ -61,11 +61,12 @@ def test_set_changes_fields_merges_mappings_and_renames(tmp_path):
 def test_a_file_outside_configs_names_its_base(tmp_path):
     f = tmp_path / "mine.toml"
     f.write_text(
-        '# why\nbase = "cpu"\nepisodes = 50\n'
+        '# why\nbase = "cpu-converged"\nepisodes = 50\nmax_seconds = "none"\n'
         "[env_overrides.vbic]\nproprio_in_stream = true\n"
     )
     p = get_preset(str(f))
-    assert (p.name, p.episodes) == ("mine", 50)
+    assert get_preset("cpu-converged").max_seconds is not None
+    assert (p.name, p.episodes, p.max_seconds) == ("mine", 50, None)
     assert p.env_config("vbic").proprio_in_stream
 
 

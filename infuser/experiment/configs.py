@@ -4,6 +4,7 @@ every research variant is a TOML file under `configs/`, named by its file:
     # Why this variant exists and what it scored (comments are the point).
     base = "cpu-converged"        # a preset in code, or another file's name
     memory = 16                   # the ExperimentPreset fields it changes
+    max_seconds = "none"          # TOML has no null: "none" clears a field
     [env_overrides.vbic]          # mapping fields merge key by key
     proprio_in_stream = true
     [[dagger.vbic]]               # DAgger rounds: a list, replacing the base's
@@ -218,7 +219,8 @@ def _scalar(label: str, field: str, value: Any, where: str) -> Any:
     hint = _HINTS[field]
     optional = type(None) in typing.get_args(hint)
     kinds = [t for t in typing.get_args(hint) or (hint,) if t is not type(None)]
-    if value is None and optional:
+    # TOML has no null: in a file, the string "none" clears an optional field.
+    if optional and (value is None or value == "none"):
         return None
     if field == "drop_grid":
         if isinstance(value, list) and all(_number(x) for x in value):
