@@ -28,7 +28,9 @@ from infuser.experiment.provenance import checkpoint_env  # noqa: E402
 from infuser.learn.ensemble import load_policy, member  # noqa: E402
 from infuser.sim import envs  # noqa: E402
 from infuser.sim import seeds as seed_ranges  # noqa: E402
-from infuser.sim.evaluate import policy_rollouts  # noqa: E402
+from infuser.sim.env_pool import EnvPool  # noqa: E402
+from infuser.sim.evaluate import evaluate_checkpoint, policy_rollouts  # noqa: E402
+from infuser.sim.lockstep import Lockstep  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 CKPT = (
@@ -60,22 +62,62 @@ def _timed(env: Any, spent: dict[str, float]) -> Any:
     return env
 
 
+def _timed_method(cls: Any, name: str, part: str, spent: dict[str, float]) -> None:
+    inner = getattr(cls, name)
+
+    def timed(*a: Any, **kw: Any) -> Any:
+        start = time.perf_counter()
+        try:
+            return inner(*a, **kw)
+        finally:
+            spent[part] += time.perf_counter() - start
+
+    setattr(cls, name, timed)
+
+
+def _in_workers(a: Any, env_name: str, cfg: Any, header: dict) -> None:
+    spent: dict[str, float] = collections.defaultdict(float)
+    seeds = seed_ranges.seeds(seed_ranges.GRID_EVAL, a.rollouts)
+    config = dataclasses.asdict(cfg)
+    evaluate_checkpoint(a.checkpoint, env_name, config, seeds, members=[0], workers=0)
+    _timed_method(Lockstep, "act", "policy (Lockstep.act)", spent)
+    _timed_method(EnvPool, "collect", f"envs ({a.workers} workers)", spent)
+    start = time.perf_counter()
+    per_member = evaluate_checkpoint(
+        a.checkpoint, env_name, config, seeds, workers=a.workers
+    )
+    wall = time.perf_counter() - start
+    steps = sum(r.steps for rolls, _ in per_member for r in rolls)
+    print(
+        f"{env_name}, T = {cfg.T}, {header['ensemble']} seeds x {a.rollouts} "
+        f"rollouts, {a.workers} workers: {wall:.1f} s, {steps} control steps "
+        f"({steps / wall:.0f}/s)"
+    )
+    spent["the rest"] = wall - sum(spent.values())
+    for name, s in spent.items():
+        print(f"  {name:24s} {s:7.1f} s  {100 * s / wall:5.1f}%")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--rollouts", type=int, default=100, help="per seed")
     ap.add_argument("--checkpoint", default=str(CKPT))
+    ap.add_argument("--workers", type=int, default=0)
     a = ap.parse_args()
     ensemble, header = load_policy(a.checkpoint)
     env_name, cfg = checkpoint_env(a.checkpoint, header)
     cfg = dataclasses.replace(cfg, image_size=header["policy"]["image_shape"][0])
+    if a.workers:
+        return _in_workers(a, env_name, cfg, header)
     spent: dict[str, float] = collections.defaultdict(float)
 
     def make_env() -> Any:
         return _timed(envs.make(env_name, **dataclasses.asdict(cfg)), spent)
 
     seeds = seed_ranges.seeds(seed_ranges.GRID_EVAL, a.rollouts)
-    # Compiled before the clock starts, as a grid's evaluation finds it.
-    policy_rollouts(make_env, member(ensemble, 0), seeds[:2])
+    # Compiled before the clock starts (for the batch it runs), as a grid's
+    # evaluation finds it.
+    policy_rollouts(make_env, member(ensemble, 0), seeds)
     spent.clear()
     start = time.perf_counter()
     steps = 0

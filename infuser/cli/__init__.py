@@ -21,6 +21,7 @@ from infuser.cli import (
     train,
 )
 from infuser.cli.common import console
+from infuser.learn.compile_cache import enable_compile_cache
 
 # In the order `infuser --help` lists them.
 COMMANDS = (
@@ -53,6 +54,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    enable_compile_cache()
     try:
         args.func(args)
     except ValueError as e:

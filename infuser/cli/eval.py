@@ -29,7 +29,8 @@ def cmd_eval(args) -> dict[str, Any]:
     env, env_cfg = checkpoint_env(args, header, p_drop=args.p_drop)
 
     def make_env():
-        return envs.make(env, **dataclasses.asdict(env_cfg))
+        # The expert acts on the privileged state: no frames to render.
+        return envs.make(env, **{**dataclasses.asdict(env_cfg), "render": False})
 
     seeds = eval_seeds(args, args.rollouts)
     cut = envs.success_threshold(env)
@@ -51,6 +52,7 @@ def cmd_eval(args) -> dict[str, Any]:
         seeds,
         drop_mode=args.drop_mode,
         record=args.video,
+        workers=args.workers,
     )
     for i, (rolls, frames) in enumerate(per_member):
         stats: dict[str, Any] = dict(summarise(rolls, cut))
@@ -102,6 +104,14 @@ def _add_eval(sub: Any) -> None:
         "grid's figure",
     )
     e.add_argument("--out", default=None)
+    e.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        metavar="N",
+        help="processes that step the environments (default: one per core, each "
+        "with at least 8 rollouts; 0: this process)",
+    )
     e.add_argument(
         "--video",
         type=int,

@@ -21,7 +21,8 @@ from typing import Any
 import numpy as np
 
 from infuser.client import PolicyClient
-from infuser.sim.evaluate import Rollout, guarded_step
+from infuser.sim.env_pool import guarded_step
+from infuser.sim.evaluate import Rollout
 
 
 @dataclasses.dataclass

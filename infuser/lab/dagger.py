@@ -27,8 +27,9 @@ from infuser.learn.ensemble import load_policy, member
 from infuser.sim import envs
 from infuser.sim.data import dataset
 from infuser.sim.data.collect import EpisodeRecorder, episode_seed
-from infuser.sim.evaluate import Lockstep, guarded_step
+from infuser.sim.env_pool import guarded_step
 from infuser.sim.experts import make_expert
+from infuser.sim.lockstep import Lockstep
 
 Recorded = tuple[Episode, np.ndarray, dict[str, np.ndarray]]
 

@@ -19,7 +19,8 @@ from typing import Any
 
 import numpy as np
 
-from infuser.sim.evaluate import Rollout, guarded_step
+from infuser.sim.env_pool import guarded_step
+from infuser.sim.evaluate import Rollout
 
 try:
     os.environ.setdefault("HF_HUB_OFFLINE", "1")

@@ -31,8 +31,9 @@ from infuser.core.policies import AbstractPolicy
 from infuser.deploy.controller import Controller
 from infuser.deploy.programs import Programs
 from infuser.learn.ensemble import load_policy, member
+from infuser.sim.env_pool import guarded_step
 from infuser.sim.envs import make
-from infuser.sim.evaluate import Rollout, guarded_step
+from infuser.sim.evaluate import Rollout
 
 
 def delayed_rollouts(

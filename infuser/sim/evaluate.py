@@ -13,28 +13,20 @@ before the fault and never counts as a success.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
+import functools
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-import equinox as eqx
-import jax
-import jax.numpy as jnp
 import numpy as np
 
-from infuser.core.config import DROP_MODES
-from infuser.core.policies import (
-    AbstractPolicy,
-    embed,
-    online_memory,
-    online_restart,
-    online_start,
-    online_step,
-)
+from infuser.core.policies import AbstractPolicy
 from infuser.learn.ensemble import load_policy, member
+from infuser.sim.env_pool import EnvPool, default_workers
 from infuser.sim.envs import make
-from infuser.sim.envs.multirate import PhysicsError
+from infuser.sim.lockstep import Lockstep
 
 
 @dataclasses.dataclass(frozen=True)
@@ -49,129 +41,7 @@ class Rollout:
         return dataclasses.asdict(self)
 
 
-def _restart_or_step(policy, carry, z_s, restart, first, tau, x):
-    """One policy call for a batch of environments: restart the ones that begin an
-    interval (with the memory the interval before passes on, none at an episode's
-    `first` step), step the rest."""
-    memory = jax.vmap(lambda c: online_memory(policy, c))(carry)
-    memory = jnp.where(first[:, None], jnp.zeros_like(memory), memory)
-    fresh, u0 = jax.vmap(lambda z, x0, m: online_restart(policy, z, x0, m))(
-        z_s, x[:, -1], memory
-    )
-    moved, u = jax.vmap(lambda c, t, xs: online_step(policy, c, t, xs))(carry, tau, x)
-
-    # Restarted envs take the fresh branch; their stepped branch (samples stamped
-    # before the new interval) is discarded, never read.
-    def pick(a, b):
-        return jnp.where(restart.reshape(-1, *([1] * (a.ndim - 1))), a, b)
-
-    return jax.tree_util.tree_map(pick, fresh, moved), pick(u0, u)
-
-
-# The policy is an argument, not a closure: every checkpoint of the same
-# architecture shares one compiled function, so evaluating during training, or
-# one environment at a time, never recompiles.
-@eqx.filter_jit
-def _with_images(policy, carry, images, new, restart, first, tau, x):
-    z_new = jax.vmap(lambda im: embed(policy, im))(images)
-    z_s = jnp.where(new[:, None], z_new, carry.z_s)
-    return _restart_or_step(policy, carry, z_s, restart, first, tau, x)
-
-
-@eqx.filter_jit
-def _without_images(policy, carry, restart, first, tau, x):
-    return _restart_or_step(policy, carry, carry.z_s, restart, first, tau, x)
-
-
-@eqx.filter_jit
-def _start(policy, images, x0):
-    return jax.vmap(lambda im, x: online_start(policy, im, x))(images, x0)
-
-
-class Lockstep:
-    """A policy driving a batch of environments in lockstep: one batched policy
-    call per control step, each policy seeing only what a real loop would. An
-    interval restarts on a delivered image, or (drop_mode "stale") when an image
-    was due (every `T` control steps of the environment's config) and dropped.
-    With `forget_memory`, every interval starts from an empty memory, as an
-    episode's first does."""
-
-    def __init__(
-        self,
-        policy: AbstractPolicy,
-        env: Any,
-        obs: Sequence[Mapping[str, Any]],
-        *,
-        drop_mode: str = "stale",
-        forget_memory: bool = False,
-    ):
-        if drop_mode not in DROP_MODES:
-            raise ValueError(
-                f"drop_mode must be 'stale' or 'continue', got {drop_mode!r}."
-            )
-        got = env.observation_space["x"].shape[0]
-        if got != policy.config.samples_per_step:
-            raise ValueError(
-                f"The policy was trained on {policy.config.samples_per_step} "
-                f"high-rate samples per control step; this environment sends {got}. "
-                "Build the environment with the config its training data was "
-                "collected with."
-            )
-        self.policy = policy
-        self.drop_mode, self.forget_memory = drop_mode, forget_memory
-        self._for_env = env.action_spec.for_env
-        self._dt = env.config.control_dt
-        self._image_period = env.config.T
-        self._t0 = np.zeros(len(obs))
-        self._k = 0
-        # A carry of the right structure to start from; every env restarts at
-        # step 0.
-        img0 = jnp.asarray(np.stack([o["image"] for o in obs]))
-        x0 = jnp.asarray(np.stack([o["x"][-1] for o in obs]))
-        self.carry, _ = _start(policy, img0, x0)
-
-    def act(self, obs: Sequence[Mapping[str, Any]]) -> np.ndarray:
-        """The environments' actions for this control step, from their latest
-        observations (one per environment, in the batch's order)."""
-        B, dt, k = len(obs), self._dt, self._k
-        t = k * dt
-        new = np.array([bool(o["image_new"]) for o in obs])
-        due = (t - self._t0) >= self._image_period * dt - 1e-6 * dt
-        restart = new | (due & (self.drop_mode == "stale"))
-        self._t0 = np.where(restart, t, self._t0)
-        x = np.stack([o["x"] for o in obs]).reshape(
-            B, -1, self.policy.config.sensor_dim
-        )
-        tau = (np.stack([o["x_t"] for o in obs]) - self._t0[:, None]) / dt
-        args = (
-            jnp.asarray(restart),
-            jnp.full(B, k == 0 or self.forget_memory),
-            jnp.asarray(tau, jnp.float32),
-            jnp.asarray(x),
-        )
-        if new.any():
-            images = jnp.asarray(np.stack([o["image"] for o in obs]))
-            self.carry, raw = _with_images(
-                self.policy, self.carry, images, jnp.asarray(new), *args
-            )
-        else:
-            self.carry, raw = _without_images(self.policy, self.carry, *args)
-        self._k += 1
-        return self._for_env(self.policy.norm.action(raw, self.policy.config.action))
-
-
-def guarded_step(
-    env: Any, action: np.ndarray, k: int
-) -> tuple[tuple[Any, float, bool, bool, dict[str, Any]] | None, str | None]:
-    """`env.step(action)`'s five results, or None and why the environment failed
-    at step `k`: an unstable simulation, or a non-finite observation or reward."""
-    try:
-        o, r, term, trunc, info = env.step(action)
-    except PhysicsError as e:
-        return None, f"step {k}: {e}"
-    if not (np.isfinite(r) and np.all(np.isfinite(o["x"]))):
-        return None, f"step {k}: non-finite observation or reward"
-    return (o, r, term, trunc, info), None
+Frames = list[list[dict[str, Any]]]
 
 
 def policy_rollouts(
@@ -182,58 +52,120 @@ def policy_rollouts(
     drop_mode: str = "stale",
     record: int = 0,
     forget_memory: bool = False,
-) -> tuple[list[Rollout], list[list[dict[str, Any]]]]:
+    workers: int | None = 0,
+) -> tuple[list[Rollout], Frames]:
     """Roll out `policy` in len(seeds) environments in lockstep (see `Lockstep`
-    for `drop_mode` and `forget_memory`). Returns the rollouts and, for the first
-    `record` of them, per-step frames (with the memory the step's interval
-    started from)."""
-    envs_ = [make_env() for _ in seeds]
-    obs = [env.reset(seed=s)[0] for env, s in zip(envs_, seeds, strict=True)]
-    ctl = Lockstep(
-        policy, envs_[0], obs, drop_mode=drop_mode, forget_memory=forget_memory
-    )
-    B = len(envs_)
-    alive = np.ones(B, bool)
-    failed: list[str | None] = [None] * B
-    rewards: list[list[float]] = [[] for _ in range(B)]
-    frames: list[list[dict[str, Any]]] = [[] for _ in range(min(record, B))]
-    k = 0
-    while alive.any():
-        new = [bool(o["image_new"]) for o in obs]
-        act = ctl.act(obs)
-        for b in np.flatnonzero(alive):
-            if b < len(frames):
-                frames[b].append(
-                    {
-                        "image": obs[b]["image"],
-                        "image_new": new[b],
-                        "x": obs[b]["x"],
-                        "x_t": obs[b]["x_t"],
-                        "action": act[b],
-                        "memory": np.asarray(ctl.carry.memory[b]),
-                    }
-                )
-            out, failed[b] = guarded_step(envs_[b], act[b], k)
-            if out is not None:
-                obs[b], r, term, trunc, _ = out
-                rewards[b].append(r)
-                alive[b] = not (term or trunc)
-            else:
-                # Its last good observation stays in the batch; its outputs are
-                # never read again.
-                alive[b] = False
-        k += 1
-    rolls = [
-        Rollout(
-            s,
-            float(np.sum(r)),
-            float(np.max(r)) if r else 0.0,
-            len(r),
-            failed=f,
+    for `drop_mode` and `forget_memory`), stepped in `workers` processes (0:
+    here; see `EnvPool`). Returns the rollouts and, for the first `record` of
+    them, per-step frames (with the memory the step's interval started from)."""
+    with EnvPool(make_env, len(seeds), workers) as pool:
+        [out] = _run_lanes(
+            make_env(), pool, [policy], seeds, drop_mode, record, forget_memory
         )
-        for s, r, f in zip(seeds, rewards, failed, strict=True)
-    ]
-    return rolls, frames
+    return out
+
+
+class _Lane:
+    """One policy's rollouts on its own B environments of a pool (indices from
+    `first`), one control step in flight at a time."""
+
+    def __init__(self, index: int, policy: AbstractPolicy, first: int, record: int):
+        self.index, self.policy, self.first, self.record = index, policy, first, record
+        self.ctl: Lockstep | None = None
+
+    def start(self, spec: Any, obs: dict[int, Any], opts: dict[str, Any]) -> None:
+        B = len(obs)
+        self.obs = [obs[self.first + b] for b in range(B)]
+        self.ctl = Lockstep(self.policy, spec, self.obs, **opts)
+        self.alive = np.ones(B, bool)
+        self.failed: list[str | None] = [None] * B
+        self.rewards: list[list[float]] = [[] for _ in range(B)]
+        self.frames: Frames = [[] for _ in range(min(self.record, B))]
+        self.k = 0
+
+    def actions(self) -> dict[int, np.ndarray]:
+        assert self.ctl is not None
+        new = [bool(o["image_new"]) for o in self.obs]
+        act = self.ctl.act(self.obs)
+        live = [int(b) for b in np.flatnonzero(self.alive)]
+        for b in (b for b in live if b < len(self.frames)):
+            o = self.obs[b]
+            self.frames[b].append(
+                {
+                    **{key: o[key] for key in ("image", "x", "x_t")},
+                    "image_new": new[b],
+                    "action": act[b],
+                    "memory": np.asarray(self.ctl.carry.memory[b]),
+                }
+            )
+        return {self.first + b: act[b] for b in live}
+
+    def absorb(self, results: dict[int, Any]) -> None:
+        for i, (out, why) in results.items():
+            b = i - self.first
+            self.failed[b] = why
+            if out is not None:
+                self.obs[b], r, term, trunc, _ = out
+                self.rewards[b].append(r)
+                self.alive[b] = not (term or trunc)
+            else:
+                self.alive[b] = False
+            if not self.alive[b]:
+                # Its last observation stays in the batch, its outputs never read
+                # again; an image it brought would have every later step embed
+                # the batch's images.
+                self.obs[b] = {**self.obs[b], "image_new": False}
+        self.k += 1
+
+    def result(self, seeds: list[int]) -> tuple[list[Rollout], Frames]:
+        rolls = [
+            Rollout(s, float(np.sum(r)), float(np.max(r)) if r else 0.0, len(r), f)
+            for s, r, f in zip(seeds, self.rewards, self.failed, strict=True)
+        ]
+        return rolls, self.frames
+
+
+def _run_lanes(
+    spec: Any,
+    pool: EnvPool,
+    policies: Sequence[AbstractPolicy],
+    seeds: list[int],
+    drop_mode: str,
+    record: int,
+    forget_memory: bool = False,
+) -> list[tuple[list[Rollout], Frames]]:
+    """Each policy's rollouts on `seeds`, pool.n // len(seeds) of them at a time
+    (lanes), each lane's control step in flight while another lane's policy
+    computes its actions. Every policy meets the same episodes and makes the
+    same calls it would alone. `spec`, never reset or stepped, gives Lockstep
+    the environments' specs; the first policy records `record` rollouts."""
+    B, opts = len(seeds), {"drop_mode": drop_mode, "forget_memory": forget_memory}
+    todo = collections.deque(enumerate(policies))
+    out: list[Any] = [None] * len(policies)
+    pending: collections.deque[_Lane] = collections.deque()
+
+    def begin(first: int) -> None:
+        i, policy = todo.popleft()
+        pending.append(_Lane(i, policy, first, record if i == 0 else 0))
+        pool.submit_reset({first + b: s for b, s in enumerate(seeds)})
+
+    for slot in range(min(pool.n // B, len(policies))):
+        begin(slot * B)
+    while pending:
+        lane = pending.popleft()
+        got = pool.collect()
+        if lane.ctl is None:
+            lane.start(spec, got, opts)
+        else:
+            lane.absorb(got)
+        if lane.alive.any():
+            pool.submit_step(lane.actions(), lane.k)
+            pending.append(lane)
+        else:
+            out[lane.index] = lane.result(seeds)
+            if todo:
+                begin(lane.first)
+    return out
 
 
 def evaluate_checkpoint(
@@ -245,16 +177,17 @@ def evaluate_checkpoint(
     drop_mode: str = "stale",
     members: Sequence[int] | None = None,
     record: int = 0,
-) -> list[tuple[list[Rollout], list[list[dict[str, Any]]]]]:
+    workers: int | None = None,
+) -> list[tuple[list[Rollout], Frames]]:
     """The one way a checkpoint is evaluated: each member (all by default) of the
     ensemble at `path` rolled out on `seeds` in `env` built from `env_config` (its
-    `T` is the image period, its `p_drop` the drops). Every member meets the same
-    episodes. The first member evaluated records `record` rollouts' frames."""
+    `T` is the image period, its `p_drop` the drops), stepped in `workers`
+    processes (0: here; None: `env_pool.default_workers`). Every member meets
+    the same episodes. The first member evaluated records `record` rollouts'
+    frames. With workers, two members run at once, one's environments stepping
+    while the other's policy acts."""
     ensemble, header = load_policy(path)
-
-    def make_env() -> Any:
-        return make(env, **env_config)
-
+    make_env = functools.partial(make, env, **env_config)
     # Refused here, by name, rather than as a broadcasting error in the rollout.
     width = make(env, **{**env_config, "render": False}).observation_space["x"].shape
     if width[-1] != header["policy"]["sensor_dim"]:
@@ -263,18 +196,13 @@ def evaluate_checkpoint(
             f"a sample, but {path}'s policy reads {header['policy']['sensor_dim']}: "
             "run it in the environment its data came from."
         )
-    out = []
-    for k, i in enumerate(range(header["ensemble"]) if members is None else members):
-        out.append(
-            policy_rollouts(
-                make_env,
-                member(ensemble, i),
-                seeds,
-                drop_mode=drop_mode,
-                record=record if k == 0 else 0,
-            )
-        )
-    return out
+    chosen = range(header["ensemble"]) if members is None else members
+    policies = [member(ensemble, i) for i in chosen]
+    if workers is None:
+        workers = default_workers(len(seeds))
+    lanes = min(2, len(policies)) if workers else 1
+    with EnvPool(make_env, lanes * len(seeds), workers) as pool:
+        return _run_lanes(make_env(), pool, policies, seeds, drop_mode, record)
 
 
 def expert_rollouts(
