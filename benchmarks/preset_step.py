@@ -110,11 +110,15 @@ def run(
         pc = policy_config(exp, model, eps[0], envs.action_spec(env))
         if solver is not None:
             pc = dataclasses.replace(pc, solver=solver)
-        norm = Normaliser.fit(windows, pc.action)
+        # ACT's windows carry the chunk's actions past their end.
+        a = pc.actions_ahead
+        wins = make_windows(train_eps, T, ahead=a) if a else windows
+        held_out = make_windows(test_eps, T, ahead=a) if a else test
+        norm = Normaliser.fit(wins, pc.action)
         ens = make_ensemble(pc, norm, E, 0)
         opt_state = eqx.filter_vmap(_optimiser.init)(eqx.filter(ens, eqx.is_array))
-        arrays = _Arrays.of(windows, pc.encoder.pool)
-        idx = _batches(len(windows), B, 0, E, 0)[0]
+        arrays = _Arrays.of(wins, pc.encoder.pool)
+        idx = _batches(len(wins), B, 0, E, 0)[0]
         batch = arrays.batch(idx)
         lr = jnp.full(E, 1e-3, jnp.float32)
 
@@ -137,9 +141,9 @@ def run(
         for _ in range(repeats):
             jax.block_until_ready(arrays.batch(idx))
         host = (time.perf_counter() - t) / repeats * 1e3
-        evaluate_loss(ens, test)  # compile
+        evaluate_loss(ens, held_out)  # compile
         t = time.perf_counter()
-        evaluate_loss(ens, test)
+        evaluate_loss(ens, held_out)
         held = (time.perf_counter() - t) * 1e3
         per_eval = min(exp.eval_every, 100)
         rows.append((pc, ens, image))
