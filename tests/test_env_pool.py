@@ -6,6 +6,9 @@ import dataclasses
 import functools
 import os
 import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -101,3 +104,44 @@ def test_a_worker_killed_mid_evaluation_is_named_not_waited_for():
             pool.step({b: np.zeros(2) for b in range(4)}, 0)
     finally:
         pool.close()
+
+
+def test_workers_end_when_the_evaluating_process_is_killed(tmp_path):
+    script = tmp_path / "hold.py"
+    script.write_text(
+        "import functools, sys, time\n"
+        "from infuser.sim import envs\n"
+        "from infuser.sim.env_pool import EnvPool\n"
+        "pool = EnvPool(functools.partial(envs.make, 'bic', render=False), 4, 2)\n"
+        "pool.reset([0, 1, 2, 3])\n"
+        "print(*(w.proc.pid for w in pool._workers), flush=True)\n"
+        "time.sleep(600)\n"
+    )
+    proc = subprocess.Popen(
+        [sys.executable, str(script)], stdout=subprocess.PIPE, text=True
+    )
+    try:
+        pids = [int(p) for p in proc.stdout.readline().split()]
+        assert len(pids) == 2
+    finally:
+        proc.kill()
+        proc.wait()
+        proc.stdout.close()
+    deadline = time.monotonic() + 20
+    while any(_alive(p) for p in pids) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not any(_alive(p) for p in pids)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # A worker that has exited but not been reaped by its (killed) parent is a
+    # zombie until init reaps it: not running.
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split(")")[-1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False

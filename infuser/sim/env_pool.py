@@ -19,6 +19,7 @@ from __future__ import annotations
 import collections
 import os
 import pickle
+import signal
 import subprocess
 import sys
 from collections.abc import Callable, Mapping
@@ -237,12 +238,18 @@ def _serve(down: Connection, up: Connection) -> None:
                 k, actions = msg[1], msg[2]
                 out = {i: guarded_step(envs[i], a, k) for i, a in actions.items()}
         except Exception as e:  # reported to the pool, which raises it
-            up.send(("error", f"{type(e).__name__}: {e}"))
-            continue
-        up.send(("ok", out))
+            reply: tuple[str, Any] = ("error", f"{type(e).__name__}: {e}")
+        else:
+            reply = ("ok", out)
+        try:
+            up.send(reply)
+        except OSError:  # the pool's process ended without closing the pipes
+            return
 
 
 if __name__ == "__main__":
+    # A Ctrl-C reaches the whole process group; the pool ends its workers itself.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     _serve(
         Connection(int(sys.argv[1]), writable=False),
         Connection(int(sys.argv[2]), readable=False),

@@ -88,7 +88,9 @@ class _Lane:
         new = [bool(o["image_new"]) for o in self.obs]
         act = self.ctl.act(self.obs)
         live = [int(b) for b in np.flatnonzero(self.alive)]
-        for b in (b for b in live if b < len(self.frames)):
+        for b in live:
+            if b >= len(self.frames):
+                break
             o = self.obs[b]
             self.frames[b].append(
                 {
@@ -140,6 +142,8 @@ def _run_lanes(
     same calls it would alone. `spec`, never reset or stepped, gives Lockstep
     the environments' specs; the first policy records `record` rollouts."""
     B, opts = len(seeds), {"drop_mode": drop_mode, "forget_memory": forget_memory}
+    if not B:
+        return [([], []) for _ in policies]
     todo = collections.deque(enumerate(policies))
     out: list[Any] = [None] * len(policies)
     pending: collections.deque[_Lane] = collections.deque()
