@@ -1,6 +1,8 @@
 """Delayed-BC: late images through the online controller, the windows and loss
 that train for them."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -43,6 +45,15 @@ def test_stamps_change_what_a_late_image_does(getkey):
     for s, n, o in zip(stamped, naive, on_time, strict=True):
         assert s.reward_sum != pytest.approx(n.reward_sum, rel=1e-6)
         assert s.reward_sum != pytest.approx(o.reward_sum, rel=1e-6)
+
+
+@pytest.mark.slow  # worker processes, and the policy compiled twice
+def test_delayed_episodes_in_workers_are_this_process_episodes(getkey):
+    policy = oscillator_policy("infuser", getkey())
+    make = functools.partial(envs.make, "oscillator", T=3, max_steps=15)
+    dt = make().config.control_dt
+    here = delayed_rollouts(make, policy, SEEDS, 2 * dt, workers=0)
+    assert delayed_rollouts(make, policy, SEEDS, 2 * dt, workers=2) == here
 
 
 def test_delayed_rollouts_refuse_bad_arguments(getkey):

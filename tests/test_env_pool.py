@@ -145,3 +145,27 @@ def _alive(pid: int) -> bool:
             return f.read().split(")")[-1].split()[0] != "Z"
     except FileNotFoundError:
         return False
+
+
+@pytest.mark.parametrize("name", ["bic", "vbic", "cc"])
+def test_a_reset_forgets_what_the_environment_did_before(name):
+    # A pool's environments are reset again for each member of an ensemble,
+    # where each member's rollouts once had environments of their own.
+    fresh = envs.make(name, render=False)
+    used = envs.make(name, render=False)
+    used.reset(seed=1)
+    rng = np.random.default_rng(0)
+    dim = used.action_spec.dim
+    for _ in range(5):
+        used.step(used.action_spec.for_env(rng.uniform(-1, 1, dim)))
+    runs = []
+    for env in (fresh, used):
+        obs, _ = env.reset(seed=3)
+        xs, rs = [obs["x"]], []
+        for k in range(5):
+            obs, r, *_ = env.step(env.action_spec.for_env(np.full(dim, 0.1 * k)))
+            xs.append(obs["x"])
+            rs.append(r)
+        runs.append((np.stack(xs), rs))
+    np.testing.assert_array_equal(runs[0][0], runs[1][0])
+    assert runs[0][1] == runs[1][1]

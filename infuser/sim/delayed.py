@@ -20,6 +20,7 @@ policy can act before it has seen anything.
 from __future__ import annotations
 
 import collections
+import functools
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
@@ -31,7 +32,7 @@ from infuser.core.policies import AbstractPolicy
 from infuser.deploy.controller import Controller
 from infuser.deploy.programs import Programs
 from infuser.learn.ensemble import load_policy, member
-from infuser.sim.env_pool import guarded_step
+from infuser.sim.env_pool import EnvPool
 from infuser.sim.envs import make
 from infuser.sim.evaluate import Rollout
 
@@ -43,69 +44,98 @@ def delayed_rollouts(
     delay: float,
     *,
     setting: str = "stamped",
+    workers: int | None = 0,
+    pool: EnvPool | None = None,
 ) -> list[Rollout]:
-    """One rollout per seed, each image delivered `delay` seconds late."""
+    """One rollout per seed, each image delivered `delay` seconds late. The
+    episodes run side by side, each with its own controller, their environments
+    stepped in `workers` processes (0: here; see `EnvPool`) or in `pool`, which
+    holds len(seeds) environments and is kept by the caller."""
     if setting not in SETTINGS:
         raise ValueError(f"setting must be one of {SETTINGS}, got {setting!r}.")
     if not (np.isfinite(delay) and delay >= 0):
         raise ValueError(f"delay must be a finite number of seconds >= 0, got {delay}.")
-    programs = Programs(policy)  # compiled once for every seed
-    return [
-        _episode(make_env(), policy, programs, seed, delay, setting) for seed in seeds
+    if pool is None:
+        with EnvPool(make_env, len(seeds), workers) as own:
+            return delayed_rollouts(
+                make_env, policy, seeds, delay, setting=setting, pool=own
+            )
+    programs = Programs(policy)  # compiled once for every episode
+    spec = make_env()  # never reset or stepped: the config and action spec
+    episodes = [
+        _Episode(spec, policy, programs, seed, delay, setting, obs)
+        for seed, obs in zip(seeds, pool.reset(seeds), strict=True)
     ]
-
-
-def _episode(
-    env: Any,
-    policy: AbstractPolicy,
-    programs: Programs,
-    seed: int,
-    delay: float,
-    setting: str,
-) -> Rollout:
-    obs, _ = env.reset(seed=seed)
-    dt = env.config.control_dt
-    ctrl = Controller(
-        policy,
-        control_dt=dt,
-        image_period=env.config.T,
-        drop_mode="continue",
-        programs=programs,
-    )
-    spec = env.action_spec
-    hold = np.zeros(spec.dim, np.float32)
-    in_flight: collections.deque[tuple[float, float, np.ndarray]] = collections.deque()
-    rewards: list[float] = []
-    failed = None
-    seen = False  # whether any image has arrived
     k = 0
-    while True:
-        t = k * dt
+    while live := [b for b, ep in enumerate(episodes) if ep.failed is None and ep.on]:
+        actions = {b: episodes[b].action(k) for b in live}
+        for b, (out, failed) in pool.step(actions, k).items():
+            episodes[b].absorb(out, failed)
+        k += 1
+    return [ep.rollout() for ep in episodes]
+
+
+class _Episode:
+    """One episode's controller, fed as a robot would feed it."""
+
+    def __init__(
+        self,
+        env: Any,
+        policy: AbstractPolicy,
+        programs: Programs,
+        seed: int,
+        delay: float,
+        setting: str,
+        obs: Mapping[str, Any],
+    ):
+        self.seed, self.delay, self.setting, self.obs = seed, delay, setting, obs
+        self.dt = env.config.control_dt
+        self.ctrl = Controller(
+            policy,
+            control_dt=self.dt,
+            image_period=env.config.T,
+            drop_mode="continue",
+            programs=programs,
+        )
+        self.for_env = env.action_spec.for_env
+        self.hold = np.zeros(env.action_spec.dim, np.float32)
+        self.in_flight: collections.deque[tuple[float, float, np.ndarray]] = (
+            collections.deque()
+        )
+        self.rewards: list[float] = []
+        self.failed: str | None = None
+        self.on = True  # neither terminated nor truncated
+        self.seen = False  # whether any image has arrived
+
+    def action(self, k: int) -> np.ndarray:
+        obs, ctrl, t = self.obs, self.ctrl, k * self.dt
         for ts, x in zip(obs["x_t"], obs["x"], strict=True):
             ctrl.sensor(float(ts), x)
         if obs["image_new"]:
             taken = float(obs["image_t"][0])
-            in_flight.append((taken + delay, taken, obs["image"]))
-        while in_flight and in_flight[0][0] <= t + ctrl.eps:
-            arrived, taken, pixels = in_flight.popleft()
-            ctrl.image(taken if setting == "stamped" else arrived, pixels)
-            seen = True
-        a = ctrl.action(t) if seen else hold
-        out, failed = guarded_step(env, spec.for_env(a), k)
-        if out is None:
-            break
-        obs, r, term, trunc, _ = out
-        rewards.append(r)
-        k += 1
-        if term or trunc:
-            break
-    return Rollout(
-        seed,
-        float(np.sum(rewards)),
-        float(np.max(rewards)) if rewards else 0.0,
-        len(rewards),
-        failed=failed,
-    )
+            self.in_flight.append((taken + self.delay, taken, obs["image"]))
+        while self.in_flight and self.in_flight[0][0] <= t + ctrl.eps:
+            arrived, taken, pixels = self.in_flight.popleft()
+            ctrl.image(taken if self.setting == "stamped" else arrived, pixels)
+            self.seen = True
+        return self.for_env(ctrl.action(t) if self.seen else self.hold)
+
+    def absorb(self, out: Any, failed: str | None) -> None:
+        self.failed = failed
+        if out is not None:
+            self.obs, r, term, trunc, _ = out
+            self.rewards.append(r)
+            self.on = not (term or trunc)
+
+    def rollout(self) -> Rollout:
+        r = self.rewards
+        return Rollout(
+            self.seed,
+            float(np.sum(r)),
+            float(np.max(r)) if r else 0.0,
+            len(r),
+            failed=self.failed,
+        )
 
 
 def evaluate_delayed(
@@ -115,15 +145,17 @@ def evaluate_delayed(
     seeds: list[int],
     delay: float,
     setting: str,
+    workers: int | None = None,
 ) -> list[list[Rollout]]:
     """Each member of the ensemble at `path` rolled out on `seeds` in `env`, every
-    image `delay` seconds late (`delayed_rollouts`)."""
+    image `delay` seconds late (`delayed_rollouts`), the environments stepped in
+    `workers` processes (None: `env_pool.default_workers`)."""
     ensemble, header = load_policy(path)
-
-    def make_env() -> Any:
-        return make(env, **env_config)
-
-    return [
-        delayed_rollouts(make_env, member(ensemble, i), seeds, delay, setting=setting)
-        for i in range(header["ensemble"])
-    ]
+    make_env = functools.partial(make, env, **env_config)
+    with EnvPool(make_env, len(seeds), workers) as pool:
+        return [
+            delayed_rollouts(
+                make_env, member(ensemble, i), seeds, delay, setting=setting, pool=pool
+            )
+            for i in range(header["ensemble"])
+        ]
