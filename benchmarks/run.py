@@ -19,6 +19,7 @@ per sample gap. Each training row runs in its own subprocess, so RSS is its own.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import platform
@@ -343,6 +344,7 @@ def env_report(steps: int, rollouts: int) -> None:
     from dm_control import suite
 
     from infuser.sim import envs
+    from infuser.sim.env_pool import default_workers
     from infuser.sim.evaluate import policy_rollouts
 
     print("\n4a. environment, one process, random actions (control steps/s)")
@@ -404,6 +406,18 @@ def env_report(steps: int, rollouts: int) -> None:
         f"\n   ratio {lockstep / single:.2f}x",
         flush=True,
     )
+    workers = default_workers(len(seeds))
+    if workers:
+        t0 = time.perf_counter()
+        pooled, _ = policy_rollouts(
+            functools.partial(envs.make, "bic"), policy, seeds, workers=workers
+        )
+        rate = sum(r.steps for r in pooled) / (time.perf_counter() - t0)
+        print(
+            f"   lockstep, environments in {workers} worker processes: {rate:5.0f} "
+            f"steps/s ({rate / lockstep:.2f}x; the same rollouts: {pooled == rolls})",
+            flush=True,
+        )
 
 
 def cloth_report(episodes: int) -> None:
