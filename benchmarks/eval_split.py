@@ -40,6 +40,20 @@ CKPT = (
 )
 
 
+def _timed_method(owner: Any, name: str, part: str, spent: dict[str, float]) -> None:
+    """`owner.name` (an object's or a class's) timed into `spent[part]`."""
+    inner = getattr(owner, name)
+
+    def timed(*a: Any, **kw: Any) -> Any:
+        start = time.perf_counter()
+        try:
+            return inner(*a, **kw)
+        finally:
+            spent[part] += time.perf_counter() - start
+
+    setattr(owner, name, timed)
+
+
 def _timed(env: Any, spent: dict[str, float]) -> Any:
     """`env` with its physics, rendering and whole step timed into `spent`."""
     parts = (
@@ -49,30 +63,8 @@ def _timed(env: Any, spent: dict[str, float]) -> Any:
         ("reset", "env"),
     )
     for name, part in parts:
-        inner = getattr(env, name)
-
-        def timed(*a: Any, _inner: Any = inner, _part: str = part, **kw: Any) -> Any:
-            start = time.perf_counter()
-            try:
-                return _inner(*a, **kw)
-            finally:
-                spent[_part] += time.perf_counter() - start
-
-        setattr(env, name, timed)
+        _timed_method(env, name, part, spent)
     return env
-
-
-def _timed_method(cls: Any, name: str, part: str, spent: dict[str, float]) -> None:
-    inner = getattr(cls, name)
-
-    def timed(*a: Any, **kw: Any) -> Any:
-        start = time.perf_counter()
-        try:
-            return inner(*a, **kw)
-        finally:
-            spent[part] += time.perf_counter() - start
-
-    setattr(cls, name, timed)
 
 
 def _in_workers(a: Any, env_name: str, cfg: Any, header: dict) -> None:
