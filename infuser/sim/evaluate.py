@@ -192,8 +192,10 @@ def evaluate_checkpoint(
     while the other's policy acts."""
     ensemble, header = load_policy(path)
     make_env = functools.partial(make, env, **env_config)
-    # Refused here, by name, rather than as a broadcasting error in the rollout.
-    width = make(env, **{**env_config, "render": False}).observation_space["x"].shape
+    # Never reset or stepped: the environments' specs for Lockstep, and the
+    # stream's width, refused here by name rather than as a broadcasting error.
+    spec = make(env, **{**env_config, "render": False})
+    width = spec.observation_space["x"].shape
     if width[-1] != header["policy"]["sensor_dim"]:
         raise ValueError(
             f"{env} as configured ({dict(env_config)}) streams {width[-1]} channels "
@@ -206,7 +208,7 @@ def evaluate_checkpoint(
         workers = default_workers(len(seeds))
     lanes = min(2, len(policies)) if workers else 1
     with EnvPool(make_env, lanes * len(seeds), workers) as pool:
-        return _run_lanes(make_env(), pool, policies, seeds, drop_mode, record)
+        return _run_lanes(spec, pool, policies, seeds, drop_mode, record)
 
 
 def expert_rollouts(
